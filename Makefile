@@ -1,0 +1,33 @@
+# Every target bootstraps .venv from this project's own files, so a fresh clone needs
+# nothing but python3 (3.11 or newer) and access to the package registry.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+
+.PHONY: venv demo test bench figures clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+# Fly the simulated vehicle to (5, 5) and print the autopilot's timing report.
+demo: $(STAMP)
+	$(BIN)/python -m gcs_cli.demo
+
+# The whole test suite (what .ci/run calls).
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+# Benchmarks print their figures; each writes JSON when given --json PATH.
+bench: $(STAMP)
+	$(BIN)/python benchmarks/controller_step.py
+	$(BIN)/python benchmarks/sim_speed.py
+	$(BIN)/python benchmarks/sitl_flight.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,0 +1,1 @@
+"""Ground-station command-line interface."""

@@ -1,0 +1,1 @@
+"""The simulated tethered-load vehicle: nonlinear dynamics, disturbances and its MAVLink link."""
