@@ -1,0 +1,163 @@
+"""Physical parameters of the tethered-load vehicle, and the controller's configuration.
+
+One parameter type serves both sides: the simulator's truth and the autopilot's belief
+are two instances of :class:`VehicleParams`, so a test (or a user) can make them differ
+on purpose. Both types are frozen, validated on construction and loadable from TOML:
+
+.. code-block:: toml
+
+    [vehicle]              # every key optional; paper defaults otherwise
+    load_mass_kg = 0.15
+
+    [controller]
+    horizon = 40
+    q_diag = [1, 1, 20, 20, 1, 1, 5, 5]
+
+Unknown tables or keys are rejected with :class:`ParameterError`, never ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, TypeVar
+
+__all__ = [
+    "ControllerConfig",
+    "ParameterError",
+    "VehicleParams",
+    "from_mapping",
+    "load_toml",
+]
+
+
+class ParameterError(ValueError):
+    """A parameter is unknown, of the wrong type, or outside its valid range."""
+
+
+def _check_positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
+        raise ParameterError(f"{name} = {value!r} must be a finite number > 0")
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """The planar drone with a suspended load (paper, appendix VI; defaults from design.md).
+
+    Frame: x horizontal, y up. ``u1`` acts on the left arm (-x side), ``u2`` on the right.
+    """
+
+    drone_mass_kg: float = 1.0
+    load_mass_kg: float = 0.1
+    inertia_kg_m2: float = 0.8
+    arm_length_m: float = 1.0  # centre to each rotor; rotor spacing is twice this
+    tether_length_m: float = 1.5
+    gravity_m_s2: float = 9.81
+    thrust_limit_n: float = 20.0  # each thruster saturates at +-thrust_limit_n
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            _check_positive(f.name, getattr(self, f.name))
+
+    @property
+    def total_mass_kg(self) -> float:
+        return self.drone_mass_kg + self.load_mass_kg
+
+    @property
+    def hover_thrust_n(self) -> float:
+        """Thrust per thruster that holds the vehicle level and still (N)."""
+        return self.total_mass_kg * self.gravity_m_s2 / 2.0
+
+    def with_changes(self, **changes: float) -> "VehicleParams":
+        """A validated copy with some fields replaced (unknown names rejected)."""
+        return from_mapping(VehicleParams, {**dataclasses.asdict(self), **changes})
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Tuning and limits of the MPC (paper section II; defaults from design.md).
+
+    State order is ``[x_m, y_m, psi_rad, theta_rad, vx_m_s, vy_m_s, psi_dot_rad_s,
+    theta_dot_rad_s]``; inputs ``[u1_n, u2_n]``.
+    """
+
+    horizon: int = 40
+    dt_s: float = 0.1
+    q_diag: tuple[float, ...] = (1.0, 1.0, 20.0, 20.0, 1.0, 1.0, 5.0, 5.0)
+    r_diag: tuple[float, ...] = (0.1, 0.1)
+    state_limit: float = 10.0  # |x_i| <= state_limit for every state without its own limit
+    psi_limit_rad: float = math.pi / 6.0  # |psi| <= psi_limit_rad
+    relative_angle_limit_rad: float = math.pi / 6.0  # |psi - theta| <= this
+    input_limit_n: float = 20.0  # |u_i| <= input_limit_n
+    filter_coefficient: float = 0.4  # disturbance filter alpha_d in [0, 1)
+    deadline_s: float = 0.020  # release-to-command bound of the 10 Hz loop
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 500):
+            raise ParameterError(f"horizon = {self.horizon!r} must be an integer in [1, 500]")
+        for name in ("dt_s", "state_limit", "psi_limit_rad", "relative_angle_limit_rad",
+                     "input_limit_n", "deadline_s"):
+            _check_positive(name, getattr(self, name))
+        if self.psi_limit_rad >= math.pi / 2 or self.relative_angle_limit_rad >= math.pi / 2:
+            raise ParameterError("angle limits must be below pi/2 rad")
+        if self.deadline_s >= self.dt_s:
+            raise ParameterError(
+                f"deadline_s = {self.deadline_s} must be below the period dt_s = {self.dt_s}"
+            )
+        if not (0.0 <= self.filter_coefficient < 1.0):
+            raise ParameterError(
+                f"filter_coefficient = {self.filter_coefficient!r} must lie in [0, 1)"
+            )
+        object.__setattr__(self, "q_diag", tuple(float(v) for v in self.q_diag))
+        object.__setattr__(self, "r_diag", tuple(float(v) for v in self.r_diag))
+        if len(self.q_diag) != 8 or not all(math.isfinite(v) and v >= 0 for v in self.q_diag):
+            raise ParameterError(f"q_diag = {self.q_diag!r} must be 8 finite values >= 0")
+        if len(self.r_diag) != 2 or not all(math.isfinite(v) and v > 0 for v in self.r_diag):
+            raise ParameterError(f"r_diag = {self.r_diag!r} must be 2 finite values > 0")
+
+    def with_changes(self, **changes: Any) -> "ControllerConfig":
+        """A validated copy with some fields replaced (unknown names rejected)."""
+        return from_mapping(ControllerConfig, {**dataclasses.asdict(self), **changes})
+
+
+T = TypeVar("T")
+
+
+def from_mapping(cls: type[T], data: Mapping[str, Any]) -> T:
+    """Build the frozen dataclass ``cls`` from ``data``, rejecting unknown keys."""
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ParameterError(
+            f"unknown {cls.__name__} key(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}"
+        )
+    kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:  # e.g. a string where a number belongs
+        raise ParameterError(f"{cls.__name__}: {exc}") from exc
+
+
+def load_toml(path: str | Path) -> tuple[VehicleParams, ControllerConfig]:
+    """Read ``[vehicle]`` and ``[controller]`` tables from a TOML file (both optional)."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            doc = tomllib.load(fh)
+    except OSError as exc:
+        raise ParameterError(f"cannot read parameter file {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError(f"{path} is not valid TOML: {exc}") from exc
+    unknown = sorted(set(doc) - {"vehicle", "controller"})
+    if unknown:
+        raise ParameterError(f"{path}: unknown table(s) {', '.join(unknown)}; known: controller, vehicle")
+    try:
+        vehicle = from_mapping(VehicleParams, doc.get("vehicle", {}))
+        controller = from_mapping(ControllerConfig, doc.get("controller", {}))
+    except ParameterError as exc:
+        raise ParameterError(f"{path}: {exc}") from exc
+    return vehicle, controller
+
