@@ -1,0 +1,132 @@
+"""Zenoh telemetry shared by the three programs: key expressions, session set-up, JSON puts.
+
+Key expressions live under ``tethered/<system_id>/``:
+
+========================  ==========================================================
+``state``                 the state the autopilot used this cycle (autopilot, 10 Hz)
+``truth``                 the simulator's ground-truth state (vehicle-sim)
+``target``                active reference, target state and input, gamma
+``d_hat``                 the disturbance estimate
+``plan``                  predicted state and input sequence
+``cycle``                 per-cycle timing (autopilot, 10 Hz)
+``timing``                the deadline report (autopilot, 1 Hz)
+``events``                one-line events: target accepted/refused, stale state, misses
+``alive/<program>``       liveliness tokens (``autopilot``, ``vehicle-sim``, ``gcs-<pid>``)
+========================  ==========================================================
+
+Payloads are JSON objects with units in the field names (``x_m``, ``solve_time_ms``).
+
+By default the autopilot's session *listens* on ``tcp/127.0.0.1:<7447 + instance>`` and
+the other programs *connect* to it, all in peer mode with multicast scouting off, so
+nothing leaves the host. A Zenoh JSON5 config file (``--zenoh-config``) replaces those
+defaults wholesale, which is how telemetry joins routers on other hosts, with TLS or
+access control as the file says.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import zenoh
+
+__all__ = [
+    "KEY_PREFIX",
+    "ZENOH_BASE_PORT",
+    "Telemetry",
+    "default_endpoint",
+    "key",
+    "make_config",
+    "to_json",
+]
+
+KEY_PREFIX = "tethered"
+ZENOH_BASE_PORT = 7447
+
+
+def key(system_id: int, topic: str) -> str:
+    """The key expression of ``topic`` for vehicle ``system_id``."""
+    return f"{KEY_PREFIX}/{system_id}/{topic}"
+
+
+def default_endpoint(instance: int = 0) -> str:
+    """The autopilot's loopback Zenoh endpoint for vehicle instance ``instance``."""
+    return f"tcp/127.0.0.1:{ZENOH_BASE_PORT + instance}"
+
+
+def make_config(
+    *,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    config_file: str | Path | None = None,
+) -> zenoh.Config:
+    """A peer-mode config: from ``config_file`` when given, else loopback-only defaults."""
+    if config_file is not None:
+        try:
+            return zenoh.Config.from_file(str(config_file))
+        except Exception as exc:  # zenoh raises its own ZError; re-raise as ValueError
+            raise ValueError(f"cannot load Zenoh config {config_file}: {exc}") from exc
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def _clean(value: Any) -> Any:
+    """Make ``value`` JSON-safe: numpy to lists, non-finite floats to None."""
+    if hasattr(value, "tolist"):
+        value = value.tolist()
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    return value
+
+
+def to_json(payload: Mapping[str, Any]) -> str:
+    """Strict JSON (no NaN) of a payload that may hold numpy arrays."""
+    return json.dumps(_clean(payload), allow_nan=False, separators=(",", ":"))
+
+
+class Telemetry:
+    """One Zenoh session of one program: JSON publishers per topic plus a liveliness token.
+
+    Use as a context manager; :meth:`publish` never raises on a Zenoh fault (telemetry
+    must not stop a flight), it counts the failure in :attr:`errors` instead.
+    """
+
+    def __init__(self, config: zenoh.Config, system_id: int, program: str) -> None:
+        self.system_id = system_id
+        self.session = zenoh.open(config)
+        self._publishers: dict[str, Any] = {}
+        self._token = self.session.liveliness().declare_token(key(system_id, f"alive/{program}"))
+        self.errors = 0
+
+    def publish(self, topic: str, payload: Mapping[str, Any]) -> None:
+        try:
+            pub = self._publishers.get(topic)
+            if pub is None:
+                pub = self._publishers[topic] = self.session.declare_publisher(key(self.system_id, topic))
+            pub.put(to_json(payload))
+        except Exception:  # noqa: BLE001 - any Zenoh or encoding fault is counted, not raised
+            self.errors += 1
+
+    def close(self) -> None:
+        try:
+            self._token.undeclare()
+            for pub in self._publishers.values():
+                pub.undeclare()
+        finally:
+            self.session.close()
+
+    def __enter__(self) -> "Telemetry":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
