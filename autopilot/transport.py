@@ -1,0 +1,335 @@
+"""MAVLink over UDP and TCP, with pymavlink's connection strings, for select()-driven loops.
+
+Connection strings (pymavlink's own format):
+
+* ``udpin:HOST:PORT`` binds and serves every peer that has sent to it within
+  ``peer_timeout_s`` (several ground stations at once; replies go to each of them).
+* ``udpout:HOST:PORT`` sends to a fixed address from an ephemeral port and reads replies.
+* ``tcp:HOST:PORT`` connects as a client and reconnects (at most once a second) when the
+  peer goes away.
+
+:class:`MavlinkLink` adds framing: it packs outgoing messages with its own sequence
+numbers and parses incoming bytes with one parser per peer, so a truncated frame from
+one peer cannot corrupt another's stream. Garbage never raises; it is counted in
+:attr:`MavlinkLink.rejected` by reason. Nothing here blocks: the owner waits on
+:meth:`MavlinkLink.fileno` with ``select`` and then calls :meth:`MavlinkLink.poll`.
+"""
+
+from __future__ import annotations
+
+import errno
+import socket
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+from autopilot.sim_protocol import mavlink2, new_mav
+
+__all__ = ["Endpoint", "EndpointError", "MavlinkLink", "Received", "open_endpoint", "parse_endpoint"]
+
+Address = tuple[str, int]
+_MAX_DATAGRAM = 65535
+_MAX_PEERS = 64
+
+
+class EndpointError(ValueError):
+    """A connection string is malformed or its socket cannot be opened."""
+
+
+@dataclass(frozen=True)
+class EndpointSpec:
+    kind: str  # "udpin", "udpout" or "tcp"
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.kind}:{self.host}:{self.port}"
+
+
+def parse_endpoint(text: str) -> EndpointSpec:
+    """Parse ``udpin:HOST:PORT``, ``udpout:HOST:PORT`` or ``tcp:HOST:PORT``."""
+    parts = text.split(":")
+    if len(parts) != 3 or parts[0] not in ("udpin", "udpout", "tcp"):
+        raise EndpointError(f"endpoint {text!r} must look like udpin:HOST:PORT, udpout:HOST:PORT or tcp:HOST:PORT")
+    kind, host, port_text = parts
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise EndpointError(f"endpoint {text!r}: port {port_text!r} is not a number") from None
+    if not 0 < port < 65536:
+        raise EndpointError(f"endpoint {text!r}: port {port} is outside 1..65535")
+    return EndpointSpec(kind, host or "127.0.0.1", port)
+
+
+class Endpoint(Protocol):
+    spec: EndpointSpec
+
+    def fileno(self) -> int: ...
+    def send(self, data: bytes) -> None: ...
+    def receive(self) -> list[tuple[bytes, Address]]: ...
+    def peers(self) -> list[Address]: ...
+    def note_peer(self, addr: Address) -> None: ...
+    def close(self) -> None: ...
+
+
+class UdpServer:
+    """``udpin``: bound socket; replies go to every peer that sent valid MAVLink within ``peer_timeout_s``."""
+
+    def __init__(self, spec: EndpointSpec, peer_timeout_s: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.spec = spec
+        self._clock = clock
+        self._timeout_s = peer_timeout_s
+        self._peers: OrderedDict[Address, float] = OrderedDict()
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.sock.bind((spec.host, spec.port))
+        except OSError as exc:
+            self.sock.close()
+            raise EndpointError(f"cannot bind {spec}: {exc.strerror}") from exc
+        self.sock.setblocking(False)
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def peers(self) -> list[Address]:
+        now = self._clock()
+        for addr in [a for a, seen in self._peers.items() if now - seen > self._timeout_s]:
+            del self._peers[addr]
+        return list(self._peers)
+
+    def note_peer(self, addr: Address) -> None:
+        """Serve ``addr`` from now on (called once it has sent a valid MAVLink frame)."""
+        self._peers[addr] = self._clock()
+        self._peers.move_to_end(addr)
+        while len(self._peers) > _MAX_PEERS:
+            self._peers.popitem(last=False)
+
+    def send(self, data: bytes) -> None:
+        for addr in self.peers():
+            self.send_to(data, addr)
+
+    def send_to(self, data: bytes, addr: Address) -> None:
+        try:
+            self.sock.sendto(data, addr)
+        except OSError:
+            pass  # a vanished peer; it expires from the peer table by itself
+
+    def receive(self) -> list[tuple[bytes, Address]]:
+        out: list[tuple[bytes, Address]] = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(_MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:
+                continue  # e.g. ECONNREFUSED from an ICMP error on an earlier send
+            out.append((data, addr))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class UdpClient:
+    """``udpout``: sends to one fixed address; reads whatever comes back on its port."""
+
+    def __init__(self, spec: EndpointSpec) -> None:
+        self.spec = spec
+        try:
+            self.addr = (socket.gethostbyname(spec.host), spec.port)
+        except OSError as exc:
+            raise EndpointError(f"cannot resolve {spec}: {exc}") from exc
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def peers(self) -> list[Address]:
+        return [self.addr]
+
+    def note_peer(self, addr: Address) -> None:
+        del addr  # the destination is fixed
+
+    def send(self, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, self.addr)
+        except OSError:
+            pass  # nobody listening yet (ECONNREFUSED) or a full buffer: UDP semantics
+
+    def receive(self) -> list[tuple[bytes, Address]]:
+        out: list[tuple[bytes, Address]] = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(_MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:
+                continue
+            out.append((data, addr))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class TcpClient:
+    """``tcp``: a client connection that reconnects at most once a second."""
+
+    def __init__(self, spec: EndpointSpec, clock: Callable[[], float] = time.monotonic) -> None:
+        self.spec = spec
+        self._clock = clock
+        self._last_attempt = -1e9
+        self.sock: socket.socket | None = None
+        self._connected = False
+        self._dummy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a quiet fd while disconnected
+        self._reconnect()
+
+    def _reconnect(self) -> None:
+        if self._clock() - self._last_attempt < 1.0:
+            return
+        self._last_attempt = self._clock()
+        if self.sock is not None:
+            self.sock.close()
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setblocking(False)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        code = self.sock.connect_ex((self.spec.host, self.spec.port))
+        self._connected = code in (0, errno.EINPROGRESS, errno.EISCONN)
+
+    def fileno(self) -> int:
+        return self.sock.fileno() if self.sock is not None else self._dummy.fileno()
+
+    def peers(self) -> list[Address]:
+        return [(self.spec.host, self.spec.port)] if self._connected else []
+
+    def note_peer(self, addr: Address) -> None:
+        del addr  # one connection, one peer
+
+    def send(self, data: bytes) -> None:
+        if self.sock is None or not self._connected:
+            self._reconnect()
+            return
+        try:
+            self.sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            pass  # drop rather than block the loop
+        except OSError:
+            self._connected = False
+            self._reconnect()
+
+    def receive(self) -> list[tuple[bytes, Address]]:
+        if self.sock is None:
+            return []
+        try:
+            data = self.sock.recv(_MAX_DATAGRAM)
+        except (BlockingIOError, InterruptedError):
+            return []
+        except OSError:
+            self._connected = False
+            self._reconnect()
+            return []
+        if not data:  # orderly close by the peer
+            self._connected = False
+            self._reconnect()
+            return []
+        return [(data, (self.spec.host, self.spec.port))]
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+        self._dummy.close()
+
+
+def open_endpoint(text: str) -> Endpoint:
+    """Open the endpoint a connection string names (see the module docstring)."""
+    spec = parse_endpoint(text)
+    if spec.kind == "udpin":
+        return UdpServer(spec)
+    if spec.kind == "udpout":
+        return UdpClient(spec)
+    return TcpClient(spec)
+
+
+@dataclass(frozen=True)
+class Received:
+    msg: mavlink2.MAVLink_message
+    addr: Address
+
+
+class MavlinkLink:
+    """MAVLink 2 framing over one endpoint: pack with our ids, parse per peer, count garbage."""
+
+    def __init__(self, endpoint: Endpoint, system_id: int, component_id: int) -> None:
+        self.endpoint = endpoint
+        self.mav = new_mav(system_id, component_id)
+        self._parsers: OrderedDict[Address, mavlink2.MAVLink] = OrderedDict()
+        self.rejected: dict[str, int] = {}
+        self.received = 0
+        self.sent = 0
+
+    def fileno(self) -> int:
+        return self.endpoint.fileno()
+
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def _parser(self, addr: Address) -> mavlink2.MAVLink:
+        parser = self._parsers.get(addr)
+        if parser is None:
+            parser = new_mav(self.mav.srcSystem, self.mav.srcComponent)
+            self._parsers[addr] = parser
+            while len(self._parsers) > _MAX_PEERS:
+                self._parsers.popitem(last=False)
+        else:
+            self._parsers.move_to_end(addr)
+        return parser
+
+    def poll(self) -> list[Received]:
+        """Every complete, CRC-valid message that has arrived since the last call."""
+        out: list[Received] = []
+        for data, addr in self.endpoint.receive():
+            parser = self._parser(addr)
+            try:
+                msgs = parser.parse_buffer(data) or []
+            except Exception:  # noqa: BLE001 - pymavlink raises assorted errors on hostile bytes
+                self._reject("parse_error")
+                self._parsers.pop(addr, None)  # start that peer's stream afresh
+                continue
+            for msg in msgs:
+                kind = msg.get_type()
+                if kind == "BAD_DATA":
+                    self._reject("bad_data")
+                elif kind == "UNKNOWN" or kind.startswith("UNKNOWN_"):
+                    self._reject("unknown_message")
+                else:
+                    self.received += 1
+                    self.endpoint.note_peer(addr)
+                    out.append(Received(msg, addr))
+        return out
+
+    def _pack(self, msg: mavlink2.MAVLink_message) -> bytes:
+        data = msg.pack(self.mav)  # signs too, when signing is set up on self.mav
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.sent += 1
+        return data
+
+    def send(self, msg: mavlink2.MAVLink_message) -> None:
+        """Pack ``msg`` with this link's ids and send it to every current peer."""
+        self.endpoint.send(self._pack(msg))
+
+    def send_to(self, msg: mavlink2.MAVLink_message, addr: Address) -> None:
+        """Pack ``msg`` and send it to one peer (``udpin`` only; others send to their peer)."""
+        data = self._pack(msg)
+        send_to = getattr(self.endpoint, "send_to", None)
+        if send_to is None:
+            self.endpoint.send(data)
+        else:
+            send_to(data, addr)
+
+    def peers(self) -> list[Address]:
+        return self.endpoint.peers()
+
+    def close(self) -> None:
+        self.endpoint.close()
