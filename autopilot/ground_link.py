@@ -189,7 +189,7 @@ class GroundLink:
     def _deny(self, link: MavlinkLink, addr: Address, msg: mavlink2.MAVLink_message, cmd: int,
               reason: str) -> None:
         self._ack(link, addr, msg, cmd, M.MAV_RESULT_DENIED)
-        self.vehicle.event(M.MAV_SEVERITY_WARNING, reason, key=f"cmd:{reason}")
+        self.vehicle.event(M.MAV_SEVERITY_WARNING, reason)  # one per command: not rate-limited
 
     # ---- parameters -----------------------------------------------------------------
     @staticmethod
