@@ -261,8 +261,10 @@ class Received:
 class MavlinkLink:
     """MAVLink 2 framing over one endpoint: pack with our ids, parse per peer, count garbage."""
 
-    def __init__(self, endpoint: Endpoint, system_id: int, component_id: int) -> None:
+    def __init__(self, endpoint: Endpoint, system_id: int, component_id: int,
+                 recorder: Callable[[bytes], None] | None = None) -> None:
         self.endpoint = endpoint
+        self.recorder = recorder  # receives every valid frame, in and out (e.g. a TlogWriter)
         self.mav = new_mav(system_id, component_id)
         self._parsers: OrderedDict[Address, mavlink2.MAVLink] = OrderedDict()
         self.rejected: dict[str, int] = {}
@@ -306,6 +308,8 @@ class MavlinkLink:
                 else:
                     self.received += 1
                     self.endpoint.note_peer(addr)
+                    if self.recorder is not None:
+                        self.recorder(bytes(msg.get_msgbuf()))
                     out.append(Received(msg, addr))
         return out
 
@@ -313,6 +317,8 @@ class MavlinkLink:
         data = msg.pack(self.mav)  # signs too, when signing is set up on self.mav
         self.mav.seq = (self.mav.seq + 1) % 256
         self.sent += 1
+        if self.recorder is not None:
+            self.recorder(data)
         return data
 
     def send(self, msg: mavlink2.MAVLink_message) -> None:
