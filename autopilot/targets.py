@@ -1,0 +1,98 @@
+"""Optimal target selection (paper II-E), re-solved every cycle with the disturbance estimate.
+
+The offset-free target (Pannocchia & Rawlings 2003) satisfies::
+
+    (I - Ad) x_ref - Bd u_ref = cd + d_hat,   C x_ref = y_ref
+
+plus the state and input limits; the paper's objective is ``|x_ref|^2 + |u_ref|^2``. For
+this model the equalities are 10 equations in 10 unknowns with a nonsingular matrix (hover
+is the only steady state at a given position), so the feasible set is one point and the
+objective plays no part: the target is one LU solve (factored once), then a limit check.
+:class:`TargetSelector` verifies that structure when it is built and raises
+:class:`~autopilot.errors.ModelStructureError` otherwise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from autopilot.errors import ModelStructureError
+from autopilot.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel
+
+__all__ = ["Target", "TargetSelector", "TargetSolution"]
+
+_MAX_CONDITION = 1e10
+
+
+@dataclass(frozen=True, eq=False)
+class Target:
+    """A steady state ``x_ref`` (state units) with its trim input ``u_ref`` (N) for ``y_ref_m``."""
+
+    x_ref: np.ndarray  # (8,)
+    u_ref: np.ndarray  # (2,)
+    y_ref_m: tuple[float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class TargetSolution:
+    """Outcome of one target selection; ``target`` is the steady state even when inadmissible."""
+
+    admissible: bool
+    reason: str  # "" when admissible, else names the violated limit
+    target: Target | None  # None only for a non-finite reference
+
+
+class TargetSelector:
+    """Solves the target equalities by a precomputed LU factor and checks the limits."""
+
+    def __init__(self, model: DiscreteModel, limits: ConstraintSet) -> None:
+        n, m, p = N_STATES, N_INPUTS, N_OUTPUTS
+        lhs = np.zeros((n + p, n + m))
+        lhs[:n, :n] = np.eye(n) - model.ad
+        lhs[:n, n:] = -model.bd
+        lhs[n:, :n] = model.c_out
+        if lhs.shape[0] != lhs.shape[1]:
+            raise ModelStructureError(
+                f"target system has {lhs.shape[0]} equations for {lhs.shape[1]} unknowns; "
+                "the LU path needs a square system")
+        condition = np.linalg.cond(lhs)
+        if not condition < _MAX_CONDITION:
+            raise ModelStructureError(
+                f"target system is singular (condition number {condition:.3g}); "
+                "the steady state for a reference is not unique")
+        self._lu = scipy.linalg.lu_factor(lhs)
+        self._rhs = np.zeros(n + p)
+        self._cd = model.cd.copy()
+        self._limits = limits
+
+    def solve(self, y_ref_m: tuple[float, float], d_hat: np.ndarray) -> TargetSolution:
+        """The target for output ``y_ref_m`` (m) under disturbance ``d_hat`` (state units per period)."""
+        y0, y1 = float(y_ref_m[0]), float(y_ref_m[1])
+        if not (np.isfinite(y0) and np.isfinite(y1)):
+            return TargetSolution(False, f"reference ({y0}, {y1}) m is not finite", None)
+        rhs = self._rhs
+        rhs[:N_STATES] = self._cd + d_hat
+        rhs[N_STATES] = y0
+        rhs[N_STATES + 1] = y1
+        z = scipy.linalg.lu_solve(self._lu, rhs, check_finite=False)
+        target = Target(x_ref=z[:N_STATES], u_ref=z[N_STATES:], y_ref_m=(y0, y1))
+        return TargetSolution(*self._check(target), target)
+
+    def _check(self, target: Target) -> tuple[bool, str]:
+        lim = self._limits
+        rows = lim.h @ target.x_ref
+        bad = np.flatnonzero(np.abs(rows) > lim.h_limit)
+        if bad.size:
+            i = int(bad[0])
+            name, unit = lim.names[i], lim.units[i]
+            return False, (f"{name} = {rows[i]:.4g} {unit} at the target is outside "
+                           f"|{name}| <= {lim.h_limit[i]:g} {unit}")
+        bad = np.flatnonzero(np.abs(target.u_ref) > lim.u_limit_n)
+        if bad.size:
+            j = int(bad[0])
+            return False, (f"u{j + 1} = {target.u_ref[j]:.2f} N at the target exceeds "
+                           f"|u| <= {lim.u_limit_n:g} N")
+        return True, ""

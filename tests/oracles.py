@@ -1,0 +1,60 @@
+"""Independent cvxpy formulations of the paper's OTS and MPC problems (test oracles only).
+
+Written from the paper's equations in absolute coordinates, sharing nothing with the
+controller but the model matrices and the limits.
+"""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+
+
+def state_rows(x: cp.Expression, psi_lim: float, rel_lim: float, box: float) -> list:
+    """The paper's state constraints on one state vector (absolute coordinates)."""
+    others = [0, 1, 3, 4, 5, 6, 7]
+    return [cp.abs(x[2]) <= psi_lim, cp.abs(x[2] - x[3]) <= rel_lim, cp.abs(x[others]) <= box]
+
+
+def mpc_oracle(ad, bd, cd, d_hat, x0, x_ref, u_ref, q, r, p, gamma, horizon, *,
+               psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, u_lim=20.0,
+               terminal_constraint=True):
+    """First input (N), cost and terminal value of the MPC, solved by Clarabel via cvxpy.
+
+    Returns ``None`` when the problem is infeasible.
+    """
+    n, m = ad.shape[0], bd.shape[1]
+    x = cp.Variable((horizon + 1, n))
+    u = cp.Variable((horizon, m))
+    cons = [x[0] == x0]
+    cost = 0
+    for k in range(horizon):
+        cons.append(x[k + 1] == ad @ x[k] + bd @ u[k] + cd + d_hat)
+        cons += state_rows(x[k + 1], psi_lim, rel_lim, box)
+        cons.append(cp.abs(u[k]) <= u_lim)
+        cost += 0.5 * (cp.quad_form(x[k] - x_ref, q) + cp.quad_form(u[k] - u_ref, r))
+    e_n = x[horizon] - x_ref
+    cost += 0.5 * cp.quad_form(e_n, p)
+    if terminal_constraint:
+        cons.append(cp.quad_form(e_n, p) <= gamma)
+    prob = cp.Problem(cp.Minimize(cost), cons)
+    prob.solve(solver=cp.CLARABEL)
+    if prob.status not in ("optimal", "optimal_inaccurate"):
+        return None
+    e_val = x.value[horizon] - x_ref
+    return u.value[0], float(prob.value), float(e_val @ p @ e_val)
+
+
+def ots_oracle(ad, bd, cd, c_out, d_hat, y_ref, *, psi_lim=np.pi / 6, rel_lim=np.pi / 6,
+               box=10.0, u_lim=20.0):
+    """The paper's OTS QP (II-E) with the disturbance estimate; ``None`` if infeasible."""
+    n, m = ad.shape[0], bd.shape[1]
+    x = cp.Variable(n)
+    u = cp.Variable(m)
+    cons = [(np.eye(n) - ad) @ x - bd @ u == cd + d_hat, c_out @ x == y_ref,
+            *state_rows(x, psi_lim, rel_lim, box), cp.abs(u) <= u_lim]
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(x) + cp.sum_squares(u)), cons)
+    prob.solve(solver=cp.CLARABEL)
+    if prob.status not in ("optimal", "optimal_inaccurate"):
+        return None
+    return x.value, u.value
