@@ -8,32 +8,41 @@ satisfies the offset-free steady-state equations, so ``e+ = Ad e + Bd v`` exactl
          |H (x_ref + e_k)| <= h_limit  (k = 1..N),  |u_ref + v_k| <= u_limit_n,
          e_N'P e_N <= gamma
 
-The cost has no linear term, so a cycle changes only the constraint bounds. Three paths,
-tried in order, each exact when it applies:
+The cost has no linear term, so a cycle changes only the constraint bounds. Two paths:
 
 1. ``lqr_unconstrained``: the unconstrained optimum with terminal cost ``P`` is the LQR law
    at every stage, ``e_k = (Ad - Bd K)^k e_0``. One product with a precomputed stacked
    matrix gives the whole plan and every constrained quantity; if all limits and the
-   ellipsoid hold, it is the constrained optimum.
-2. ``qp``: the sparse QP (states and inputs as variables) without the ellipsoid, OSQP set up
-   once, bounds updated, warm-started with the shifted previous plan. If the terminal
-   point of the verified solution is inside the ellipsoid, the QP optimum is the optimum.
-3. ``socp``: the same problem with the ellipsoid as the second-order cone
-   ``|L'e_N| <= sqrt(gamma)`` (``P = L L'``), Clarabel, data built once and updated.
+   ellipsoid hold, it is the constrained optimum (exactly, by convexity).
+2. ``socp``: the sparse problem (states and inputs as variables) with the ellipsoid as the
+   second-order cone ``|L'e_N| <= sqrt(gamma)`` (``P = L L'``), solved by Clarabel's
+   interior-point method. The solver is built once; a cycle updates the vector ``b``.
 
-Every solution from paths 2 and 3 is verified before use: status solved (or solved
-inaccurate), finite, inputs clipped to the limits, states re-rolled exactly from the
-clipped inputs, every state row within ``STATE_TOLERANCE`` of its limit, and the terminal
-point within ``e_N'P e_N <= gamma (1 + TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR``.
-A solution that fails is reported as unusable, never applied.
+Every solution of path 2 is verified before use: status solved (or almost solved),
+finite, inputs clipped to the limits, states re-rolled exactly from the clipped inputs,
+every state row within ``STATE_TOLERANCE`` of its limit, and the terminal point within
+``e_N'P e_N <= gamma (1 + TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR``. A solution that
+fails is reported as unusable, never applied.
 
-Measured (2-core machine, ``python benchmarks/controller_step.py``, full controller cycle,
-medians of repeated runs; see the report of the benchmark for the current figures)::
+Design choice, measured on this 2-core machine over the 24 constrained cycles of the
+stress flight (rest at (-9, -9) to (5, 5), N = 40; the other 126 take path 1 in
+~0.03 ms):
 
-    scenario  p50 ms  p99 ms   (filled in from the benchmark run)
+=====================================================  =======  =======  ==========
+iterative path (per constrained cycle)                  p50 ms   max ms   unusable
+=====================================================  =======  =======  ==========
+OSQP 1.1.3 sparse QP, eps 1e-3, polish, warm start        1.6      5.8     13 / 24
+OSQP 1.1.3 sparse QP, eps 1e-4, polish, warm start        4.3     21.9      4 / 24
+Clarabel 0.11 SOCP (ellipsoid included), default tol      3.3      4.8      0 / 24
+=====================================================  =======  =======  ==========
 
-The time limit (s) bounds the iterative solvers; the closed-form path 1 always runs
-(tens of microseconds). The SOCP gets whatever the QP left.
+OSQP needs hundreds of ADMM iterations on this problem (the terminal weight ``P`` is
+large against ``R``), and at a tolerance that converges quickly its solutions break the
+state limits by more than ``STATE_TOLERANCE`` once re-rolled. The interior-point solve
+takes about 11 iterations, is accurate to ~1e-8 and includes the cone, so one solver
+covers both the QP and the SOCP case. Full-cycle figures: ``benchmarks/controller_step.py``.
+
+The time limit (s) bounds the conic solve; the closed-form path 1 always runs.
 """
 
 from __future__ import annotations
@@ -44,7 +53,6 @@ from typing import Callable
 
 import clarabel
 import numpy as np
-import osqp
 import scipy.sparse as sp
 
 from autopilot.model import N_INPUTS, N_STATES, ConstraintSet, DiscreteModel
@@ -63,12 +71,8 @@ __all__ = [
 STATE_TOLERANCE = 1e-4  # largest accepted violation of a state row, in the row's unit
 TERMINAL_REL_TOLERANCE = 1e-6  # accepted relative excess of e_N'P e_N over gamma
 TERMINAL_ABS_FLOOR = 1e-9  # absolute slack, so that gamma = 0 stays checkable
+_ACTIVE_REL = 1e-4  # a terminal point this close to the boundary counts as active
 
-_OSQP_SETTINGS = dict(
-    eps_abs=1e-6, eps_rel=1e-6, max_iter=4000, polishing=True, verbose=False,
-    warm_starting=True, check_termination=10,
-)
-_OSQP_OK = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 _CLARABEL_OK = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
 
 
@@ -81,7 +85,7 @@ class MpcSolution:
     """
 
     usable: bool
-    source: str  # "lqr_unconstrained", "qp" or "socp"
+    source: str  # "lqr_unconstrained" or "socp"; "" when unusable
     status: str
     x_plan: np.ndarray  # (N+1, 8)
     u_plan_n: np.ndarray  # (N, 2)
@@ -138,13 +142,12 @@ class MpcSolver:
         self._q_weights = np.tile(np.asarray(config.q_diag), horizon)
         self._r_weights = np.tile(np.asarray(config.r_diag), horizon)
 
-        # Path 2: sparse QP over z = [e_0 .. e_N, v_0 .. v_{N-1}], rows: dynamics (with
-        # e_0 = e0), H e_k for k = 1..N, v_k.
+        # Path 2: z = [e_0 .. e_N, v_0 .. v_{N-1}]; rows: dynamics with e_0 = e0, then the
+        # box rows H e_k (k = 1..N) and v_k, each within [lo, hi].
         eye_n = sp.eye(horizon, format="csc")
         p_qp = sp.block_diag([sp.kron(eye_n, sp.diags(np.asarray(config.q_diag))),
                               sp.csc_matrix(terminal.p),
                               sp.kron(eye_n, sp.diags(np.asarray(config.r_diag)))], format="csc")
-        p_qp = sp.triu(p_qp, format="csc")
         a_dyn = sp.hstack([sp.eye(n_e) - sp.kron(sp.eye(horizon + 1, k=-1), model.ad),
                            -sp.kron(sp.vstack([sp.csc_matrix((1, horizon)), eye_n]), model.bd)])
         a_box = sp.vstack([
@@ -152,32 +155,32 @@ class MpcSolver:
                        sp.csc_matrix((horizon * n_h, n_v))]),
             sp.hstack([sp.csc_matrix((n_v, n_e)), sp.eye(n_v)]),
         ])
-        a_qp = sp.vstack([a_dyn, a_box], format="csc")
-        n_rows = a_qp.shape[0]
+        n_rows = n_e + a_box.shape[0]
         self._lo = np.zeros(n_rows)
         self._hi = np.zeros(n_rows)
         self._lo_h = self._lo[n_e:n_e + horizon * n_h].reshape(horizon, n_h)
         self._hi_h = self._hi[n_e:n_e + horizon * n_h].reshape(horizon, n_h)
         self._lo_v = self._lo[n_e + horizon * n_h:].reshape(horizon, m)
         self._hi_v = self._hi[n_e + horizon * n_h:].reshape(horizon, m)
-        self._qp = osqp.OSQP()
-        self._qp.setup(p_qp, np.zeros(n_e + n_v), a_qp, self._lo, self._hi, **_OSQP_SETTINGS)
-        self._qp_time_limit_s = 0.0  # OSQP's "no limit"
-
-        # Path 3: the same problem plus the cone, Clarabel (built on first use).
-        self._socp_data = (p_qp, a_dyn.tocsc(), a_box.tocsc())
+        # Clarabel form A z + s = b: zero cone (dynamics), nonnegative cone (hi - box,
+        # box - lo), second-order cone ([sqrt(gamma); L' e_N]).
+        a_cone = sp.hstack([sp.csc_matrix((n + 1, n_e - n)),
+                            sp.vstack([sp.csc_matrix((1, n)), -sp.csc_matrix(terminal.p_sqrt_t)]),
+                            sp.csc_matrix((n + 1, n_v))])
+        self._socp_a = sp.vstack([a_dyn, a_box, -a_box, a_cone], format="csc")
+        self._socp_p = sp.triu(p_qp, format="csc")
+        self._socp_cones = [clarabel.ZeroConeT(n_e), clarabel.NonnegativeConeT(2 * a_box.shape[0]),
+                            clarabel.SecondOrderConeT(n + 1)]
+        n_box = a_box.shape[0]
+        self._b = np.zeros(n_e + 2 * n_box + n + 1)
+        self._b_rows = (slice(0, n_e), slice(n_e, n_e + n_box), slice(n_e + n_box, n_e + 2 * n_box))
         self._socp: clarabel.DefaultSolver | None = None
-        self._socp_settings: clarabel.DefaultSettings | None = None
-
-        # Warm start: the previous plan (absolute), shifted one stage.
-        self._shift_e = np.concatenate([np.arange(n, n_e), np.arange(n_e - n, n_e)])
-        self._shift_v = np.concatenate([np.arange(m, n_v), np.arange(n_v - m, n_v)])
-        self._plan_x: np.ndarray | None = None
-        self._plan_u: np.ndarray | None = None
-        self._warm = np.zeros(n_e + n_v)
+        self._socp_settings = clarabel.DefaultSettings()
+        self._socp_settings.verbose = False
+        self._socp_settings.presolve_enable = False  # keeps the rows fixed, so b can be updated
 
     def solve(self, x0: np.ndarray, target: Target, gamma: float,
-              time_limit_s: float | None = None) -> MpcSolution:
+              time_limit_s: float | None = None, closed_form: bool = True) -> MpcSolution:
         """The optimal plan from the finite state ``x0`` towards ``target``.
 
         Parameters
@@ -187,6 +190,8 @@ class MpcSolver:
         gamma : terminal-set size, ``>= 0``.
         time_limit_s : time the iterative solvers may use (s); ``None`` for no limit,
             ``<= 0`` for none at all (then only the closed-form path can succeed).
+        closed_form : try path 1 first; ``False`` forces the conic solve (for checking
+            one path against the other).
         """
         start_s = self._timer()
         n, m, horizon, n_h = N_STATES, N_INPUTS, self.horizon, self._n_h
@@ -202,7 +207,7 @@ class MpcSolver:
         n_e, n_v = self._n_e, self._n_v
         rows = lqr[n_e + n_v:].reshape(horizon, n_h + m)
         e_all, v_all = lqr[:n_e], lqr[n_e:n_e + n_v]
-        if (np.all(np.abs(rows - centre) <= self._half_width)
+        if (closed_form and np.all(np.abs(rows - centre) <= self._half_width)
                 and self._terminal_value(e_all[-n:]) <= terminal_bound):
             cost = 0.5 * float(e0 @ self._terminal.p @ e0)
             return self._accept("lqr_unconstrained", "solved", e_all, v_all, target, False, 0, cost)
@@ -210,47 +215,23 @@ class MpcSolver:
         if time_limit_s is not None and time_limit_s <= 0.0:
             return self._unusable("time_limit_reached", e_all, v_all, target, 0)
 
-        lo, hi = self._lo, self._hi
+        lo = self._lo
         lo[:n] = e0
-        hi[:n] = e0
         np.add(centre[:n_h], -self._half_width[:n_h], out=self._lo_h)
         np.add(centre[:n_h], self._half_width[:n_h], out=self._hi_h)
         np.add(centre[n_h:], -self._half_width[n_h:], out=self._lo_v)
         np.add(centre[n_h:], self._half_width[n_h:], out=self._hi_v)
-        self._qp.update(l=lo, u=hi)
-        if self._plan_x is not None:
-            warm = self._warm
-            warm[:n_e] = self._plan_x[self._shift_e]
-            warm[:n_e].reshape(horizon + 1, n)[:] -= x_ref
-            warm[:n] = e0
-            warm[n_e:] = self._plan_u[self._shift_v]
-            warm[n_e:].reshape(horizon, m)[:] -= u_ref
-            self._qp.warm_start(x=warm)
-        self._set_qp_time_limit(time_limit_s)
-        result = self._qp.solve(raise_error=False)
-        iterations = int(result.info.iter)
-        if result.info.status_val not in _OSQP_OK:
-            return self._unusable(f"qp_{result.info.status}", e_all, v_all, target, iterations)
-        checked = self._check(result.x[n_e:], e0, terminal_bound)
-        if isinstance(checked, str):
-            if checked != "outside_terminal_set":
-                return self._unusable(f"qp_{checked}", e_all, v_all, target, iterations)
-        else:
-            e_qp, v_qp, cost = checked
-            return self._accept("qp", "solved", e_qp, v_qp, target, False, iterations, cost)
-
         remaining_s = None if time_limit_s is None else time_limit_s - (self._timer() - start_s)
-        if remaining_s is not None and remaining_s <= 0.0:
-            return self._unusable("time_limit_reached", e_all, v_all, target, iterations)
         solution = self._solve_socp(gamma, remaining_s)
-        iterations += int(solution.iterations)
+        iterations = int(solution.iterations)
         if solution.status not in _CLARABEL_OK:
             return self._unusable(f"socp_{solution.status}", e_all, v_all, target, iterations)
         checked = self._check(np.asarray(solution.x)[n_e:], e0, terminal_bound)
         if isinstance(checked, str):
             return self._unusable(f"socp_{checked}", e_all, v_all, target, iterations)
         e_s, v_s, cost = checked
-        return self._accept("socp", "solved", e_s, v_s, target, True, iterations, cost)
+        active = self._terminal_value(e_s[-n:]) >= gamma * (1.0 - _ACTIVE_REL) - TERMINAL_ABS_FLOOR
+        return self._accept("socp", "solved", e_s, v_s, target, active, iterations, cost)
 
     def _terminal_value(self, e_n: np.ndarray) -> float:
         r = self._terminal.p_sqrt_t @ e_n
@@ -285,8 +266,6 @@ class MpcSolver:
                 target: Target, terminal_active: bool, iterations: int, cost: float) -> MpcSolution:
         x_plan = e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
         u_plan = v_all.reshape(self.horizon, N_INPUTS) + target.u_ref
-        self._plan_x = x_plan.reshape(-1)
-        self._plan_u = u_plan.reshape(-1)
         return MpcSolution(True, source, status, x_plan, u_plan, terminal_active, iterations, cost)
 
     def _unusable(self, status: str, e_all: np.ndarray, v_all: np.ndarray, target: Target,
@@ -295,33 +274,18 @@ class MpcSolver:
         u_plan = v_all.reshape(self.horizon, N_INPUTS) + target.u_ref
         return MpcSolution(False, "", status, x_plan, u_plan, False, iterations, float("nan"))
 
-    def _set_qp_time_limit(self, time_limit_s: float | None) -> None:
-        value = 0.0 if time_limit_s is None else float(time_limit_s)
-        if value != self._qp_time_limit_s:
-            self._qp.update_settings(time_limit=value)
-            self._qp_time_limit_s = value
-
     def _solve_socp(self, gamma: float, time_limit_s: float | None) -> clarabel.DefaultSolution:
-        n = N_STATES
-        b = np.concatenate([self._lo[:self._n_e], self._hi[self._n_e:], -self._lo[self._n_e:],
-                            [np.sqrt(gamma)], np.zeros(n)])
+        b, n_e = self._b, self._n_e
+        eq, up, down = self._b_rows
+        b[eq] = self._lo[:n_e]
+        b[up] = self._hi[n_e:]
+        np.negative(self._lo[n_e:], out=b[down])
+        b[down.stop] = np.sqrt(gamma)
         limit_s = float("inf") if time_limit_s is None else time_limit_s
         if self._socp is None:
-            p_qp, a_dyn, a_box = self._socp_data
-            a_cone = sp.hstack([sp.csc_matrix((n + 1, self._n_e - n)),
-                                sp.vstack([sp.csc_matrix((1, n)),
-                                           -sp.csc_matrix(self._terminal.p_sqrt_t)]),
-                                sp.csc_matrix((n + 1, self._n_v))])
-            a_all = sp.vstack([a_dyn, a_box, -a_box, a_cone], format="csc")
-            cones = [clarabel.ZeroConeT(a_dyn.shape[0]), clarabel.NonnegativeConeT(2 * a_box.shape[0]),
-                     clarabel.SecondOrderConeT(n + 1)]
-            settings = clarabel.DefaultSettings()
-            settings.verbose = False
-            settings.presolve_enable = False
-            settings.time_limit = limit_s
-            self._socp = clarabel.DefaultSolver(p_qp, np.zeros(self._n_e + self._n_v), a_all, b,
-                                                cones, settings)
-            self._socp_settings = settings
+            self._socp_settings.time_limit = limit_s
+            self._socp = clarabel.DefaultSolver(self._socp_p, np.zeros(n_e + self._n_v), self._socp_a,
+                                                b, self._socp_cones, self._socp_settings)
         else:
             self._socp.update(b=b)
             if self._socp_settings.time_limit != limit_s:
