@@ -1,0 +1,269 @@
+"""The controller core: estimator, target selection, terminal set and MPC in one pure step.
+
+No I/O, no clock of its own (the timer is injected and only measures compute), no logging:
+the 10 Hz loop calls :meth:`Controller.step` with the newest state (or :meth:`Controller.coast`
+when a period brought none) and sends ``result.u_n``.
+
+The initial reference is ``(0.0, 0.0)`` m until :meth:`Controller.set_reference` accepts
+another. Fallbacks, in order, when the MPC gives no verified solution: the next input of
+the previous plan (shifted one period per cycle), else the LQR law ``u_ref - K (x - x_ref)``
+saturated at the input limit. The output is always finite and within the limits.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from enum import Enum
+from typing import Callable
+
+import numpy as np
+
+from autopilot.errors import ControllerError
+from autopilot.estimator import DisturbanceEstimator
+from autopilot.model import N_STATES, constraint_set, discretise, linearise
+from autopilot.mpc import MpcSolver
+from autopilot.params import ControllerConfig, VehicleParams
+from autopilot.targets import Target, TargetSelector
+from autopilot.terminal_set import terminal_set
+
+__all__ = ["Controller", "ControllerError", "Source", "StepResult", "TargetDecision"]
+
+
+class Source(str, Enum):
+    """Which path produced the applied input."""
+
+    LQR_UNCONSTRAINED = "lqr_unconstrained"
+    SOCP = "socp"
+    PREVIOUS_PLAN = "previous_plan"
+    LQR_FALLBACK = "lqr_fallback"
+    COAST_PLAN = "coast_plan"
+    COAST_TRIM = "coast_trim"
+
+
+@dataclass(frozen=True)
+class TargetDecision:
+    """Answer to a reference request; on refusal the active reference is unchanged."""
+
+    accepted: bool
+    reason: str
+    reference_m: tuple[float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class StepResult:
+    """Everything one cycle decided, with compute times (s) from the injected timer."""
+
+    u_n: np.ndarray  # (2,) thrusts to apply, N
+    source: Source
+    status: str
+    fallback: str | None  # None when an optimal solution was applied
+    x_plan: np.ndarray  # (N+1, 8)
+    u_plan: np.ndarray  # (N, 2), N
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+    d_hat: np.ndarray
+    gamma: float
+    target_status: str  # "ok" or "held_previous: <reason>"
+    terminal_active: bool
+    iterations: int
+    cost: float
+    estimator_s: float
+    ots_s: float
+    mpc_s: float
+    total_s: float
+
+
+class Controller:
+    """Offset-free MPC of the paper for one vehicle model and configuration."""
+
+    def __init__(self, model_params: VehicleParams, config: ControllerConfig,
+                 timer: Callable[[], float] = time.perf_counter) -> None:
+        self._params = model_params
+        self._config = config
+        self._timer = timer
+        self._model = discretise(linearise(model_params), config.dt_s)
+        self._limits = constraint_set(config)
+        self._terminal = terminal_set(self._model, self._limits, config)
+        self._selector = TargetSelector(self._model, self._limits)
+        self._mpc = MpcSolver(self._model, self._limits, self._terminal, config, timer)
+        self._checker: MpcSolver | None = None  # own instance, so checks never disturb step()
+        self._estimator = DisturbanceEstimator(self._model, config.filter_coefficient)
+        self._u_limit_n = config.input_limit_n
+        self._reference_m = (0.0, 0.0)
+        solution = self._selector.solve(self._reference_m, self._estimator.d_hat)
+        if not solution.admissible or solution.target is None:
+            raise ControllerError(f"the initial reference (0, 0) m is not admissible: {solution.reason}")
+        self._target = solution.target
+        self._gamma = self._terminal.gamma(self._target.x_ref, self._target.u_ref)
+        self._plan_x: np.ndarray | None = None  # last applied plan, absolute
+        self._plan_u: np.ndarray | None = None
+        self._plan_index = 0  # periods since that plan was made
+
+    # --- properties -------------------------------------------------------------------
+    @property
+    def reference_m(self) -> tuple[float, float]:
+        """Active output reference (x, y), m."""
+        return self._reference_m
+
+    @property
+    def target(self) -> tuple[np.ndarray, np.ndarray]:
+        """Active steady state ``x_ref`` and trim input ``u_ref`` (N), copies."""
+        return self._target.x_ref.copy(), self._target.u_ref.copy()
+
+    @property
+    def d_hat(self) -> np.ndarray:
+        """Disturbance estimate, state units per period."""
+        return self._estimator.d_hat
+
+    @property
+    def gamma(self) -> float:
+        """Terminal-set size for the active target."""
+        return self._gamma
+
+    # --- commands ---------------------------------------------------------------------
+    def set_reference(self, y_ref_m: tuple[float, float]) -> TargetDecision:
+        """Request output reference ``(x_m, y_m)``; refused when no admissible steady state reaches it."""
+        try:
+            ref = (float(y_ref_m[0]), float(y_ref_m[1]))
+        except (TypeError, ValueError, IndexError) as exc:
+            return TargetDecision(False, f"reference {y_ref_m!r} is not a pair of numbers: {exc}",
+                                  self._reference_m)
+        solution = self._selector.solve(ref, self._estimator.d_hat)
+        if not solution.admissible or solution.target is None:
+            return TargetDecision(False, solution.reason, self._reference_m)
+        self._reference_m = ref
+        self._set_target(solution.target)
+        return TargetDecision(True, "", ref)
+
+    def step(self, state: np.ndarray, time_limit_s: float | None = None) -> StepResult:
+        """One control cycle from the measured ``state`` (8,) with ``time_limit_s`` for the solver."""
+        t0 = self._timer()
+        x0 = np.asarray(state, dtype=float)
+        if x0.shape != (N_STATES,):
+            raise ControllerError(f"state has shape {x0.shape}; expected ({N_STATES},)")
+        if not np.all(np.isfinite(x0)):
+            self._estimator.invalidate()
+            return self._without_state("non_finite_state", t0)
+
+        d_hat = self._estimator.update(x0)
+        t1 = self._timer()
+        solution = self._selector.solve(self._reference_m, d_hat)
+        if solution.admissible and solution.target is not None:
+            self._set_target(solution.target)
+            target_status = "ok"
+        else:
+            target_status = f"held_previous: {solution.reason}"
+        t2 = self._timer()
+        mpc = self._mpc.solve(x0, self._target, self._gamma, time_limit_s)
+        t3 = self._timer()
+
+        if mpc.usable:
+            u_n = np.clip(mpc.u_plan_n[0], -self._u_limit_n, self._u_limit_n)
+            self._store_plan(mpc.x_plan, mpc.u_plan_n)
+            source, fallback, x_plan, u_plan = Source(mpc.source), None, mpc.x_plan, mpc.u_plan_n
+        else:
+            source, u_n, x_plan, u_plan = self._fallback(x0)
+            fallback = mpc.status
+        self._estimator.remember(x0, u_n)
+        t4 = self._timer()
+        return StepResult(
+            u_n=u_n, source=source, status=mpc.status, fallback=fallback, x_plan=x_plan,
+            u_plan=u_plan, x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=d_hat.copy(),
+            gamma=self._gamma, target_status=target_status, terminal_active=mpc.terminal_active,
+            iterations=mpc.iterations, cost=mpc.cost, estimator_s=t1 - t0, ots_s=t2 - t1,
+            mpc_s=t3 - t2, total_s=t4 - t0,
+        )
+
+    def coast(self) -> StepResult:
+        """A cycle without a state: next input of the previous plan, else the trim input."""
+        t0 = self._timer()
+        self._estimator.invalidate()
+        return self._without_state("no_state", t0)
+
+    def is_admissible(self, x0: np.ndarray) -> bool:
+        """Whether ``x0`` meets the state limits and an admissible input sequence exists
+        from it to the terminal set of the active target (paper II-D)."""
+        x = np.asarray(x0, dtype=float)
+        if x.shape != (N_STATES,):
+            raise ControllerError(f"state has shape {x.shape}; expected ({N_STATES},)")
+        if not np.all(np.isfinite(x)):
+            return False
+        if np.any(np.abs(self._limits.h @ x) > self._limits.h_limit):
+            return False
+        if self._checker is None:
+            self._checker = MpcSolver(self._model, self._limits, self._terminal, self._config,
+                                      self._timer)
+        return self._checker.solve(x, self._target, self._gamma).usable
+
+    def reconfigure(self, config: ControllerConfig) -> "Controller":
+        """A new controller with ``config``, keeping the reference, ``d_hat`` and plan where they fit.
+
+        Raises :class:`ControllerError` when the active reference is not admissible under
+        the new limits.
+        """
+        new = Controller(self._params, config, self._timer)
+        new._estimator = DisturbanceEstimator(new._model, config.filter_coefficient,
+                                              self._estimator.d_hat)
+        decision = new.set_reference(self._reference_m)
+        if not decision.accepted:
+            raise ControllerError(f"reference {self._reference_m} m under the new configuration: "
+                                  f"{decision.reason}")
+        if self._plan_u is not None and config.horizon == self._config.horizon:
+            new._plan_x, new._plan_u, new._plan_index = self._plan_x, self._plan_u, self._plan_index
+        return new
+
+    # --- internals --------------------------------------------------------------------
+    def _set_target(self, target: Target) -> None:
+        if not (np.array_equal(target.x_ref, self._target.x_ref)
+                and np.array_equal(target.u_ref, self._target.u_ref)):
+            self._gamma = self._terminal.gamma(target.x_ref, target.u_ref)
+        self._target = target
+
+    def _store_plan(self, x_plan: np.ndarray, u_plan: np.ndarray) -> None:
+        self._plan_x, self._plan_u, self._plan_index = x_plan, u_plan, 0
+
+    def _shifted_plan(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Next input of the stored plan, and that plan shifted (its tail held), or None."""
+        if self._plan_u is None or self._plan_index + 1 >= self._plan_u.shape[0]:
+            return None
+        self._plan_index += 1
+        k = self._plan_index
+        horizon = self._plan_u.shape[0]
+        idx_u = np.minimum(np.arange(k, k + horizon), horizon - 1)
+        idx_x = np.minimum(np.arange(k, k + horizon + 1), horizon)
+        u_plan = self._plan_u[idx_u]
+        return np.clip(u_plan[0], -self._u_limit_n, self._u_limit_n), self._plan_x[idx_x], u_plan
+
+    def _fallback(self, x0: np.ndarray) -> tuple[Source, np.ndarray, np.ndarray, np.ndarray]:
+        shifted = self._shifted_plan()
+        if shifted is not None:
+            u_n, x_plan, u_plan = shifted
+            return Source.PREVIOUS_PLAN, u_n, x_plan, u_plan
+        e0 = x0 - self._target.x_ref
+        u_n = np.clip(self._target.u_ref - self._terminal.k @ e0, -self._u_limit_n, self._u_limit_n)
+        x_plan, u_plan = self._hold_plan(x0, u_n)
+        return Source.LQR_FALLBACK, u_n, x_plan, u_plan
+
+    def _hold_plan(self, x0: np.ndarray, u_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        horizon = self._config.horizon
+        return np.tile(x0, (horizon + 1, 1)), np.tile(u_n, (horizon, 1))
+
+    def _without_state(self, status: str, t0: float) -> StepResult:
+        shifted = self._shifted_plan()
+        if shifted is not None:
+            u_n, x_plan, u_plan = shifted
+            source = Source.COAST_PLAN
+        else:
+            u_n = np.clip(self._target.u_ref, -self._u_limit_n, self._u_limit_n)
+            x_plan, u_plan = self._hold_plan(self._target.x_ref, u_n)
+            source = Source.COAST_TRIM
+        total_s = self._timer() - t0
+        return StepResult(
+            u_n=u_n, source=source, status=status, fallback=status, x_plan=x_plan, u_plan=u_plan,
+            x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=self._estimator.d_hat,
+            gamma=self._gamma, target_status="ok", terminal_active=False, iterations=0,
+            cost=math.nan, estimator_s=0.0, ots_s=0.0, mpc_s=0.0, total_s=total_s,
+        )
+
