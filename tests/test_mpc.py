@@ -1,0 +1,94 @@
+"""MPC against the LQR law and against an independent cvxpy/Clarabel formulation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from autopilot.model import constraint_set, discretise, linearise
+from autopilot.mpc import MpcSolver
+from autopilot.params import ControllerConfig, VehicleParams
+from autopilot.targets import TargetSelector
+from autopilot.terminal_set import terminal_set
+from oracles import mpc_oracle
+
+
+def _setup(horizon: int = 40):
+    cfg = ControllerConfig(horizon=horizon)
+    model = discretise(linearise(VehicleParams()), cfg.dt_s)
+    limits = constraint_set(cfg)
+    terminal = terminal_set(model, limits, cfg)
+    return cfg, model, terminal, MpcSolver(model, limits, terminal, cfg), TargetSelector(model, limits)
+
+
+CFG, MODEL, TERMINAL, MPC, SELECTOR = _setup()
+Q, R = np.diag(CFG.q_diag), np.diag(CFG.r_diag)
+
+
+@pytest.mark.parametrize("closed_form", [True, False])
+def test_inactive_constraints_give_the_lqr_law(closed_form: bool) -> None:
+    target = SELECTOR.solve((1.0, 2.0), np.zeros(8)).target
+    gamma = TERMINAL.gamma(target.x_ref, target.u_ref)
+    x0 = target.x_ref + np.array([0.3, -0.2, 0.02, -0.01, 0.1, 0.0, 0.0, 0.05])
+    sol = MPC.solve(x0, target, gamma, closed_form=closed_form)
+    assert sol.usable and sol.source == ("lqr_unconstrained" if closed_form else "socp")
+    lqr = target.u_ref - TERMINAL.k @ (x0 - target.x_ref)
+    np.testing.assert_allclose(sol.u_plan_n[0], lqr, atol=1e-6 if not closed_form else 1e-12)
+
+
+def _random_states(rng: np.random.Generator, count: int) -> list[np.ndarray]:
+    scale = np.array([9.0, 9.0, 0.4, 0.4, 3.0, 3.0, 1.0, 1.0])
+    return [rng.uniform(-1, 1, 8) * scale for _ in range(count)]
+
+
+def test_agrees_with_cvxpy_on_random_states() -> None:
+    rng = np.random.default_rng(11)
+    compared = constrained = 0
+    for x0 in _random_states(rng, 120):
+        target = SELECTOR.solve(tuple(rng.uniform(-8, 8, 2)), np.zeros(8)).target
+        gamma = TERMINAL.gamma(target.x_ref, target.u_ref)
+        sol = MPC.solve(x0, target, gamma)
+        oracle = mpc_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
+                            Q, R, TERMINAL.p, gamma, CFG.horizon)
+        if oracle is None:
+            assert not sol.usable
+            continue
+        assert sol.usable, sol.status
+        u0, cost, _ = oracle
+        np.testing.assert_allclose(sol.u_plan_n[0], u0, atol=2e-3)
+        assert sol.cost == pytest.approx(cost, rel=1e-5)
+        compared += 1
+        constrained += sol.source == "socp"
+        if compared >= 50 and constrained >= 10:
+            break
+    assert compared >= 50 and constrained >= 10
+
+
+def test_active_terminal_set_at_short_horizon() -> None:
+    cfg, model, terminal, mpc, selector = _setup(horizon=25)
+    target = selector.solve((5.0, 5.0), np.zeros(8)).target
+    gamma = terminal.gamma(target.x_ref, target.u_ref)
+    active = 0
+    for x_start in ([0.0, 0.0], [0.2, -0.1], [-0.3, 0.0]):
+        x0 = np.zeros(8)
+        x0[:2] = x_start
+        sol = mpc.solve(x0, target, gamma)
+        oracle = mpc_oracle(model.ad, model.bd, model.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
+                            np.diag(cfg.q_diag), np.diag(cfg.r_diag), terminal.p, gamma, cfg.horizon)
+        if oracle is None:
+            assert not sol.usable
+            continue
+        assert sol.usable
+        np.testing.assert_allclose(sol.u_plan_n[0], oracle[0], atol=2e-3)
+        e_n = sol.x_plan[-1] - target.x_ref
+        assert e_n @ terminal.p @ e_n <= gamma * (1 + 1e-6) + 1e-9
+        active += sol.terminal_active
+    assert active >= 1
+
+
+def test_zero_time_limit_leaves_only_the_closed_form() -> None:
+    target = SELECTOR.solve((5.0, 5.0), np.zeros(8)).target
+    x0 = np.zeros(8)
+    x0[:2] = -9.0
+    sol = MPC.solve(x0, target, TERMINAL.gamma(target.x_ref, target.u_ref), time_limit_s=0.0)
+    assert not sol.usable and sol.status == "time_limit_reached"
