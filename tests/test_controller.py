@@ -1,0 +1,129 @@
+"""Closed loop on the nonlinear model (in-process), offset-free tracking, fallbacks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from autopilot.controller import Controller, Source
+from autopilot.model import constraint_set, discretise, linearise
+from autopilot.mpc import MpcSolver
+from autopilot.params import ControllerConfig, VehicleParams
+from autopilot.targets import TargetSelector
+from autopilot.terminal_set import terminal_set
+from vehicle_sim.dynamics import rk4_step
+
+TRUTH = VehicleParams()
+CFG = ControllerConfig()
+
+
+def _fly(step, x0, seconds, params=TRUTH, force=(0.0, 0.0)):
+    """Run the loop at 10 Hz, 1 ms RK4 between samples; returns samples and the worst angles."""
+    x = np.array(x0, dtype=float)
+    worst_psi = worst_rel = 0.0
+    samples = []
+    for _ in range(int(round(seconds / CFG.dt_s))):
+        u = step(x)
+        assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= CFG.input_limit_n)
+        samples.append(x.copy())
+        for _ in range(100):
+            x = rk4_step(x, np.clip(u, -20, 20), params, 1e-3, force)
+            worst_psi = max(worst_psi, abs(x[2]))
+            worst_rel = max(worst_rel, abs(x[2] - x[3]))
+    samples.append(x.copy())
+    return np.array(samples), worst_psi, worst_rel
+
+
+def test_step_to_5_5_within_5_cm_by_5_s_and_angles_kept() -> None:
+    ctl = Controller(TRUTH, CFG)
+    assert ctl.set_reference((5.0, 5.0)).accepted
+    samples, worst_psi, worst_rel = _fly(lambda x: ctl.step(x).u_n, np.zeros(8), 5.0)
+    assert np.linalg.norm(samples[-1][:2] - [5.0, 5.0]) < 0.05
+    assert worst_psi <= math.pi / 6 and worst_rel <= math.pi / 6
+
+
+def test_offset_free_under_force_and_mass_mismatch() -> None:
+    heavy = TRUTH.with_changes(load_mass_kg=0.15)
+    force = (1.0, 0.0)
+    ctl = Controller(TRUTH, CFG)
+    ctl.set_reference((2.0, 2.0))
+    samples, _, _ = _fly(lambda x: ctl.step(x).u_n, np.zeros(8), 20.0, heavy, force)
+    assert np.linalg.norm(samples[-1][:2] - [2.0, 2.0]) < 0.01
+
+    # The paper's code: target chosen once at start-up, never updated with the estimate.
+    model = discretise(linearise(TRUTH), CFG.dt_s)
+    limits = constraint_set(CFG)
+    terminal = terminal_set(model, limits, CFG)
+    target = TargetSelector(model, limits).solve((2.0, 2.0), np.zeros(8)).target
+    mpc = MpcSolver(model, limits, terminal, CFG)
+    gamma = terminal.gamma(target.x_ref, target.u_ref)
+    frozen, _, _ = _fly(lambda x: mpc.solve(x, target, gamma).u_plan_n[0], np.zeros(8), 20.0,
+                        heavy, force)
+    assert np.linalg.norm(frozen[-1][:2] - [2.0, 2.0]) > 0.05
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_state_gives_a_finite_fallback(bad: float) -> None:
+    ctl = Controller(TRUTH, CFG)
+    state = np.zeros(8)
+    state[3] = bad
+    result = ctl.step(state)
+    assert result.status == "non_finite_state" and result.source is Source.COAST_TRIM
+    assert np.all(np.isfinite(result.u_n))
+    ctl.step(np.zeros(8))
+    result = ctl.step(state)
+    assert result.source is Source.COAST_PLAN and np.all(np.isfinite(result.u_n))
+
+
+def test_reference_refusals_keep_the_target() -> None:
+    ctl = Controller(TRUTH, CFG)
+    before = ctl.target
+    for ref in [(12.0, 0.0), (float("nan"), 0.0), (0.0, float("inf"))]:
+        decision = ctl.set_reference(ref)
+        assert not decision.accepted and decision.reference_m == (0.0, 0.0)
+    assert "outside |x| <= 10 m" in ctl.set_reference((12.0, 0.0)).reason
+    np.testing.assert_array_equal(ctl.target[0], before[0])
+
+
+def test_zero_time_limit_falls_back_within_limits() -> None:
+    ctl = Controller(TRUTH, CFG)
+    ctl.set_reference((5.0, 5.0))
+    x = np.zeros(8)
+    x[:2] = -9.0
+    result = ctl.step(x, time_limit_s=0.0)
+    assert result.source is Source.LQR_FALLBACK and result.fallback == "time_limit_reached"
+    assert np.all(np.abs(result.u_n) <= CFG.input_limit_n)
+    good = ctl.step(x)
+    assert good.fallback is None
+    again = ctl.step(x, time_limit_s=0.0)
+    assert again.source is Source.PREVIOUS_PLAN
+    np.testing.assert_allclose(again.u_n, good.u_plan[1])
+
+
+def test_coast_invalidates_the_estimator_and_uses_the_plan() -> None:
+    ctl = Controller(TRUTH, CFG)
+    ctl.set_reference((1.0, 1.0))
+    first = ctl.step(np.zeros(8))
+    coast = ctl.coast()
+    assert coast.source is Source.COAST_PLAN
+    np.testing.assert_allclose(coast.u_n, first.u_plan[1])
+    jumped = np.zeros(8)
+    jumped[0] = 3.0  # a large jump after a gap must not enter the estimate
+    ctl.step(jumped)
+    np.testing.assert_array_equal(ctl.d_hat, np.zeros(8))
+
+
+def test_admissibility_and_reconfigure() -> None:
+    ctl = Controller(TRUTH, CFG)
+    ctl.set_reference((5.0, 5.0))
+    assert ctl.is_admissible(np.zeros(8))
+    far = np.zeros(8)
+    far[4] = 9.9  # 9.9 m/s towards the box edge cannot be stopped
+    far[0] = 9.5
+    assert not ctl.is_admissible(far)
+    ctl.step(np.zeros(8))
+    new = ctl.reconfigure(CFG.with_changes(q_diag=(2, 2, 20, 20, 1, 1, 5, 5)))
+    assert new.reference_m == (5.0, 5.0)
+    np.testing.assert_array_equal(new.d_hat, ctl.d_hat)
