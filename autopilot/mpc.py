@@ -40,7 +40,12 @@ OSQP needs hundreds of ADMM iterations on this problem (the terminal weight ``P`
 large against ``R``), and at a tolerance that converges quickly its solutions break the
 state limits by more than ``STATE_TOLERANCE`` once re-rolled. The interior-point solve
 takes about 11 iterations, is accurate to ~1e-8 and includes the cone, so one solver
-covers both the QP and the SOCP case. Full-cycle figures: ``benchmarks/controller_step.py``.
+covers both the QP and the SOCP case.
+
+Full cycle (``python benchmarks/controller_step.py``, interleaved with the cvxpy baseline,
+one run): nominal p50 0.43 ms, p99 0.67 ms (all closed form, baseline p99 364 ms); stress
+p50 0.43 ms, p99 5.1 ms, 30 of 150 cycles fall back because the nonlinear plant leaves
+the linear model's feasible set (the stress bar of 2 ms p99 is not met).
 
 The time limit (s) bounds the conic solve; the closed-form path 1 always runs.
 """
