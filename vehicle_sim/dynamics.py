@@ -13,6 +13,12 @@ transcription of equation (7).
 An external force ``(fx_n, fy_n)`` (wind, a push) acts on the vehicle as a whole: it adds
 ``f / (m_d + m_l)`` to the drone's translational acceleration and leaves the attitude and
 the load angle equations unchanged.
+
+:func:`derivative` and :func:`rk4_step` are the readable reference on numpy arrays;
+:func:`integrate` is the simulator's hot path: the same RK4 stages on Python floats, with
+the terms that do not depend on the state hoisted out of the loop (x, y, vx and vy feed
+nothing back, so their stage values are never formed). It agrees with repeated
+:func:`rk4_step` to rounding.
 """
 
 from __future__ import annotations
@@ -23,7 +29,9 @@ import numpy as np
 
 from autopilot.params import VehicleParams
 
-__all__ = ["derivative", "rk4_step", "simulate"]
+__all__ = ["State", "derivative", "integrate", "rk4_step", "simulate"]
+
+State = tuple[float, float, float, float, float, float, float, float]
 
 _NO_FORCE = (0.0, 0.0)
 
@@ -69,6 +77,71 @@ def rk4_step(
     return state + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
+def integrate(
+    state: State,
+    thrust_n: tuple[float, float],
+    params: VehicleParams,
+    step_s: float,
+    steps: int,
+    force_n: tuple[float, float] = _NO_FORCE,
+) -> State:
+    """``steps`` RK4 steps of ``step_s`` from ``state`` with thrusts and force held; floats in, floats out.
+
+    No saturation here: the caller passes the thrusts that act.
+    """
+    x, y, psi, th, vx, vy, pd, td = state
+    f1, f2 = thrust_n
+    fx, fy = force_n
+    md, ml, lr = params.drone_mass_kg, params.load_mass_kg, params.tether_length_m
+    m = md + ml
+    ft = f1 + f2
+    # ax = gx - a sin(psi) - b cos(th) sin(psi - th) + k sin(th) th_dot^2
+    # ay = gy + a cos(psi) + b sin(th) sin(psi + th) - k cos(th) th_dot^2
+    # th_ddot = c sin(psi - th);  psi_ddot = ap (constant while the thrusts are held)
+    a, b, k, c = ft / m, ft * ml / (md * m), lr * ml / m, ft / (lr * md)
+    gx, gy = fx / m, fy / m - params.gravity_m_s2
+    ap = (f2 - f1) * params.arm_length_m / params.inertia_kg_m2
+    h = step_s
+    h2, h6 = 0.5 * h, h / 6.0
+    hh6, h2ap, hap, hh2ap = h * h6, h2 * ap, h * ap, h * h2 * ap
+    sin, cos = math.sin, math.cos
+    for _ in range(steps):
+        sp, cp, st, ct = sin(psi), cos(psi), sin(th), cos(th)
+        u, v, q = sp * ct, cp * st, td * td
+        tdd1 = c * (u - v)
+        ax1 = gx - a * sp - b * ct * (u - v) + k * st * q
+        ay1 = gy + a * cp + b * st * (u + v) - k * ct * q
+        pd2 = pd + h2ap
+        psi2, th2, td2 = psi + h2 * pd, th + h2 * td, td + h2 * tdd1
+        sp, cp, st, ct = sin(psi2), cos(psi2), sin(th2), cos(th2)
+        u, v, q = sp * ct, cp * st, td2 * td2
+        tdd2 = c * (u - v)
+        ax2 = gx - a * sp - b * ct * (u - v) + k * st * q
+        ay2 = gy + a * cp + b * st * (u + v) - k * ct * q
+        psi3, th3, td3 = psi + h2 * pd2, th + h2 * td2, td + h2 * tdd2
+        sp, cp, st, ct = sin(psi3), cos(psi3), sin(th3), cos(th3)
+        u, v, q = sp * ct, cp * st, td3 * td3
+        tdd3 = c * (u - v)
+        ax3 = gx - a * sp - b * ct * (u - v) + k * st * q
+        ay3 = gy + a * cp + b * st * (u + v) - k * ct * q
+        psi4, th4, td4 = psi + h * pd2, th + h * td3, td + h * tdd3
+        sp, cp, st, ct = sin(psi4), cos(psi4), sin(th4), cos(th4)
+        u, v, q = sp * ct, cp * st, td4 * td4
+        tdd4 = c * (u - v)
+        ax4 = gx - a * sp - b * ct * (u - v) + k * st * q
+        ay4 = gy + a * cp + b * st * (u + v) - k * ct * q
+        # The RK4 update with the velocity stages substituted (v_i = v + h_i * a_(i-1)).
+        x += h * vx + hh6 * (ax1 + ax2 + ax3)
+        y += h * vy + hh6 * (ay1 + ay2 + ay3)
+        th += h * td + hh6 * (tdd1 + tdd2 + tdd3)
+        vx += h6 * (ax1 + 2.0 * (ax2 + ax3) + ax4)
+        vy += h6 * (ay1 + 2.0 * (ay2 + ay3) + ay4)
+        td += h6 * (tdd1 + 2.0 * (tdd2 + tdd3) + tdd4)
+        psi += h * pd + hh2ap
+        pd += hap
+    return (x, y, psi, th, vx, vy, pd, td)
+
+
 def simulate(
     state: np.ndarray,
     thrust_n: np.ndarray,
@@ -82,11 +155,10 @@ def simulate(
     Thrusts are saturated at ``params.thrust_limit_n`` before they act.
     """
     limit = params.thrust_limit_n
-    u = np.clip(np.asarray(thrust_n, dtype=float), -limit, limit)
+    u1, u2 = (min(max(float(v), -limit), limit) for v in thrust_n)
     steps = int(round(duration_s / step_s))
     if steps < 0 or not math.isclose(steps * step_s, duration_s, rel_tol=0.0, abs_tol=1e-9):
         raise ValueError(f"duration_s = {duration_s} is not a whole number of steps of {step_s} s")
-    x = np.asarray(state, dtype=float)
-    for _ in range(steps):
-        x = rk4_step(x, u, params, step_s, force_n)
-    return x
+    start = tuple(float(v) for v in state)
+    force = (float(force_n[0]), float(force_n[1]))
+    return np.array(integrate(start, (u1, u2), params, step_s, steps, force))  # type: ignore[arg-type]
