@@ -20,9 +20,9 @@ Link
 Real-time mode (default)
     State unit k is released at wall time ``t0 + k / rate`` (absolute schedule, no drift)
     with simulated time ``k / rate``; between releases the loop waits in ``select`` on the
-    socket. A command is accepted when its ``time_usec`` is that of a unit already emitted
-    and not older than the last accepted command's; it acts from the simulated instant it
-    arrived (rounded down to a step). Releases the loop missed (the process was
+    socket. A command is accepted when its ``time_usec`` is not later than the latest
+    emitted unit's and not earlier than the last accepted command's; it acts from the
+    simulated instant it arrived (rounded down to a step). Releases the loop missed (the process was
     suspended) are skipped and counted as late, not replayed.
 
 Lockstep mode (``--lockstep``)
@@ -51,8 +51,8 @@ Restarts
     Either side may restart, no flag needed. A new autopilot registers and starts
     answering. A restarted simulator starts again at ``time_usec`` 0 from the start
     state: the autopilot should treat a unit older than the last it saw as a simulator
-    restart (reset its estimator and schedule). Commands echoing a ``time_usec`` this
-    simulator never emitted (from before its restart) are ignored.
+    restart (reset its estimator and schedule). Commands echoing a ``time_usec`` later
+    than the latest unit (answers to a previous simulator) are ignored.
 
 Telemetry and log
     The truth (:meth:`vehicle_sim.sim.TruthSample.as_dict`) is published on Zenoh key
