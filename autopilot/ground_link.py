@@ -22,7 +22,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from autopilot import frames, modes, param_table
+from autopilot import frames, modes, param_table, statustext
 from autopilot.modes import FlightMode
 from autopilot.setpoints import Refusal, decode_setpoint
 from autopilot.sim_protocol import LOAD_VECT_NAME, mavlink2
@@ -89,6 +89,7 @@ class GroundLink:
         self.streams = {mid: _Stream(iv) for mid, iv in _DEFAULT_INTERVALS_S.items()}
         self.ignored: dict[str, int] = {}
         self.setpoint_refusals = 0
+        self._text_id = 0
 
     # ---- incoming -------------------------------------------------------------------
     def handle(self, link: MavlinkLink, received: Received) -> None:
@@ -228,7 +229,10 @@ class GroundLink:
             link.send(msg)
 
     def statustext(self, severity: int, text: str) -> None:
-        self.broadcast(self.links[0].mav.statustext_encode(severity, text.encode("utf-8", "replace")[:50]))
+        """Broadcast ``text``, in MAVLink 2 chunks when it is longer than 50 bytes."""
+        self._text_id = self._text_id % 65535 + 1
+        for chunk, text_id, seq in statustext.split(text, self._text_id):
+            self.broadcast(self.links[0].mav.statustext_encode(severity, chunk, text_id, seq))
 
     def _one_shot(self, link: MavlinkLink, msg_id: int) -> mavlink2.MAVLink_message | None:
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:

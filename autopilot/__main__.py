@@ -1,0 +1,4 @@
+from autopilot.cli import main
+import sys
+
+sys.exit(main())

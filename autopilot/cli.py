@@ -1,0 +1,147 @@
+"""``autopilot``: the flight software process. See ``autopilot --help``.
+
+Exit codes: 0 after a clean stop (SIGINT, SIGTERM or ``--duration``), 2 for bad flags,
+files or endpoints (one line on stderr naming the problem).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from autopilot import ports
+from autopilot.cli_util import HelpFormatter
+from autopilot.flight import FlightLoop, FlightOptions
+from autopilot.flight_log import FlightLog, TlogWriter
+from autopilot.frames import Home
+from autopilot.params import ControllerConfig, ParameterError, VehicleParams, load_toml
+from autopilot.report_view import print_report
+from autopilot.telemetry import Telemetry, default_endpoint, make_config
+from autopilot.transport import EndpointError
+
+__all__ = ["main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="autopilot",
+        description="Tethered-load drone autopilot: offset-free MPC at 10 Hz over MAVLink, telemetry on Zenoh.",
+        formatter_class=HelpFormatter)
+    p.add_argument("--instance", type=int, default=0,
+                   help="vehicle instance i: system id 1+i and every default port offset by i")
+    p.add_argument("--system-id", type=int, default=None, help="MAVLink system id (default: 1 + instance)")
+    p.add_argument("--sim", default=None, help="simulator link (default: udpout:127.0.0.1:4560+i)")
+    p.add_argument("--gcs", action="append", default=None, metavar="ENDPOINT",
+                   help="ground-station link, repeatable; replaces the defaults udpin:127.0.0.1:18570+i (gcs), "
+                        "udpout:127.0.0.1:14550 (QGroundControl, MAVProxy), udpout:127.0.0.1:14540+i (MAVSDK)")
+    p.add_argument("--lockstep", action="store_true", help="follow simulated time (vehicle-sim --lockstep)")
+    p.add_argument("--deadline-ms", type=float, default=None,
+                   help="release-to-command deadline (default: the parameter file's, else 20)")
+    p.add_argument("--params", type=Path, default=None,
+                   help="TOML file with [vehicle] (the model's belief) and [controller] tables")
+    p.add_argument("--report", type=Path, default=None, help="write the timing report here as JSON on exit")
+    p.add_argument("--flight-log", type=Path, default=None,
+                   help="record every cycle here as JSON lines (see autopilot.flight_log)")
+    p.add_argument("--tlog", type=Path, default=None,
+                   help="record the ground-station links here as a MAVLink .tlog (mavlogdump.py reads it)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="stop after this many seconds (simulated seconds in lockstep)")
+    p.add_argument("--home", type=float, nargs=3, default=None, metavar=("LAT", "LON", "ALT"),
+                   help="geodetic point of planar (0, 0) for GLOBAL_POSITION_INT (default: PX4 SITL's home)")
+    p.add_argument("--stale-periods", type=int, default=3, help="no state for this many periods = stale")
+    p.add_argument("--offboard-timeout-s", type=float, default=0.5,
+                   help="OFFBOARD falls back to HOLD when setpoints stop for this long")
+    p.add_argument("--zenoh-listen", default=None, help="Zenoh endpoint to listen on (default: tcp/127.0.0.1:7447+i)")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint (router or peer) to connect to, repeatable")
+    p.add_argument("--zenoh-config", type=Path, default=None,
+                   help="Zenoh JSON5 config file; replaces the loopback defaults (routers, TLS, access control)")
+    p.add_argument("--no-zenoh", action="store_true", help="publish no telemetry")
+    p.add_argument("--quiet", action="store_true", help="do not print the report on exit")
+    return p
+
+
+def _options(args: argparse.Namespace) -> tuple[FlightOptions, VehicleParams, ControllerConfig]:
+    model, config = load_toml(args.params) if args.params else (VehicleParams(), ControllerConfig())
+    if args.deadline_ms is not None:
+        config = config.with_changes(deadline_s=args.deadline_ms * 1e-3)
+    if args.instance < 0 or args.instance > 100:
+        raise ParameterError(f"--instance {args.instance} is outside 0..100")
+    system_id = args.system_id if args.system_id is not None else ports.system_id(args.instance)
+    if not 1 <= system_id <= 255:
+        raise ParameterError(f"--system-id {system_id} is outside 1..255")
+    if args.stale_periods < 1:
+        raise ParameterError(f"--stale-periods {args.stale_periods} must be at least 1")
+    if not args.offboard_timeout_s > 0:
+        raise ParameterError(f"--offboard-timeout-s {args.offboard_timeout_s} must be > 0")
+    if args.duration is not None and not args.duration > 0:
+        raise ParameterError(f"--duration {args.duration} must be > 0")
+    gcs = tuple(args.gcs) if args.gcs else (ports.gcs_server(args.instance), ports.qgc(args.instance),
+                                            ports.offboard_api(args.instance))
+    options = FlightOptions(
+        sim_endpoint=args.sim or ports.sim_autopilot_side(args.instance), gcs_endpoints=gcs,
+        system_id=system_id, lockstep=args.lockstep, stale_periods=args.stale_periods,
+        offboard_timeout_s=args.offboard_timeout_s, duration_s=args.duration,
+        home=Home(*args.home) if args.home else Home())
+    return options, model, config
+
+
+def _telemetry(args: argparse.Namespace, system_id: int) -> Telemetry | None:
+    if args.no_zenoh:
+        return None
+    listen = [args.zenoh_listen or default_endpoint(args.instance)]
+    try:
+        conf = make_config(listen=listen, connect=args.zenoh_connect, config_file=args.zenoh_config)
+        return Telemetry(conf, system_id, "autopilot")
+    except ValueError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - zenoh.ZError, e.g. the port is taken
+        raise ValueError(f"cannot open Zenoh session listening on {listen[0]}: {exc}") from exc
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    telemetry = flight_log = tlog = None
+    try:
+        options, model, config = _options(args)
+        flight_log = FlightLog(args.flight_log, model, config) if args.flight_log else None
+        tlog = TlogWriter(args.tlog) if args.tlog else None
+        telemetry = _telemetry(args, options.system_id)
+        loop = FlightLoop(options, model, config, telemetry=telemetry, flight_log=flight_log, gcs_recorder=tlog)
+    except (ParameterError, EndpointError, ValueError, OSError) as exc:
+        for resource in (telemetry, flight_log, tlog):
+            if resource is not None:
+                resource.close()
+        print(f"autopilot: {exc}", file=sys.stderr)
+        return 2
+    stop = {"requested": False}
+
+    def _request_stop(signum: int, frame: Any) -> None:
+        del signum, frame
+        stop["requested"] = True
+
+    signal.signal(signal.SIGINT, _request_stop)
+    signal.signal(signal.SIGTERM, _request_stop)
+    sims = "lockstep" if options.lockstep else "real time"
+    print(f"autopilot[{options.system_id}]: {sims}, sim {options.sim_endpoint}, "
+          f"gcs {', '.join(options.gcs_endpoints)}", file=sys.stderr, flush=True)
+    try:
+        report = loop.run(lambda: stop["requested"])
+    finally:
+        loop.close()
+        for resource in (telemetry, flight_log, tlog):
+            if resource is not None:
+                resource.close()
+    if args.report is not None:
+        args.report.write_text(json.dumps(report, indent=2, allow_nan=False, default=str) + "\n")
+    if not args.quiet:
+        print_report(report)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""Test support: start the real programs, wait on sockets with bounded timeouts, kill by pid.
+
+Nothing here sleeps to synchronise: every wait is a ``select`` or a poll with a deadline,
+and every process started is killed (SIGKILL by pid) when the ``with`` block ends.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+from autopilot.transport import MavlinkLink, Received, open_endpoint
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A loopback port that was free a moment ago (UDP by default)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Ports:
+    """One vehicle's endpoints, on fresh ports, for the three programs."""
+
+    sim: int = field(default_factory=free_port)
+    gcs: int = field(default_factory=free_port)
+    zenoh: int = field(default_factory=lambda: free_port(socket.SOCK_STREAM))
+
+    @property
+    def zenoh_endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.zenoh}"
+
+    def sim_args(self) -> list[str]:
+        return ["--link", f"udpin:127.0.0.1:{self.sim}", "--zenoh-connect", self.zenoh_endpoint]
+
+    def autopilot_args(self) -> list[str]:
+        return ["--sim", f"udpout:127.0.0.1:{self.sim}", "--gcs", f"udpin:127.0.0.1:{self.gcs}",
+                "--zenoh-listen", self.zenoh_endpoint]
+
+    def gcs_args(self) -> list[str]:
+        return ["--link", f"udpout:127.0.0.1:{self.gcs}", "--zenoh-connect", self.zenoh_endpoint]
+
+
+class Program:
+    """A started program; its stdout and stderr go to files under ``workdir``."""
+
+    def __init__(self, name: str, args: list[str], workdir: Path) -> None:
+        self.name = name
+        self.stdout_path = workdir / f"{name}.out"
+        self.stderr_path = workdir / f"{name}.err"
+        with self.stdout_path.open("wb") as out, self.stderr_path.open("wb") as err:
+            self.popen = subprocess.Popen([sys.executable, "-m", *args], cwd=ROOT, stdout=out, stderr=err,
+                                          stdin=subprocess.DEVNULL)
+        self.pid = self.popen.pid
+
+    def stdout(self) -> str:
+        return self.stdout_path.read_text(errors="replace")
+
+    def stderr(self) -> str:
+        return self.stderr_path.read_text(errors="replace")
+
+    def signal(self, signum: int) -> None:
+        if self.popen.poll() is None:
+            os.kill(self.pid, signum)
+
+    def wait(self, timeout_s: float) -> int:
+        """Exit code; raises ``subprocess.TimeoutExpired`` if it is still running."""
+        return self.popen.wait(timeout=timeout_s)
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        """SIGINT, then wait (bounded) for a clean exit; SIGKILL by pid if it does not come."""
+        self.signal(signal.SIGINT)
+        try:
+            return self.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise
+
+    def kill(self) -> None:
+        if self.popen.poll() is None:
+            os.kill(self.pid, signal.SIGKILL)
+            self.popen.wait(timeout=5)
+
+
+@contextlib.contextmanager
+def programs(workdir: Path) -> Iterator[Callable[..., Program]]:
+    """``start(name, *args)`` starts ``python -m args...``; all are killed by pid on exit."""
+    started: list[Program] = []
+
+    def start(name: str, *args: str) -> Program:
+        prog = Program(name, list(args), workdir)
+        started.append(prog)
+        return prog
+
+    try:
+        yield start
+    finally:
+        for prog in started:
+            prog.kill()
+
+
+class GroundStation:
+    """A scripted pymavlink ground station on the autopilot's udpin server port."""
+
+    def __init__(self, port: int, system_id: int = 255, component_id: int = 190) -> None:
+        self.link = MavlinkLink(open_endpoint(f"udpout:127.0.0.1:{port}"), system_id, component_id)
+        self.mav = self.link.mav
+        self.seen: list[Received] = []
+        self._unread: list[Received] = []  # polled but not yet offered to a predicate
+
+    def send(self, msg) -> None:  # noqa: ANN001 - any pymavlink message
+        self.link.send(msg)
+
+    def wait_for(self, predicate: Callable[[Received], bool], timeout_s: float,
+                 tick: Callable[[], None] | None = None, tick_s: float = 0.1) -> Received | None:
+        """The first message satisfying ``predicate`` within ``timeout_s``; ``tick`` runs every ``tick_s``."""
+        deadline = time.monotonic() + timeout_s
+        next_tick = 0.0
+        while self._unread:
+            rec = self._unread.pop(0)
+            if predicate(rec):
+                return rec
+        while (now := time.monotonic()) < deadline:
+            if tick is not None and now >= next_tick:
+                tick()
+                next_tick = now + tick_s
+            wait = min(deadline - now, max(0.0, next_tick - now) if tick is not None else deadline - now)
+            ready, _, _ = select.select([self.link.fileno()], [], [], wait)
+            if ready:
+                batch = self.link.poll()
+                self.seen.extend(batch)
+                for i, rec in enumerate(batch):
+                    if predicate(rec):
+                        self._unread.extend(batch[i + 1:])
+                        return rec
+        return None
+
+    def close(self) -> None:
+        self.link.close()

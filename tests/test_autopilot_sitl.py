@@ -1,0 +1,184 @@
+"""The autopilot as a process: real vehicle-sim, real autopilot, a scripted ground station.
+
+Every test runs on fresh loopback ports and kills what it started, by pid.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from autopilot.flight_log import read_flight_log
+from autopilot.sim_protocol import mavlink2 as M
+from autopilot.statustext import StatusTextAssembler
+from autopilot.telemetry import key, make_config
+from tests.procs import GroundStation, Ports, programs
+
+POSITION_ONLY = 0b0000_1101_1111_1000
+SYSID = 1
+
+
+def _setpoint(gs: GroundStation, x_m: float, y_m: float):
+    return gs.mav.set_position_target_local_ned_encode(0, SYSID, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY,
+                                                       x_m, 0.0, -y_m, 0, 0, 0, 0, 0, 0, 0, 0)
+
+
+def _offboard(gs: GroundStation):
+    return gs.mav.command_long_encode(SYSID, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                      M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)
+
+
+def _goto(gs: GroundStation, x_m: float, y_m: float, timeout_s: float = 5.0):
+    """Stream the setpoint and ask for OFFBOARD; returns the COMMAND_ACK (or None)."""
+    gs.send(_setpoint(gs, x_m, y_m))
+    return gs.wait_for(lambda r: r.msg.get_type() == "COMMAND_ACK" and r.msg.command == M.MAV_CMD_DO_SET_MODE,
+                       timeout_s, tick=lambda: (gs.send(_setpoint(gs, x_m, y_m)), gs.send(_offboard(gs))))
+
+
+def _heartbeat(gs: GroundStation, timeout_s: float = 10.0):
+    return gs.wait_for(lambda r: r.msg.get_type() == "HEARTBEAT" and r.msg.get_srcSystem() == SYSID, timeout_s,
+                       tick=lambda: gs.send(gs.mav.heartbeat_encode(6, 8, 0, 0, 0)), tick_s=0.5)
+
+
+def test_lockstep_flight_to_5_5_over_three_processes(tmp_path: Path) -> None:
+    ports = Ports()
+    with programs(tmp_path) as start:
+        ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--lockstep", "--no-zenoh",
+                   "--report", str(tmp_path / "report.json"), "--flight-log", str(tmp_path / "flight.jsonl"))
+        gs = GroundStation(ports.gcs)
+        try:
+            assert _heartbeat(gs) is not None, ap.stderr()
+            ack = _goto(gs, 5.0, 5.0)
+            assert ack is not None and ack.msg.result == M.MAV_RESULT_ACCEPTED, ap.stderr()
+            sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--lockstep", "--no-zenoh",
+                        "--duration", "8")
+            gs.wait_for(lambda r: False, 0.0)
+            assert sim.wait(timeout_s=60) == 0, sim.stderr()
+        finally:
+            gs.close()
+        assert ap.stop() == 0, ap.stderr()
+    report = json.loads((tmp_path / "report.json").read_text())
+    _, log = read_flight_log(tmp_path / "flight.jsonl")
+    t, pos = log["time_s"], log["state"][:, :2]
+    err = np.linalg.norm(pos - np.array([5.0, 5.0]), axis=1)
+    assert t[-1] >= 7.5
+    assert np.all(err[t >= 6.0] < 0.05), f"error after 6 s: {err[t >= 6.0].max():.3f} m"
+    assert report["misses"] == 0
+    cycles_per_sim_s = report["cycles"] / report["sim_s"]
+    assert 9.5 <= cycles_per_sim_s <= 10.5
+    assert report["realtime_factor"] > 1.0
+
+
+def test_realtime_flight_report_is_complete_and_plausible(tmp_path: Path) -> None:
+    ports = Ports()
+    with programs(tmp_path) as start:
+        sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh")
+        ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh", "--duration", "20",
+                   "--report", str(tmp_path / "report.json"))
+        gs = GroundStation(ports.gcs)
+        try:
+            assert _heartbeat(gs) is not None, ap.stderr()
+            ack = _goto(gs, 2.0, 3.0)
+            assert ack is not None and ack.msg.result == M.MAV_RESULT_ACCEPTED
+            assert ap.wait(timeout_s=40) == 0, ap.stderr()
+        finally:
+            gs.close()
+        sim.stop()
+    rep = json.loads((tmp_path / "report.json").read_text())
+    for field in ("cycles", "deadline_ms", "misses", "overruns", "slips", "max_consecutive_misses", "fallbacks",
+                  "compute", "response", "release_jitter", "state_age", "estimator", "ots", "mpc",
+                  "response_histogram"):
+        assert field in rep, field
+    assert rep["deadline_ms"] == 20.0
+    assert rep["misses"] == 0, rep
+    assert 190 <= rep["cycles"] <= 201
+    assert sum(rep["response_histogram"]["counts"]) == rep["cycles"]
+    for measure in ("compute", "response", "release_jitter", "state_age", "mpc"):
+        s = rep[measure]
+        assert 0.0 <= s["p50"] <= s["p95"] <= s["p99"] <= s["max"], (measure, s)
+    assert rep["response"]["p50"] >= rep["compute"]["p50"]
+    assert rep["state_age"]["max"] < 100.0  # the simulator sends at 50 Hz
+
+
+def test_refused_targets_keep_the_previous_one(tmp_path: Path) -> None:
+    ports = Ports()
+    with programs(tmp_path) as start:
+        start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh")
+        ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh")
+        gs = GroundStation(ports.gcs)
+        try:
+            assert _heartbeat(gs) is not None, ap.stderr()
+            assert _goto(gs, 1.0, 2.0).msg.result == M.MAV_RESULT_ACCEPTED
+            for (x, y), words in (((12.0, 0.0), "x = 12 m at the target is outside |x| <= 10 m"),
+                                  ((0.0, -10.5), "y = -10.5 m at the target is outside |y| <= 10 m"),
+                                  ((math.nan, 1.0), "not a finite"),
+                                  ((math.inf, 1.0), "not a finite")):
+                gs.seen.clear()
+                ack = _goto(gs, x, y)
+                assert ack is not None and ack.msg.result == M.MAV_RESULT_DENIED, (x, y)
+                gs.wait_for(lambda r: False, 0.3)  # collect the STATUSTEXT chunks that follow the ACK
+                joined = StatusTextAssembler()
+                texts = [t for r in gs.seen if r.msg.get_type() == "STATUSTEXT"
+                         and (t := joined.add(1, 1, r.msg.text, r.msg.id, r.msg.chunk_seq)) is not None]
+                assert any(t.startswith("offboard refused") and words in t for t in texts), texts
+                target = gs.wait_for(lambda r: r.msg.get_type() == "POSITION_TARGET_LOCAL_NED", 2.0)
+                assert target is not None
+                assert (target.msg.x, -target.msg.z) == pytest.approx((1.0, 2.0))
+        finally:
+            gs.close()
+        assert ap.stop() == 0
+
+
+def test_stale_state_is_reported_and_control_resumes(tmp_path: Path) -> None:
+    ports = Ports()
+    events: list[tuple[float, str]] = []
+    got = threading.Condition()
+    session = zenoh.open(make_config(connect=[ports.zenoh_endpoint]))
+
+    def on_event(sample: "zenoh.Sample") -> None:
+        with got:
+            events.append((time.monotonic(), json.loads(sample.payload.to_bytes())["text"]))
+            got.notify_all()
+
+    def on_state(sample: "zenoh.Sample") -> None:
+        with got:
+            events.append((time.monotonic(), "state sample"))
+            got.notify_all()
+
+    def wait_event(words: str, timeout_s: float) -> float | None:
+        deadline = time.monotonic() + timeout_s
+        with got:
+            while time.monotonic() < deadline:
+                for t, text in events:
+                    if words in text:
+                        return t
+                got.wait(deadline - time.monotonic())
+        return None
+
+    subs = [session.declare_subscriber(key(SYSID, "events"), on_event),
+            session.declare_subscriber(key(SYSID, "state"), on_state)]
+    try:
+        with programs(tmp_path) as start:
+            sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh")
+            ap = start("autopilot", "autopilot", *ports.autopilot_args())
+            assert wait_event("state sample", 15.0) is not None, ap.stderr()
+            sim.kill()
+            killed = time.monotonic()
+            stale_at = wait_event("state stale", 3.0)
+            assert stale_at is not None, ap.stderr()
+            assert stale_at - killed <= 0.35
+            start("vehicle-sim-2", "vehicle_sim", *ports.sim_args(), "--no-zenoh")
+            assert wait_event("state restored", 5.0) is not None, ap.stderr()
+            assert ap.popen.poll() is None
+            assert ap.stop() == 0
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        session.close()
