@@ -79,6 +79,13 @@ def _positive(text: str) -> float:
     return value
 
 
+def _non_negative(text: str) -> float:
+    value = _finite(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
 def _identity_flags() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--instance", type=int, default=0,
@@ -118,8 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tolerance", type=_positive, default=0.1, metavar="M", help="arrival radius, m (default 0.1)")
     p.add_argument("--settle-speed", type=_positive, default=0.05, metavar="M_S",
                    help="arrived only below this speed, m/s (default 0.05)")
-    p.add_argument("--settle-s", type=_finite, default=0.5, metavar="S",
-                   help="... held for this long, s (default 0.5)")
+    p.add_argument("--settle-s", type=_non_negative, default=0.5, metavar="S",
+                   help="how long it must stay within the tolerance below that speed, s (default 0.5)")
     p.add_argument("--timeout", type=_positive, default=60.0, metavar="S", help="give up after S s (default 60)")
 
     sub.add_parser("hold", parents=[mav], help="switch to HOLD at the current position")
@@ -176,7 +183,7 @@ def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> N
         link.connect(args.connect_timeout)
         if args.command == "goto":
             options = goto.GotoOptions((args.x_m, args.y_m), tolerance_m=args.tolerance,
-                                       settle_speed_m_s=args.settle_speed, settle_s=max(args.settle_s, 0.0),
+                                       settle_speed_m_s=args.settle_speed, settle_s=args.settle_s,
                                        timeout_s=args.timeout)
             console.print(goto.goto(link, options, console))
         elif args.command == "hold":
