@@ -12,7 +12,8 @@ Vocabulary (as ArduPilot's scheduler uses it):
 * **state age** is how old the state used by the cycle was at its release.
 
 All times in the report are milliseconds; the monitor itself holds seconds. It is a pure
-accumulator: the loop measures, :meth:`TimingMonitor.record` files a cycle, and
+accumulator: the loop measures, :meth:`TimingMonitor.record` files a cycle,
+:meth:`TimingMonitor.record_slip` the releases a late cycle cost, and
 :meth:`TimingMonitor.report` summarises. Percentiles cover the last ``window`` cycles
 (default 2^16, 1.8 hours at 10 Hz); counts cover the whole run.
 """
@@ -47,7 +48,6 @@ class CycleRecord:
     solver_status: str
     source: str  # which path produced the input (see autopilot.controller)
     fallback: str | None  # None when the optimal solution was applied
-    periods_lost: int = 0  # releases skipped because this cycle ended late
 
 
 class TimingMonitor:
@@ -71,7 +71,7 @@ class TimingMonitor:
         self.iterations_max = 0
 
     def record(self, rec: CycleRecord) -> bool:
-        """File one cycle; returns True if it overran its deadline or lost periods."""
+        """File one cycle; returns True if it overran its deadline."""
         self.cycles += 1
         for name, value in (("compute", rec.compute_s), ("response", rec.response_s),
                             ("release_jitter", rec.release_jitter_s), ("state_age", rec.state_age_s),
@@ -80,15 +80,9 @@ class TimingMonitor:
         response_ms = rec.response_s * 1e3
         self._histogram[int(np.searchsorted(HISTOGRAM_EDGES_MS, response_ms, side="right")) - 1] += 1
         overrun = rec.response_s > self.deadline_s
-        missed = int(overrun) + rec.periods_lost
-        self.overruns += int(overrun)
-        if rec.periods_lost > 0:
-            self.slips += 1
-            self.periods_lost += rec.periods_lost
-        if missed:
-            self.misses += missed
-            self.consecutive_misses += missed
-            self.max_consecutive_misses = max(self.max_consecutive_misses, self.consecutive_misses)
+        if overrun:
+            self.overruns += 1
+            self._miss(1)
         else:
             self.consecutive_misses = 0
         if rec.fallback is not None:
@@ -96,7 +90,20 @@ class TimingMonitor:
         self.sources[rec.source] += 1
         self.solver_status[rec.solver_status] += 1
         self.iterations_max = max(self.iterations_max, rec.iterations)
-        return missed > 0
+        return overrun
+
+    def record_slip(self, periods_lost: int) -> None:
+        """File a slip: the last cycle ended ``periods_lost`` whole releases late."""
+        if periods_lost <= 0:
+            return
+        self.slips += 1
+        self.periods_lost += periods_lost
+        self._miss(periods_lost)
+
+    def _miss(self, count: int) -> None:
+        self.misses += count
+        self.consecutive_misses += count
+        self.max_consecutive_misses = max(self.max_consecutive_misses, self.consecutive_misses)
 
     def _stats_ms(self, name: str) -> dict[str, float | None]:
         data = np.fromiter(self._samples[name], dtype=float) * 1e3

@@ -32,7 +32,7 @@ import math
 import select
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -272,19 +272,25 @@ class FlightLoop:
                     self.ground.handle(link, rec)
         return units
 
-    def _chores(self, now_s: float) -> None:
-        """Wall-clock housekeeping: heartbeats, streams, stale and offboard timeouts, reports."""
-        if now_s >= self._next_sim_heartbeat_s:
-            self._next_sim_heartbeat_s = now_s + 1.0
-            self.sim.send(self.sim.mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0,
-                                                        M.MAV_STATE_ACTIVE))
-        self.ground.tick(now_s)
+    def _check_stale(self, now_s: float) -> None:
         limit = (self.options.lockstep_stall_s if self.options.lockstep
                  else self.options.stale_periods * self.period_s)
         if self.latest is not None and not self._stale and now_s - self._latest_arrival_s > limit:
             self._stale = True
             self.stale_episodes += 1
             self.event(M.MAV_SEVERITY_WARNING, f"state stale: none for {limit:.2f} s; coasting on the last plan")
+
+    def _chores(self, now_s: float) -> None:
+        """Wall-clock housekeeping: heartbeats, streams, stale and offboard timeouts, reports.
+
+        Run after a cycle's command has gone out, never between a release and its command.
+        """
+        if now_s >= self._next_sim_heartbeat_s:
+            self._next_sim_heartbeat_s = now_s + 1.0
+            self.sim.send(self.sim.mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0,
+                                                        M.MAV_STATE_ACTIVE))
+        self.ground.tick(now_s)
+        self._check_stale(now_s)
         if (self.mode is FlightMode.OFFBOARD
                 and now_s - self._setpoint_s > self.options.offboard_timeout_s):
             self._set_mode(FlightMode.HOLD, "offboard setpoints lost; holding the last accepted target")
@@ -328,10 +334,9 @@ class FlightLoop:
         self.config = new
         self.monitor.deadline_s = new.deadline_s
 
-    def _finish_cycle(self, rec: CycleRecord | None, periods_lost: int) -> None:
+    def _finish_cycle(self, rec: CycleRecord | None) -> None:
         if rec is None:
             return
-        rec = replace(rec, periods_lost=periods_lost)
         if self.monitor.record(rec) and rec.response_s > self.monitor.deadline_s:
             self.event(M.MAV_SEVERITY_WARNING,
                        f"deadline miss: response {rec.response_s * 1e3:.1f} ms > {self.monitor.deadline_s * 1e3:.0f} ms",
@@ -382,7 +387,7 @@ class FlightLoop:
             "state_age_ms": rec.state_age_s * 1e3, "estimator_ms": rec.estimator_s * 1e3,
             "ots_ms": rec.ots_s * 1e3, "mpc_ms": rec.mpc_s * 1e3, "compute_ms": rec.compute_s * 1e3,
             "response_ms": rec.response_s * 1e3, "iterations": rec.iterations, "status": rec.solver_status,
-            "source": rec.source, "fallback": rec.fallback, "periods_lost": rec.periods_lost,
+            "source": rec.source, "fallback": rec.fallback,
             "terminal_active": result.terminal_active, "gamma": result.gamma,
             "target_status": result.target_status})
 
@@ -427,16 +432,17 @@ class FlightLoop:
         while not should_stop():
             release = t0 + k * self.period_s
             while (now := self.clock()) < release:
-                self._chores(now)
                 self._service(min(release - now, self._time_to_next_chore(now)))
+                self._chores(self.clock())
             if duration is not None and now - t0 >= duration:
                 break
-            self._chores(now)
-            age = now - self._latest_arrival_s
-            rec = self._cycle(release, age, now)
+            self._check_stale(now)
+            rec = self._cycle(release, now - self._latest_arrival_s, now)
+            self._finish_cycle(rec)
+            self._chores(self.clock())
             end = self.clock()
             next_k = max(k + 1, int((end - t0) / self.period_s) + 1)
-            self._finish_cycle(rec, periods_lost=next_k - k - 1)
+            self.monitor.record_slip(next_k - k - 1)
             k = next_k
 
     def _time_to_next_chore(self, now_s: float) -> float:
@@ -450,9 +456,8 @@ class FlightLoop:
         anchor_usec = next_release_usec = -1  # no state unit yet
         duration = self.options.duration_s
         while not should_stop():
-            now = self.clock()
-            self._chores(now)
-            units = self._service(min(0.05, self._time_to_next_chore(now)))
+            units = self._service(min(0.05, self._time_to_next_chore(self.clock())))
+            self._chores(self.clock())
             if not units:
                 continue
             unit = units[-1]
@@ -466,7 +471,7 @@ class FlightLoop:
             rec = self._cycle(self._latest_arrival_s, 0.0, self.clock())
             k_now = (unit.time_usec - anchor_usec) // period_usec
             next_release_usec = anchor_usec + (k_now + 1) * period_usec
-            self._finish_cycle(rec, periods_lost=0)
+            self._finish_cycle(rec)
 
     def close(self) -> None:
         self.sim.close()

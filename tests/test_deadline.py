@@ -8,18 +8,19 @@ import pytest
 from autopilot.deadline import CycleRecord, TimingMonitor
 
 
-def _rec(response_ms: float, lost: int = 0, fallback: str | None = None) -> CycleRecord:
+def _rec(response_ms: float, fallback: str | None = None) -> CycleRecord:
     s = response_ms * 1e-3
     return CycleRecord(release_jitter_s=1e-4, state_age_s=5e-3, estimator_s=1e-5, ots_s=1e-5, mpc_s=s / 2,
                        compute_s=s / 2, response_s=s, iterations=3, solver_status="solved",
-                       source="qp" if fallback is None else fallback, fallback=fallback, periods_lost=lost)
+                       source="qp" if fallback is None else fallback, fallback=fallback)
 
 
 def test_overruns_slips_and_runs_of_misses_are_counted_apart() -> None:
     mon = TimingMonitor(period_s=0.1, deadline_s=0.020)
     pattern = [1.0, 25.0, 30.0, 2.0, 150.0, 1.0, 21.0]  # ms; 150 ms loses one period
     for ms in pattern:
-        mon.record(_rec(ms, lost=1 if ms > 100 else 0, fallback="previous_plan" if ms > 20 else None))
+        mon.record(_rec(ms, fallback="previous_plan" if ms > 20 else None))
+        mon.record_slip(1 if ms > 100 else 0)
     rep = mon.report()
     assert rep["cycles"] == 7
     assert rep["overruns"] == 4
