@@ -53,6 +53,7 @@ __all__ = ["FlightLoop", "FlightOptions"]
 M = mavlink2
 _SEND_MARGIN_S = 0.5e-3  # kept back from the solver's time limit for the send itself
 _EVENT_REPEAT_S = 2.0  # the same event (by key) is not repeated more often than this
+_CHORE_GUARD_S = 3e-3  # no housekeeping this close before a release, so it cannot delay the cycle
 
 
 @dataclass(frozen=True)
@@ -432,6 +433,9 @@ class FlightLoop:
         while not should_stop():
             release = t0 + k * self.period_s
             while (now := self.clock()) < release:
+                if release - now <= _CHORE_GUARD_S:  # housekeeping waits until after the command
+                    self._service(release - now)
+                    continue
                 self._service(min(release - now, self._time_to_next_chore(now)))
                 self._chores(self.clock())
             if duration is not None and now - t0 >= duration:
@@ -446,6 +450,7 @@ class FlightLoop:
             k = next_k
 
     def _time_to_next_chore(self, now_s: float) -> float:
+        """Seconds until the next housekeeping item is due (0 if one is overdue)."""
         due = [self._next_sim_heartbeat_s, *(s.next_s for s in self.ground.streams.values())]
         if self.latest is not None and not self._stale:
             due.append(self._latest_arrival_s + self.options.stale_periods * self.period_s + 1e-4)
