@@ -53,6 +53,7 @@ __all__ = ["FlightLoop", "FlightOptions"]
 M = mavlink2
 _SEND_MARGIN_S = 0.5e-3  # kept back from the solver's time limit for the send itself
 _EVENT_REPEAT_S = 2.0  # the same event (by key) is not repeated more often than this
+_PLAN_INTERVAL_S = 0.05  # wall time between plan messages: 10 Hz in real time, capped in lockstep
 _CHORE_GUARD_S = 3e-3  # no housekeeping this close before a release, so it cannot delay the cycle
 
 
@@ -113,6 +114,7 @@ class FlightLoop:
         self._events_last: dict[str, float] = {}
         self._next_sim_heartbeat_s = 0.0
         self._next_report_s = 0.0
+        self._plan_published_s = -math.inf
         self._load_fraction = 0.0
         self.state_units = 0
         self.sim_restarts = 0
@@ -380,7 +382,9 @@ class FlightLoop:
             "vx_m_s": s[4], "vy_m_s": s[5], "psi_dot_rad_s": s[6], "theta_dot_rad_s": s[7],
             "u_n": result.u_n, "mode": self.mode.value, "stale": self._stale})
         tel.publish("d_hat", {"time_s": unit.time_s, "d_hat": result.d_hat})
-        if self.options.publish_plan:
+        now = self.clock()
+        if self.options.publish_plan and now - self._plan_published_s >= _PLAN_INTERVAL_S:
+            self._plan_published_s = now
             tel.publish("plan", {"time_s": unit.time_s, "dt_s": self.period_s, "x_plan": result.x_plan,
                                  "u_plan_n": result.u_plan, "cost": result.cost})
         tel.publish("cycle", {

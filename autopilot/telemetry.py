@@ -30,6 +30,7 @@ import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import numpy as np
 import zenoh
 
 __all__ = [
@@ -78,8 +79,12 @@ def make_config(
 
 def _clean(value: Any) -> Any:
     """Make ``value`` JSON-safe: numpy to lists, non-finite floats to None."""
-    if hasattr(value, "tolist"):
-        value = value.tolist()
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            value = np.where(np.isfinite(value), value, None)
+        return value.tolist()  # finite floats need no further cleaning
+    if isinstance(value, np.generic):
+        value = value.item()
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, Mapping):
