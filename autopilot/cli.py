@@ -95,7 +95,7 @@ def _telemetry(args: argparse.Namespace, system_id: int) -> Telemetry | None:
         return None
     listen = [args.zenoh_listen or default_endpoint(args.instance)]
     try:
-        conf = make_config(listen=listen, connect=args.zenoh_connect, config_file=args.zenoh_config)
+        conf = make_config(listen=listen, connect=args.zenoh_connect, config_file=args.zenoh_config, mode="router")
         return Telemetry(conf, system_id, "autopilot")
     except ValueError:
         raise

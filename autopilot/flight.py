@@ -300,6 +300,8 @@ class FlightLoop:
         if self.telemetry is not None and now_s >= self._next_report_s:
             self._next_report_s = now_s + 1.0
             self.telemetry.publish("timing", self.report())
+            if self._has_reference:
+                self._publish_target()  # also on every change; once a second for late joiners
 
     def _cycle(self, release_s: float, state_age_s: float, start_s: float) -> CycleRecord | None:
         """One control cycle; returns its timing record (None when there is nothing to fly)."""

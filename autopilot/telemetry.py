@@ -16,9 +16,11 @@ Key expressions live under ``tethered/<system_id>/``:
 
 Payloads are JSON objects with units in the field names (``x_m``, ``solve_time_ms``).
 
-By default the autopilot's session *listens* on ``tcp/127.0.0.1:<7447 + instance>`` and
-the other programs *connect* to it, all in peer mode with multicast scouting off, so
-nothing leaves the host. A Zenoh JSON5 config file (``--zenoh-config``) replaces those
+By default the autopilot's session is a Zenoh *router* listening on
+``tcp/127.0.0.1:<7447 + instance>``; the other programs are *peers* that connect to it and
+listen on an ephemeral loopback port of their own, so that the peers can also reach each
+other (the simulator's ``truth`` reaches a monitor) whichever program starts first.
+Multicast scouting is off, so nothing leaves the host. A Zenoh JSON5 config file (``--zenoh-config``) replaces those
 defaults wholesale, which is how telemetry joins routers on other hosts, with TLS or
 access control as the file says.
 """
@@ -59,18 +61,22 @@ def default_endpoint(instance: int = 0) -> str:
 
 def make_config(
     *,
-    listen: Sequence[str] = (),
+    listen: Sequence[str] = ("tcp/127.0.0.1:0",),
     connect: Sequence[str] = (),
     config_file: str | Path | None = None,
+    mode: str = "peer",
 ) -> zenoh.Config:
-    """A peer-mode config: from ``config_file`` when given, else loopback-only defaults."""
+    """A session config: from ``config_file`` when given, else loopback-only defaults.
+
+    ``mode`` is ``"router"`` for the autopilot's hub session, ``"peer"`` for the others.
+    """
     if config_file is not None:
         try:
             return zenoh.Config.from_file(str(config_file))
         except Exception as exc:  # zenoh raises its own ZError; re-raise as ValueError
             raise ValueError(f"cannot load Zenoh config {config_file}: {exc}") from exc
     conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")

@@ -182,3 +182,55 @@ def test_stale_state_is_reported_and_control_resumes(tmp_path: Path) -> None:
         for sub in subs:
             sub.undeclare()
         session.close()
+
+
+def test_a_zenoh_subscriber_receives_every_documented_topic(tmp_path: Path) -> None:
+    ports = Ports()
+    wanted = {"state", "truth", "target", "d_hat", "plan", "cycle", "timing", "events"}
+    seen: dict[str, dict] = {}
+    alive: set[str] = set()
+    got = threading.Condition()
+    session = zenoh.open(make_config(connect=[ports.zenoh_endpoint]))
+
+    def on_sample(sample: "zenoh.Sample") -> None:
+        topic = str(sample.key_expr).split("/", 2)[2]
+        with got:
+            seen.setdefault(topic, json.loads(sample.payload.to_bytes()))
+            got.notify_all()
+
+    def on_alive(sample: "zenoh.Sample") -> None:
+        with got:
+            alive.add(str(sample.key_expr).rsplit("/", 1)[1])
+            got.notify_all()
+
+    subs = [session.declare_subscriber(key(SYSID, "**"), on_sample),
+            session.liveliness().declare_subscriber(key(SYSID, "alive/**"), on_alive, history=True)]
+    try:
+        with programs(tmp_path) as start:
+            start("autopilot", "autopilot", *ports.autopilot_args())
+            start("vehicle-sim", "vehicle_sim", *ports.sim_args())
+            deadline = time.monotonic() + 20.0
+            with got:
+                while "state" not in seen and got.wait(deadline - time.monotonic()):
+                    pass
+            gs = GroundStation(ports.gcs)  # a goto now makes an event the subscriber can see
+            try:
+                assert _heartbeat(gs) is not None
+                assert _goto(gs, 1.0, 1.0).msg.result == M.MAV_RESULT_ACCEPTED
+            finally:
+                gs.close()
+            with got:
+                while not (wanted <= set(seen) and {"autopilot", "vehicle-sim"} <= alive):
+                    if not got.wait(deadline - time.monotonic()):
+                        break
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+    assert wanted <= set(seen), f"missing: {wanted - set(seen)}"
+    assert {"autopilot", "vehicle-sim"} <= alive
+    assert {"x_m", "y_m", "psi_rad", "theta_rad", "u_n"} <= set(seen["state"])
+    assert len(seen["plan"]["x_plan"]) == 41 and len(seen["plan"]["x_plan"][0]) == 8
+    assert {"compute_ms", "response_ms", "release_jitter_ms", "source"} <= set(seen["cycle"])
+    assert {"cycles", "misses", "response"} <= set(seen["timing"])
+    assert len(seen["d_hat"]["d_hat"]) == 8
