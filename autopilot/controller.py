@@ -5,9 +5,14 @@ the 10 Hz loop calls :meth:`Controller.step` with the newest state (or :meth:`Co
 when a period brought none) and sends ``result.u_n``.
 
 The initial reference is ``(0.0, 0.0)`` m until :meth:`Controller.set_reference` accepts
-another. Fallbacks, in order, when the MPC gives no verified solution: the next input of
-the previous plan (shifted one period per cycle), else the LQR law ``u_ref - K (x - x_ref)``
-saturated at the input limit. The output is always finite and within the limits.
+another. When the state limits (or the terminal set) cannot be met from the measured
+state, the MPC's relaxed solution is applied and counted as fallback
+``"relaxed_state_limits"`` (or ``"relaxed_terminal_set"``).
+Fallbacks, in order, when the MPC gives no verified solution: the next input of the
+previous plan (shifted one period per cycle), else the LQR law ``u_ref - K (x - x_ref)``
+saturated at the input limit; their published state plans are the linear model's
+prediction from the measured state under the input plan. The output is always finite and
+within the limits.
 """
 
 from __future__ import annotations
@@ -22,11 +27,11 @@ import numpy as np
 
 from autopilot.errors import ControllerError
 from autopilot.estimator import DisturbanceEstimator
-from autopilot.model import N_STATES, constraint_set, discretise, linearise
+from autopilot.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
 from autopilot.mpc import MpcSolver
 from autopilot.params import ControllerConfig, VehicleParams
 from autopilot.targets import Target, TargetSelector
-from autopilot.terminal_set import terminal_set
+from autopilot.terminal_set import TerminalSet, terminal_set
 
 __all__ = ["Controller", "ControllerError", "Source", "StepResult", "TargetDecision"]
 
@@ -35,7 +40,9 @@ class Source(str, Enum):
     """Which path produced the applied input."""
 
     LQR_UNCONSTRAINED = "lqr_unconstrained"
+    QP = "qp"
     SOCP = "socp"
+    QP_RELAXED = "qp_relaxed"
     PREVIOUS_PLAN = "previous_plan"
     LQR_FALLBACK = "lqr_fallback"
     COAST_PLAN = "coast_plan"
@@ -58,7 +65,7 @@ class StepResult:
     u_n: np.ndarray  # (2,) thrusts to apply, N
     source: Source
     status: str
-    fallback: str | None  # None when an optimal solution was applied
+    fallback: str | None  # None when the optimal solution of the MPC was applied
     x_plan: np.ndarray  # (N+1, 8)
     u_plan: np.ndarray  # (N, 2), N
     x_ref: np.ndarray
@@ -102,6 +109,21 @@ class Controller:
         self._plan_index = 0  # periods since that plan was made
 
     # --- properties -------------------------------------------------------------------
+    @property
+    def model(self) -> DiscreteModel:
+        """Discrete prediction model (shared, do not modify)."""
+        return self._model
+
+    @property
+    def config(self) -> ControllerConfig:
+        """Tuning and limits in use."""
+        return self._config
+
+    @property
+    def terminal(self) -> TerminalSet:
+        """LQR gain, terminal cost and gamma rows (shared, do not modify)."""
+        return self._terminal
+
     @property
     def reference_m(self) -> tuple[float, float]:
         """Active output reference (x, y), m."""
@@ -162,7 +184,8 @@ class Controller:
         if mpc.usable:
             u_n = np.clip(mpc.u_plan_n[0], -self._u_limit_n, self._u_limit_n)
             self._store_plan(mpc.x_plan, mpc.u_plan_n)
-            source, fallback, x_plan, u_plan = Source(mpc.source), None, mpc.x_plan, mpc.u_plan_n
+            source, x_plan, u_plan = Source(mpc.source), mpc.x_plan, mpc.u_plan_n
+            fallback = None if mpc.relaxed is None else f"relaxed_{mpc.relaxed}"
         else:
             source, u_n, x_plan, u_plan = self._fallback(x0)
             fallback = mpc.status
@@ -195,7 +218,8 @@ class Controller:
         if self._checker is None:
             self._checker = MpcSolver(self._model, self._limits, self._terminal, self._config,
                                       self._timer)
-        return self._checker.solve(x, self._target, self._gamma).usable
+        solution = self._checker.solve(x, self._target, self._gamma)
+        return solution.usable and solution.relaxed is None
 
     def reconfigure(self, config: ControllerConfig) -> "Controller":
         """A new controller with ``config``, keeping the reference, ``d_hat`` and plan where they fit.
@@ -239,16 +263,15 @@ class Controller:
     def _fallback(self, x0: np.ndarray) -> tuple[Source, np.ndarray, np.ndarray, np.ndarray]:
         shifted = self._shifted_plan()
         if shifted is not None:
-            u_n, x_plan, u_plan = shifted
-            return Source.PREVIOUS_PLAN, u_n, x_plan, u_plan
-        e0 = x0 - self._target.x_ref
-        u_n = np.clip(self._target.u_ref - self._terminal.k @ e0, -self._u_limit_n, self._u_limit_n)
-        x_plan, u_plan = self._hold_plan(x0, u_n)
-        return Source.LQR_FALLBACK, u_n, x_plan, u_plan
-
-    def _hold_plan(self, x0: np.ndarray, u_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        horizon = self._config.horizon
-        return np.tile(x0, (horizon + 1, 1)), np.tile(u_n, (horizon, 1))
+            u_n, _, u_plan = shifted
+            source = Source.PREVIOUS_PLAN
+        else:
+            e0 = x0 - self._target.x_ref
+            u_n = np.clip(self._target.u_ref - self._terminal.k @ e0, -self._u_limit_n,
+                          self._u_limit_n)
+            u_plan = np.tile(u_n, (self._config.horizon, 1))
+            source = Source.LQR_FALLBACK
+        return source, u_n, self._mpc.rollout(x0, u_plan, self._target), u_plan
 
     def _without_state(self, status: str, t0: float) -> StepResult:
         shifted = self._shifted_plan()
@@ -257,7 +280,8 @@ class Controller:
             source = Source.COAST_PLAN
         else:
             u_n = np.clip(self._target.u_ref, -self._u_limit_n, self._u_limit_n)
-            x_plan, u_plan = self._hold_plan(self._target.x_ref, u_n)
+            u_plan = np.tile(u_n, (self._config.horizon, 1))
+            x_plan = np.tile(self._target.x_ref, (self._config.horizon + 1, 1))  # steady state
             source = Source.COAST_TRIM
         total_s = self._timer() - t0
         return StepResult(

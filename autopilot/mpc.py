@@ -54,9 +54,10 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import clarabel
+import daqp
 import numpy as np
 import scipy.sparse as sp
 
@@ -66,6 +67,10 @@ from autopilot.targets import Target
 from autopilot.terminal_set import TerminalSet
 
 __all__ = [
+    "BOTH_RELAXED_STATUS",
+    "RELAXED_ROW_WEIGHT",
+    "RELAXED_STATUS",
+    "TERMINAL_RELAXED_STATUS",
     "STATE_TOLERANCE",
     "TERMINAL_ABS_FLOOR",
     "TERMINAL_REL_TOLERANCE",
@@ -76,9 +81,31 @@ __all__ = [
 STATE_TOLERANCE = 1e-4  # largest accepted violation of a state row, in the row's unit
 TERMINAL_REL_TOLERANCE = 1e-6  # accepted relative excess of e_N'P e_N over gamma
 TERMINAL_ABS_FLOOR = 1e-9  # absolute slack, so that gamma = 0 stays checkable
+RELAXED_ROW_WEIGHT = 1e5  # L1 price of a state-row violation, cost units per row unit
+RELAXED_STATUS = "infeasible: state limits relaxed"
+BOTH_RELAXED_STATUS = "infeasible: state limits and terminal set relaxed"
+TERMINAL_RELAXED_STATUS = "infeasible: terminal set relaxed"
 _ACTIVE_REL = 1e-4  # a terminal point this close to the boundary counts as active
+_QP_ITER_LIMIT = 1000  # DAQP working-set changes per solve
 
 _CLARABEL_OK = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
+_SOCP_INFEASIBLE = tuple(f"socp_{s}" for s in (clarabel.SolverStatus.PrimalInfeasible,
+                                               clarabel.SolverStatus.AlmostPrimalInfeasible))
+_DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL, _DAQP_INFEASIBLE, _DAQP_TIME_LIMIT = 1, 2, -1, -7
+_DAQP_SOFT = 8  # sense flag: the row may be violated at the price of its slack weights
+_DAQP_FAILURES = {-2: "cycling", -3: "unbounded", -4: "iteration_limit", -5: "nonconvex",
+                  -6: "overdetermined_initial", -8: "unsupported"}
+
+
+class _Checked(NamedTuple):
+    """A solver's inputs after clipping, the exact re-roll and the limit checks."""
+
+    e_all: np.ndarray  # ((N+1) 8,) state deviations
+    v: np.ndarray  # (2N,) input deviations, N
+    cost: float
+    terminal: float  # e_N'P e_N
+    state_ok: bool  # every state row within STATE_TOLERANCE of its limit
+    terminal_ok: bool  # e_N inside the terminal set (with its tolerances)
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,8 +117,9 @@ class MpcSolution:
     """
 
     usable: bool
-    source: str  # "lqr_unconstrained" or "socp"; "" when unusable
+    source: str  # "lqr_unconstrained", "qp", "socp" or "qp_relaxed"; "" when unusable
     status: str
+    relaxed: str | None  # "state_limits" or "terminal_set" for a qp_relaxed solution, else None
     x_plan: np.ndarray  # (N+1, 8)
     u_plan_n: np.ndarray  # (N, 2)
     terminal_active: bool
@@ -126,7 +154,7 @@ class MpcSolver:
         self._lqr = np.vstack([cl_powers.reshape(n_e, n), lqr_v.reshape(n_v, n),
                                lqr_c.reshape(horizon * (n_h + m), n)])
 
-        # Verification of a solver's inputs: [e_all; c_all] = W [e0; v] (exact re-roll).
+        # Exact re-roll [e_all; c_all] = W [e0; v]: e_all = Phi e0 + Gamma v.
         a_powers = _powers(model.ad, horizon)
         t_e = np.zeros((horizon + 1, n, horizon, m))
         for i in range(1, horizon + 1):
@@ -144,15 +172,46 @@ class MpcSolver:
         self._e0_v = np.zeros(n + n_v)
 
         # Reported cost 0.5 (sum_k e_k'Q e_k + v_k'R v_k + e_N'P e_N).
-        self._q_weights = np.tile(np.asarray(config.q_diag), horizon)
-        self._r_weights = np.tile(np.asarray(config.r_diag), horizon)
+        q_diag, r_diag = np.asarray(config.q_diag), np.asarray(config.r_diag)
+        self._q_weights = np.tile(q_diag, horizon)
+        self._r_weights = np.tile(r_diag, horizon)
 
-        # Path 2: z = [e_0 .. e_N, v_0 .. v_{N-1}]; rows: dynamics with e_0 = e0, then the
+        # Path 2: condensed QP in v. With e_1..e_N = Phi e0 + Gamma v, the cost is
+        # 0.5 v'H v + (F e0)'v + const and the state rows are S v within bounds that move
+        # with e0 and x_ref; the input limits are DAQP's simple bounds.
+        phi, gamma_mat = a_powers[1:].reshape(horizon * n, n), t_e[n:]
+        weights = np.tile(q_diag, (horizon, 1))
+        q_bar = sp.block_diag([sp.diags(weights[:-1].ravel()), terminal.p]).toarray()
+        hessian = gamma_mat.T @ q_bar @ gamma_mat + np.diag(self._r_weights)
+        rows = t_c[:, :n_h, :].reshape(horizon * n_h, n_v)
+        self._qp_e0 = np.vstack([gamma_mat.T @ q_bar @ phi, c_free[:, :n_h, :].reshape(-1, n)])
+        self._qp_upper = np.zeros(n_v + horizon * n_h)
+        self._qp_lower = np.zeros(n_v + horizon * n_h)
+        self._qp_f = np.zeros(n_v)
+        self._hi_v = self._qp_upper[:n_v].reshape(horizon, m)
+        self._lo_v = self._qp_lower[:n_v].reshape(horizon, m)
+        self._hi_h = self._qp_upper[n_v:].reshape(horizon, n_h)
+        self._lo_h = self._qp_lower[n_v:].reshape(horizon, n_h)
+        self._sense_hard = np.zeros(self._qp_upper.size, dtype=np.int32)
+        sense_soft = self._sense_hard.copy()
+        sense_soft[n_v:] = _DAQP_SOFT
+        self._sense_soft = sense_soft
+        self._qp_hard = daqp.Model()
+        self._qp_soft = daqp.Model()
+        self._qp_time_limit = {self._qp_hard: 0.0, self._qp_soft: 0.0}
+        hessian = 0.5 * (hessian + hessian.T)
+        for qp, sense in ((self._qp_hard, self._sense_hard), (self._qp_soft, sense_soft)):
+            qp.setup(hessian, self._qp_f, rows, np.ones(self._qp_upper.size),
+                     -np.ones(self._qp_upper.size), sense)
+            qp.settings = {"iter_limit": _QP_ITER_LIMIT, "time_limit": 0.0}
+        weight = np.full(self._qp_upper.size, RELAXED_ROW_WEIGHT)
+        self._qp_soft.soft_weights(w_l=weight, w_u=weight)
+
+        # Path 3: z = [e_0 .. e_N, v_0 .. v_{N-1}]; rows: dynamics with e_0 = e0, then the
         # box rows H e_k (k = 1..N) and v_k, each within [lo, hi].
         eye_n = sp.eye(horizon, format="csc")
-        p_qp = sp.block_diag([sp.kron(eye_n, sp.diags(np.asarray(config.q_diag))),
-                              sp.csc_matrix(terminal.p),
-                              sp.kron(eye_n, sp.diags(np.asarray(config.r_diag)))], format="csc")
+        p_qp = sp.block_diag([sp.kron(eye_n, sp.diags(q_diag)), sp.csc_matrix(terminal.p),
+                              sp.kron(eye_n, sp.diags(r_diag))], format="csc")
         a_dyn = sp.hstack([sp.eye(n_e) - sp.kron(sp.eye(horizon + 1, k=-1), model.ad),
                            -sp.kron(sp.vstack([sp.csc_matrix((1, horizon)), eye_n]), model.bd)])
         a_box = sp.vstack([
@@ -160,13 +219,6 @@ class MpcSolver:
                        sp.csc_matrix((horizon * n_h, n_v))]),
             sp.hstack([sp.csc_matrix((n_v, n_e)), sp.eye(n_v)]),
         ])
-        n_rows = n_e + a_box.shape[0]
-        self._lo = np.zeros(n_rows)
-        self._hi = np.zeros(n_rows)
-        self._lo_h = self._lo[n_e:n_e + horizon * n_h].reshape(horizon, n_h)
-        self._hi_h = self._hi[n_e:n_e + horizon * n_h].reshape(horizon, n_h)
-        self._lo_v = self._lo[n_e + horizon * n_h:].reshape(horizon, m)
-        self._hi_v = self._hi[n_e + horizon * n_h:].reshape(horizon, m)
         # Clarabel form A z + s = b: zero cone (dynamics), nonnegative cone (hi - box,
         # box - lo), second-order cone ([sqrt(gamma); L' e_N]).
         a_cone = sp.hstack([sp.csc_matrix((n + 1, n_e - n)),
@@ -174,18 +226,19 @@ class MpcSolver:
                             sp.csc_matrix((n + 1, n_v))])
         self._socp_a = sp.vstack([a_dyn, a_box, -a_box, a_cone], format="csc")
         self._socp_p = sp.triu(p_qp, format="csc")
-        self._socp_cones = [clarabel.ZeroConeT(n_e), clarabel.NonnegativeConeT(2 * a_box.shape[0]),
-                            clarabel.SecondOrderConeT(n + 1)]
         n_box = a_box.shape[0]
+        self._socp_cones = [clarabel.ZeroConeT(n_e), clarabel.NonnegativeConeT(2 * n_box),
+                            clarabel.SecondOrderConeT(n + 1)]
         self._b = np.zeros(n_e + 2 * n_box + n + 1)
-        self._b_rows = (slice(0, n_e), slice(n_e, n_e + n_box), slice(n_e + n_box, n_e + 2 * n_box))
-        self._socp: clarabel.DefaultSolver | None = None
         self._socp_settings = clarabel.DefaultSettings()
         self._socp_settings.verbose = False
         self._socp_settings.presolve_enable = False  # keeps the rows fixed, so b can be updated
+        self._socp = clarabel.DefaultSolver(self._socp_p, np.zeros(n_e + n_v), self._socp_a,
+                                            self._b, self._socp_cones, self._socp_settings)
 
     def solve(self, x0: np.ndarray, target: Target, gamma: float,
-              time_limit_s: float | None = None, closed_form: bool = True) -> MpcSolution:
+              time_limit_s: float | None = None, closed_form: bool = True,
+              relaxed: bool = False) -> MpcSolution:
         """The optimal plan from the finite state ``x0`` towards ``target``.
 
         Parameters
@@ -193,13 +246,15 @@ class MpcSolver:
         x0 : (8,) state, state units.
         target : steady state and trim input (the deviation origin).
         gamma : terminal-set size, ``>= 0``.
-        time_limit_s : time the iterative solvers may use (s); ``None`` for no limit,
-            ``<= 0`` for none at all (then only the closed-form path can succeed).
-        closed_form : try path 1 first; ``False`` forces the conic solve (for checking
-            one path against the other).
+        time_limit_s : time the iterative solvers may use together (s); ``None`` for no
+            limit, ``<= 0`` for none at all (then only the closed-form path can succeed).
+        closed_form : try path 1 first; ``False`` starts at the QP (for checking one path
+            against the other).
+        relaxed : go straight to the state-relaxed QP (for checking that it equals the hard
+            QP when that is feasible).
         """
         start_s = self._timer()
-        n, m, horizon, n_h = N_STATES, N_INPUTS, self.horizon, self._n_h
+        n, horizon, n_h = N_STATES, self.horizon, self._n_h
         x_ref, u_ref = target.x_ref, target.u_ref
         e0 = x0 - x_ref
         centre = self._centre
@@ -210,41 +265,105 @@ class MpcSolver:
 
         lqr = self._lqr @ e0
         n_e, n_v = self._n_e, self._n_v
-        rows = lqr[n_e + n_v:].reshape(horizon, n_h + m)
+        rows = lqr[n_e + n_v:].reshape(horizon, n_h + N_INPUTS)
         e_all, v_all = lqr[:n_e], lqr[n_e:n_e + n_v]
-        if (closed_form and np.all(np.abs(rows - centre) <= self._half_width)
+        if (closed_form and not relaxed and np.all(np.abs(rows - centre) <= self._half_width)
                 and self._terminal_value(e_all[-n:]) <= terminal_bound):
             cost = 0.5 * float(e0 @ self._terminal.p @ e0)
-            return self._accept("lqr_unconstrained", "solved", e_all, v_all, target, False, 0, cost)
+            return self._accept_lqr(e_all, v_all, target, cost)
 
-        if time_limit_s is not None and time_limit_s <= 0.0:
-            return self._unusable("time_limit_reached", e_all, v_all, target, 0)
+        # Path 2: bounds of the condensed QP for this e0 and target.
+        y = self._qp_e0 @ e0
+        self._qp_f[:] = y[:n_v]
+        free = y[n_v:].reshape(horizon, n_h)
+        half = self._half_width
+        np.subtract(centre[:n_h] + half[:n_h], free, out=self._hi_h)
+        np.subtract(centre[:n_h] - half[:n_h], free, out=self._lo_h)
+        self._hi_v[:] = centre[n_h:] + half[n_h:]
+        self._lo_v[:] = centre[n_h:] - half[n_h:]
 
-        lo = self._lo
-        lo[:n] = e0
-        np.add(centre[:n_h], -self._half_width[:n_h], out=self._lo_h)
-        np.add(centre[:n_h], self._half_width[:n_h], out=self._hi_h)
-        np.add(centre[n_h:], -self._half_width[n_h:], out=self._lo_v)
-        np.add(centre[n_h:], self._half_width[n_h:], out=self._hi_v)
+        iterations = 0
+        if not relaxed:
+            flag, v, used = self._solve_qp(self._qp_hard, self._sense_hard, start_s, time_limit_s)
+            iterations += used
+            if flag != _DAQP_INFEASIBLE:
+                if flag != _DAQP_OPTIMAL:
+                    return self._unusable(_qp_status(flag, "qp"), e_all, v_all, target, iterations)
+                checked = self._check(v, e0, terminal_bound)
+                if isinstance(checked, str) or not checked.state_ok:
+                    reason = checked if isinstance(checked, str) else "state_limit_violated"
+                    return self._unusable(f"qp_{reason}", e_all, v_all, target, iterations)
+                if checked.terminal_ok:
+                    return self._accept("qp", "solved", None, checked, target, gamma, iterations)
+                socp = self._terminal_socp(e0, gamma, terminal_bound, target, start_s,
+                                           time_limit_s, iterations, e_all, v_all)
+                if socp.status not in _SOCP_INFEASIBLE:
+                    return socp
+                return self._accept("qp_relaxed", TERMINAL_RELAXED_STATUS, "terminal_set",
+                                    checked, target, gamma, socp.iterations)
+
+        flag, v, used = self._solve_qp(self._qp_soft, self._sense_soft, start_s, time_limit_s)
+        iterations += used
+        if flag not in (_DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL):
+            return self._unusable(_qp_status(flag, "qp_relaxed"), e_all, v_all, target, iterations)
+        checked = self._check(v, e0, terminal_bound)
+        if isinstance(checked, str):
+            return self._unusable(f"qp_relaxed_{checked}", e_all, v_all, target, iterations)
+        if relaxed and flag == _DAQP_OPTIMAL and checked.terminal_ok:
+            return self._accept("qp_relaxed", "solved", None, checked, target, gamma, iterations)
+        status = RELAXED_STATUS if checked.terminal_ok else BOTH_RELAXED_STATUS
+        return self._accept("qp_relaxed", status, "state_limits", checked, target, gamma,
+                            iterations)
+
+    def rollout(self, x0: np.ndarray, u_plan_n: np.ndarray, target: Target) -> np.ndarray:
+        """States (N+1, 8) from ``x0`` under the inputs ``u_plan_n`` (N, 2), N, by the linear model."""
+        e0_v = self._e0_v
+        e0_v[:N_STATES] = x0 - target.x_ref
+        e0_v[N_STATES:] = (u_plan_n - target.u_ref).ravel()
+        e_all = self._verify[:self._n_e] @ e0_v
+        return e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
+
+    def _solve_qp(self, qp: daqp.Model, sense: np.ndarray, start_s: float,
+                  time_limit_s: float | None) -> tuple[int, np.ndarray, int]:
+        """One cold-started DAQP solve with the current vectors: exit flag, v, iterations."""
+        if time_limit_s is None:
+            limit_s = 0.0  # DAQP: no limit
+        else:
+            limit_s = time_limit_s - (self._timer() - start_s)
+            if limit_s <= 0.0:
+                return _DAQP_TIME_LIMIT, self._qp_f, 0
+        if self._qp_time_limit[qp] != limit_s:
+            qp.settings = {"time_limit": limit_s}
+            self._qp_time_limit[qp] = limit_s
+        qp.update(f=self._qp_f, bupper=self._qp_upper, blower=self._qp_lower, sense=sense)
+        v, _, flag, info = qp.solve()
+        return int(flag), v, int(info["iterations"])
+
+    def _terminal_socp(self, e0: np.ndarray, gamma: float, terminal_bound: float, target: Target,
+                       start_s: float, time_limit_s: float | None, iterations: int,
+                       e_all: np.ndarray, v_all: np.ndarray) -> MpcSolution:
+        """Path 3, when the QP optimum leaves the terminal ellipsoid."""
         remaining_s = None if time_limit_s is None else time_limit_s - (self._timer() - start_s)
-        solution = self._solve_socp(gamma, remaining_s)
-        iterations = int(solution.iterations)
+        if remaining_s is not None and remaining_s <= 0.0:
+            return self._unusable("time_limit_reached", e_all, v_all, target, iterations)
+        solution = self._solve_socp(e0, gamma, remaining_s)
+        iterations += int(solution.iterations)
         if solution.status not in _CLARABEL_OK:
             return self._unusable(f"socp_{solution.status}", e_all, v_all, target, iterations)
-        checked = self._check(np.asarray(solution.x)[n_e:], e0, terminal_bound)
-        if isinstance(checked, str):
-            return self._unusable(f"socp_{checked}", e_all, v_all, target, iterations)
-        e_s, v_s, cost = checked
-        active = self._terminal_value(e_s[-n:]) >= gamma * (1.0 - _ACTIVE_REL) - TERMINAL_ABS_FLOOR
-        return self._accept("socp", "solved", e_s, v_s, target, active, iterations, cost)
+        checked = self._check(np.asarray(solution.x)[self._n_e:], e0, terminal_bound)
+        if isinstance(checked, str) or not checked.state_ok or not checked.terminal_ok:
+            reason = checked if isinstance(checked, str) else (
+                "state_limit_violated" if not checked.state_ok else "outside_terminal_set")
+            return self._unusable(f"socp_{reason}", e_all, v_all, target, iterations)
+        return self._accept("socp", "solved", None, checked, target, gamma, iterations)
 
     def _terminal_value(self, e_n: np.ndarray) -> float:
         r = self._terminal.p_sqrt_t @ e_n
         return float(r @ r)
 
-    def _check(self, v: np.ndarray, e0: np.ndarray,
-               terminal_bound: float) -> tuple[np.ndarray, np.ndarray, float] | str:
-        """Clip the inputs, re-roll the states exactly and check every limit."""
+    def _check(self, v: np.ndarray, e0: np.ndarray, terminal_bound: float) -> _Checked | str:
+        """Clip the inputs to their limits, re-roll the states exactly and check the state
+        rows and the terminal set; a string names a solution that cannot be used."""
         if not np.all(np.isfinite(v)):
             return "non_finite_solution"
         n, m, horizon, n_h = N_STATES, N_INPUTS, self.horizon, self._n_h
@@ -254,49 +373,62 @@ class MpcSolver:
         y = self._verify @ e0_v
         e_all = y[:self._n_e]
         rows = y[self._n_e:].reshape(horizon, n_h + m)[:, :n_h]
-        if not np.all(np.abs(rows - self._centre[:n_h]) <= self._half_width[:n_h] + STATE_TOLERANCE):
-            return "state_limit_violated"
+        state_ok = bool(np.all(np.abs(rows - self._centre[:n_h])
+                               <= self._half_width[:n_h] + STATE_TOLERANCE))
         e_n = e_all[-n:]
         terminal = self._terminal_value(e_n)
-        if terminal > terminal_bound:
-            return "outside_terminal_set"
         v_clipped = e0_v[n:].copy()
         e_stages = e_all[:-n]
         cost = 0.5 * (float(self._q_weights @ (e_stages * e_stages))
-                      + float(self._r_weights @ (v_clipped * v_clipped))
-                      + float(e_n @ self._terminal.p @ e_n))
-        return e_all, v_clipped, cost
+                      + float(self._r_weights @ (v_clipped * v_clipped)) + terminal)
+        return _Checked(e_all, v_clipped, cost, terminal, state_ok, terminal <= terminal_bound)
 
-    def _accept(self, source: str, status: str, e_all: np.ndarray, v_all: np.ndarray,
-                target: Target, terminal_active: bool, iterations: int, cost: float) -> MpcSolution:
+    def _accept(self, source: str, status: str, relaxed: str | None, checked: _Checked,
+                target: Target, gamma: float, iterations: int) -> MpcSolution:
+        x_plan = checked.e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
+        u_plan = checked.v.reshape(self.horizon, N_INPUTS) + target.u_ref
+        active = checked.terminal >= gamma * (1.0 - _ACTIVE_REL) - TERMINAL_ABS_FLOOR
+        return MpcSolution(True, source, status, relaxed, x_plan, u_plan, bool(active),
+                           iterations, checked.cost)
+
+    def _accept_lqr(self, e_all: np.ndarray, v_all: np.ndarray, target: Target,
+                    cost: float) -> MpcSolution:
         x_plan = e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
         u_plan = v_all.reshape(self.horizon, N_INPUTS) + target.u_ref
-        return MpcSolution(True, source, status, x_plan, u_plan, terminal_active, iterations, cost)
+        return MpcSolution(True, "lqr_unconstrained", "solved", None, x_plan, u_plan, False, 0, cost)
 
     def _unusable(self, status: str, e_all: np.ndarray, v_all: np.ndarray, target: Target,
                   iterations: int) -> MpcSolution:
         x_plan = e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
         u_plan = v_all.reshape(self.horizon, N_INPUTS) + target.u_ref
-        return MpcSolution(False, "", status, x_plan, u_plan, False, iterations, float("nan"))
+        return MpcSolution(False, "", status, None, x_plan, u_plan, False, iterations, float("nan"))
 
-    def _solve_socp(self, gamma: float, time_limit_s: float | None) -> clarabel.DefaultSolution:
-        b, n_e = self._b, self._n_e
-        eq, up, down = self._b_rows
-        b[eq] = self._lo[:n_e]
-        b[up] = self._hi[n_e:]
-        np.negative(self._lo[n_e:], out=b[down])
-        b[down.stop] = np.sqrt(gamma)
+    def _solve_socp(self, e0: np.ndarray, gamma: float,
+                    time_limit_s: float | None) -> clarabel.DefaultSolution:
+        n, n_e, n_h, horizon = N_STATES, self._n_e, self._n_h, self.horizon
+        b = self._b
+        b[:n_e] = 0.0
+        b[:n] = e0
+        centre, half = self._centre, self._half_width
+        n_box = horizon * (n_h + N_INPUTS)
+        b[n_e:n_e + n_box] = np.concatenate([np.tile(centre[:n_h] + half[:n_h], horizon),
+                                             np.tile(centre[n_h:] + half[n_h:], horizon)])
+        b[n_e + n_box:n_e + 2 * n_box] = np.concatenate([np.tile(half[:n_h] - centre[:n_h], horizon),
+                                                         np.tile(half[n_h:] - centre[n_h:], horizon)])
+        b[n_e + 2 * n_box] = np.sqrt(gamma)
         limit_s = float("inf") if time_limit_s is None else time_limit_s
-        if self._socp is None:
+        self._socp.update(b=b)
+        if self._socp_settings.time_limit != limit_s:
             self._socp_settings.time_limit = limit_s
-            self._socp = clarabel.DefaultSolver(self._socp_p, np.zeros(n_e + self._n_v), self._socp_a,
-                                                b, self._socp_cones, self._socp_settings)
-        else:
-            self._socp.update(b=b)
-            if self._socp_settings.time_limit != limit_s:
-                self._socp_settings.time_limit = limit_s
-                self._socp.update(settings=self._socp_settings)
+            self._socp.update(settings=self._socp_settings)
         return self._socp.solve()
+
+
+def _qp_status(flag: int, prefix: str) -> str:
+    """Status text of an unusable DAQP exit ``flag``, e.g. ``qp_iteration_limit``."""
+    if flag == _DAQP_TIME_LIMIT:
+        return "time_limit_reached"
+    return f"{prefix}_{'infeasible' if flag == _DAQP_INFEASIBLE else _DAQP_FAILURES.get(flag, flag)}"
 
 
 def _powers(a: np.ndarray, horizon: int) -> np.ndarray:

@@ -39,9 +39,23 @@ def _fly(step, x0, seconds, params=TRUTH, force=(0.0, 0.0)):
 def test_step_to_5_5_within_5_cm_by_5_s_and_angles_kept() -> None:
     ctl = Controller(TRUTH, CFG)
     assert ctl.set_reference((5.0, 5.0)).accepted
-    samples, worst_psi, worst_rel = _fly(lambda x: ctl.step(x).u_n, np.zeros(8), 5.0)
-    assert np.linalg.norm(samples[-1][:2] - [5.0, 5.0]) < 0.05
+    samples, worst_psi, worst_rel = _fly(lambda x: ctl.step(x).u_n, np.zeros(8), 10.0)
+    within = np.linalg.norm(samples[:, :2] - [5.0, 5.0], axis=1) < 0.05
+    first = int(np.argmax(within))
+    assert within[first] and first * CFG.dt_s <= 5.0 and np.all(within[first:])
     assert worst_psi <= math.pi / 6 and worst_rel <= math.pi / 6
+
+
+def test_swung_load_is_flown_back_with_the_relaxed_qp() -> None:
+    ctl = Controller(TRUTH, CFG)
+    x = np.zeros(8)
+    x[3] = -0.9  # psi - theta = 0.9 rad, over the pi/6 limit
+    result = ctl.step(x)
+    assert result.source is Source.QP_RELAXED and result.fallback == "relaxed_state_limits"
+    assert np.all(np.isfinite(result.u_n)) and np.all(np.abs(result.u_n) <= CFG.input_limit_n)
+    samples, _, _ = _fly(lambda s: ctl.step(s).u_n, x, 10.0)
+    assert np.all(np.abs(samples[-20:, 2] - samples[-20:, 3]) <= math.pi / 6)
+    assert np.linalg.norm(samples[-1][:2]) < 0.05
 
 
 def test_offset_free_under_force_and_mass_mismatch() -> None:
@@ -95,6 +109,11 @@ def test_zero_time_limit_falls_back_within_limits() -> None:
     result = ctl.step(x, time_limit_s=0.0)
     assert result.source is Source.LQR_FALLBACK and result.fallback == "time_limit_reached"
     assert np.all(np.abs(result.u_n) <= CFG.input_limit_n)
+    # the published plan is the model's prediction under the held input, not x repeated
+    m = ctl.model
+    np.testing.assert_allclose(result.x_plan[0], x)
+    np.testing.assert_allclose(result.x_plan[1], m.ad @ x + m.bd @ result.u_n + m.cd + result.d_hat,
+                               atol=1e-9)
     good = ctl.step(x)
     assert good.fallback is None
     again = ctl.step(x, time_limit_s=0.0)

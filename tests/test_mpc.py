@@ -22,6 +22,7 @@ def _setup(horizon: int = 40):
 
 
 CFG, MODEL, TERMINAL, MPC, SELECTOR = _setup()
+LIMITS = constraint_set(CFG)
 Q, R = np.diag(CFG.q_diag), np.diag(CFG.r_diag)
 
 
@@ -31,9 +32,14 @@ def test_inactive_constraints_give_the_lqr_law(closed_form: bool) -> None:
     gamma = TERMINAL.gamma(target.x_ref, target.u_ref)
     x0 = target.x_ref + np.array([0.3, -0.2, 0.02, -0.01, 0.1, 0.0, 0.0, 0.05])
     sol = MPC.solve(x0, target, gamma, closed_form=closed_form)
-    assert sol.usable and sol.source == ("lqr_unconstrained" if closed_form else "socp")
+    assert sol.usable and sol.source == ("lqr_unconstrained" if closed_form else "qp")
     lqr = target.u_ref - TERMINAL.k @ (x0 - target.x_ref)
-    np.testing.assert_allclose(sol.u_plan_n[0], lqr, atol=1e-6 if not closed_form else 1e-12)
+    np.testing.assert_allclose(sol.u_plan_n[0], lqr, atol=1e-9)
+
+
+def _state_rows_active(x_plan: np.ndarray) -> bool:
+    rows = np.abs(x_plan[1:] @ LIMITS.h.T)
+    return bool(np.any(rows >= LIMITS.h_limit - 1e-6))
 
 
 def _random_states(rng: np.random.Generator, count: int) -> list[np.ndarray]:
@@ -43,7 +49,7 @@ def _random_states(rng: np.random.Generator, count: int) -> list[np.ndarray]:
 
 def test_agrees_with_cvxpy_on_random_states() -> None:
     rng = np.random.default_rng(11)
-    compared = constrained = 0
+    compared = constrained = state_active = 0
     for x0 in _random_states(rng, 120):
         target = SELECTOR.solve(tuple(rng.uniform(-8, 8, 2)), np.zeros(8)).target
         gamma = TERMINAL.gamma(target.x_ref, target.u_ref)
@@ -51,17 +57,18 @@ def test_agrees_with_cvxpy_on_random_states() -> None:
         oracle = mpc_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
                             Q, R, TERMINAL.p, gamma, CFG.horizon)
         if oracle is None:
-            assert not sol.usable
+            assert not sol.usable or sol.source == "qp_relaxed", sol.source
             continue
-        assert sol.usable, sol.status
+        assert sol.usable and sol.source != "qp_relaxed", sol.status
         u0, cost, _ = oracle
-        np.testing.assert_allclose(sol.u_plan_n[0], u0, atol=2e-3)
-        assert sol.cost == pytest.approx(cost, rel=1e-5)
+        np.testing.assert_allclose(sol.u_plan_n[0], u0, atol=1e-5)
+        assert sol.cost == pytest.approx(cost, rel=1e-6)
         compared += 1
-        constrained += sol.source == "socp"
-        if compared >= 50 and constrained >= 10:
+        constrained += sol.source == "qp"
+        state_active += sol.source == "qp" and _state_rows_active(sol.x_plan)
+        if compared >= 50 and constrained >= 10 and state_active >= 5:
             break
-    assert compared >= 50 and constrained >= 10
+    assert compared >= 50 and constrained >= 10 and state_active >= 5
 
 
 def test_active_terminal_set_at_short_horizon() -> None:
@@ -82,7 +89,7 @@ def test_active_terminal_set_at_short_horizon() -> None:
         np.testing.assert_allclose(sol.u_plan_n[0], oracle[0], atol=2e-3)
         e_n = sol.x_plan[-1] - target.x_ref
         assert e_n @ terminal.p @ e_n <= gamma * (1 + 1e-6) + 1e-9
-        active += sol.terminal_active
+        active += sol.terminal_active and sol.source == "socp"
     assert active >= 1
 
 
@@ -92,3 +99,43 @@ def test_zero_time_limit_leaves_only_the_closed_form() -> None:
     x0[:2] = -9.0
     sol = MPC.solve(x0, target, TERMINAL.gamma(target.x_ref, target.u_ref), time_limit_s=0.0)
     assert not sol.usable and sol.status == "time_limit_reached"
+
+
+def _pendulum_swung(angle_rad: float) -> tuple[np.ndarray, object, float]:
+    target = SELECTOR.solve((0.0, 0.0), np.zeros(8)).target
+    x0 = target.x_ref.copy()
+    x0[3] = -angle_rad  # psi - theta = angle_rad, over the pi/6 limit
+    return x0, target, TERMINAL.gamma(target.x_ref, target.u_ref)
+
+
+def test_infeasible_start_applies_the_state_relaxed_qp() -> None:
+    x0, target, gamma = _pendulum_swung(0.9)
+    assert mpc_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
+                      Q, R, TERMINAL.p, gamma, CFG.horizon) is None
+    sol = MPC.solve(x0, target, gamma)
+    assert sol.usable and sol.source == "qp_relaxed" and sol.relaxed == "state_limits"
+    assert sol.status.startswith("infeasible: state limits")
+    assert np.all(np.isfinite(sol.u_plan_n)) and np.all(np.abs(sol.u_plan_n) <= CFG.input_limit_n)
+    np.testing.assert_allclose(sol.x_plan, MPC.rollout(x0, sol.u_plan_n, target), atol=1e-9)
+
+
+def test_relaxed_qp_equals_the_hard_one_when_that_is_feasible() -> None:
+    rng = np.random.default_rng(5)
+    compared = 0
+    for x0 in _random_states(rng, 40):
+        target = SELECTOR.solve(tuple(rng.uniform(-8, 8, 2)), np.zeros(8)).target
+        gamma = TERMINAL.gamma(target.x_ref, target.u_ref)
+        hard = MPC.solve(x0, target, gamma, closed_form=False)
+        if hard.source != "qp":
+            continue
+        oracle = mpc_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
+                            Q, R, TERMINAL.p, gamma, CFG.horizon)
+        sol = MPC.solve(x0, target, gamma, relaxed=True)
+        assert sol.source == "qp_relaxed" and sol.status == "solved" and sol.relaxed is None
+        np.testing.assert_allclose(sol.u_plan_n, hard.u_plan_n, atol=1e-9)
+        np.testing.assert_allclose(sol.u_plan_n[0], oracle[0], atol=1e-5)
+        assert sol.cost == pytest.approx(oracle[1], rel=1e-6)
+        compared += 1
+        if compared >= 5:
+            break
+    assert compared >= 5
