@@ -1,7 +1,11 @@
 """Full controller cycle vs a per-step cvxpy rebuild (as the paper's code does), closed loop.
 
-Usage: ``python benchmarks/controller_step.py [--json PATH]``. Two flights on the nonlinear
-model, 150 cycles each: nominal (rest at (0, 0) to (5, 5)) and stress (rest at (-9, -9)).
+Usage: ``python benchmarks/controller_step.py [--json PATH] [--repeats N]``. Two flights on
+the nonlinear model, 150 cycles each: nominal (rest at (0, 0) to (5, 5)) and stress (rest at
+(-9, -9)). Each repeat flies every scenario twice over the same (deterministic) closed loop:
+once timing the controller alone (``ours``), once solving the baseline right before each
+step (``baseline``, and ``ours_interleaved``: our cycle measured right after it).
+Reported times are medians over the repeats of each statistic.
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ import argparse
 import json
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import cvxpy as cp
@@ -24,14 +29,18 @@ from autopilot.params import ControllerConfig, VehicleParams  # noqa: E402
 from vehicle_sim.dynamics import simulate  # noqa: E402
 
 STEPS = 150
+SUBSTEPS = 10  # truth sampled every 10 ms for the largest |psi - theta|
+REFERENCE_M = (5.0, 5.0)
+SCENARIOS = {"nominal": (0.0, 0.0), "stress": (-9.0, -9.0)}
 
 
 def _baseline(ctl: Controller, x0: np.ndarray) -> float:
-    """Build and solve the MPC as one cvxpy problem (Clarabel), as the paper's code does; s."""
+    """Build and solve the MPC from ``x0`` (with the controller's target, ``d_hat`` and gamma
+    before its step) as one cvxpy problem (Clarabel), as the paper's code does; s."""
     t0 = time.perf_counter()
-    m = ctl._model  # noqa: SLF001  (benchmark reuses the matrices, not the solver)
+    m, cfg = ctl.model, ctl.config
     x_ref, u_ref = ctl.target
-    cfg, n = ctl._config, ctl._config.horizon  # noqa: SLF001
+    n = cfg.horizon
     x = cp.Variable((n + 1, 8))
     u = cp.Variable((n, 2))
     q, r = np.diag(cfg.q_diag), np.diag(cfg.r_diag)
@@ -44,7 +53,7 @@ def _baseline(ctl: Controller, x0: np.ndarray) -> float:
                  cp.abs(x[k + 1, [0, 1, 3, 4, 5, 6, 7]]) <= cfg.state_limit,
                  cp.abs(u[k]) <= cfg.input_limit_n]
         cost += 0.5 * (cp.quad_form(x[k] - x_ref, q) + cp.quad_form(u[k] - u_ref, r))
-    p = ctl._terminal.p  # noqa: SLF001
+    p = ctl.terminal.p
     cost += 0.5 * cp.quad_form(x[n] - x_ref, p)
     cons.append(cp.quad_form(x[n] - x_ref, p) <= ctl.gamma)
     cp.Problem(cp.Minimize(cost), cons).solve(solver=cp.CLARABEL)
@@ -56,48 +65,89 @@ def _stats(times_s: list[float]) -> dict[str, float]:
     return {f"p{q}_ms": float(np.percentile(ms, q)) for q in (50, 95, 99)} | {"max_ms": float(ms.max())}
 
 
-def run(start: tuple[float, float]) -> dict:
+def fly(start: tuple[float, float], with_baseline: bool) -> dict:
+    """One closed-loop flight; times in s per cycle and the flight's outcome."""
     params = VehicleParams()
     ctl = Controller(params, ControllerConfig())
-    ctl.set_reference((5.0, 5.0))
+    ctl.set_reference(REFERENCE_M)
     x = np.zeros(8)
     x[:2] = start
-    ours, base, settle_s = [], [], None
+    ours, base, states = [], [], []
+    sources: Counter[str] = Counter()
+    settle_s = None
     terminal_steps = fallbacks = 0
+    worst_rel = abs(x[2] - x[3])
     for k in range(STEPS):
-        base.append(_baseline(ctl, x))
+        states.append(x.copy())
+        if with_baseline:
+            base.append(_baseline(ctl, x))
         result = ctl.step(x)
         ours.append(result.total_s)
+        sources[result.source.value] += 1
         terminal_steps += result.terminal_active
         fallbacks += result.fallback is not None
-        x = simulate(x, result.u_n, params, 0.1)
-        err = float(np.linalg.norm(x[:2] - 5.0))
+        for _ in range(SUBSTEPS):
+            x = simulate(x, result.u_n, params, ctl.config.dt_s / SUBSTEPS)
+            worst_rel = max(worst_rel, abs(x[2] - x[3]))
+        err = float(np.linalg.norm(x[:2] - np.array(REFERENCE_M)))
         if err < 0.05 and settle_s is None:
-            settle_s = (k + 1) * 0.1
+            settle_s = round((k + 1) * ctl.config.dt_s, 6)
         elif err >= 0.05:
             settle_s = None
-    o, b = _stats(ours), _stats(base)
-    return {"ours": o, "baseline": b, "ratio_p50": b["p50_ms"] / o["p50_ms"],
-            "ratio_p99": b["p99_ms"] / o["p99_ms"], "terminal_active_steps": terminal_steps,
+    return {"ours": ours, "baseline": base, "states": np.array(states),
+            "sources": dict(sources), "terminal_active_steps": terminal_steps,
             "fallbacks": fallbacks, "settle_s": settle_s,
-            "final_error_m": float(np.linalg.norm(x[:2] - 5.0))}
+            "max_abs_psi_minus_theta_rad": float(worst_rel),
+            "final_error_m": float(np.linalg.norm(x[:2] - np.array(REFERENCE_M)))}
+
+
+def _median_stats(runs: list[list[float]]) -> dict[str, float]:
+    per_run = [_stats(r) for r in runs]
+    return {key: float(np.median([s[key] for s in per_run])) for key in per_run[0]}
+
+
+def run(start: tuple[float, float], repeats: int) -> dict:
+    """Median figures of one scenario over ``repeats`` pairs of flights."""
+    alone, interleaved = [], []
+    for _ in range(repeats):
+        alone.append(fly(start, with_baseline=False))
+        interleaved.append(fly(start, with_baseline=True))
+        if not np.array_equal(alone[-1]["states"], interleaved[-1]["states"]):
+            raise RuntimeError("the closed loop differs between the two passes")
+    o = _median_stats([r["ours"] for r in alone])
+    oi = _median_stats([r["ours"] for r in interleaved])
+    b = _median_stats([r["baseline"] for r in interleaved])
+    first = alone[0]
+    return {"ours": o, "ours_interleaved": oi, "baseline": b,
+            "ratio_p50": b["p50_ms"] / o["p50_ms"], "ratio_p99": b["p99_ms"] / o["p99_ms"],
+            "terminal_active_steps": first["terminal_active_steps"],
+            "fallbacks": first["fallbacks"], "sources": first["sources"],
+            "max_abs_psi_minus_theta_rad": first["max_abs_psi_minus_theta_rad"],
+            "settle_s": first["settle_s"], "final_error_m": first["final_error_m"]}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", type=Path, help="write the figures to this file")
+    parser.add_argument("--repeats", type=int, default=3, help="flights per scenario and pass")
     args = parser.parse_args(argv)
-    report = {"nominal": run((0.0, 0.0)), "stress": run((-9.0, -9.0))}
-    table = Table(title="controller cycle, ms (150 closed-loop steps each)")
-    for col in ("scenario", "ours p50", "ours p99", "ours max", "base p50", "base p99",
-                "ratio p99", "fallbacks", "settle s", "final err m"):
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
+    report = {name: run(start, args.repeats) for name, start in SCENARIOS.items()}
+    table = Table(title=f"controller cycle, ms ({STEPS} closed-loop steps, median of {args.repeats})")
+    for col in ("scenario", "ours p50", "ours p99", "ours max", "interl. p99", "base p50",
+                "base p99", "ratio p99", "fallbacks", "max |psi-theta|", "settle s", "final err m"):
         table.add_column(col)
     for name, r in report.items():
         table.add_row(name, f"{r['ours']['p50_ms']:.3f}", f"{r['ours']['p99_ms']:.3f}",
-                      f"{r['ours']['max_ms']:.3f}", f"{r['baseline']['p50_ms']:.1f}",
-                      f"{r['baseline']['p99_ms']:.1f}", f"{r['ratio_p99']:.0f}",
-                      str(r["fallbacks"]), str(r["settle_s"]), f"{r['final_error_m']:.4f}")
+                      f"{r['ours']['max_ms']:.3f}", f"{r['ours_interleaved']['p99_ms']:.3f}",
+                      f"{r['baseline']['p50_ms']:.1f}", f"{r['baseline']['p99_ms']:.1f}",
+                      f"{r['ratio_p99']:.0f}", str(r["fallbacks"]),
+                      f"{r['max_abs_psi_minus_theta_rad']:.3f}", str(r["settle_s"]),
+                      f"{r['final_error_m']:.4f}")
     Console().print(table)
+    for name, r in report.items():
+        Console().print(f"{name} sources: {r['sources']}")
     if args.json:
         args.json.write_text(json.dumps(report, indent=2))
     return 0
