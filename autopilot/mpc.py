@@ -8,46 +8,73 @@ satisfies the offset-free steady-state equations, so ``e+ = Ad e + Bd v`` exactl
          |H (x_ref + e_k)| <= h_limit  (k = 1..N),  |u_ref + v_k| <= u_limit_n,
          e_N'P e_N <= gamma
 
-The cost has no linear term, so a cycle changes only the constraint bounds. Two paths:
+Paths, tried in order:
 
 1. ``lqr_unconstrained``: the unconstrained optimum with terminal cost ``P`` is the LQR law
-   at every stage, ``e_k = (Ad - Bd K)^k e_0``. One product with a precomputed stacked
-   matrix gives the whole plan and every constrained quantity; if all limits and the
-   ellipsoid hold, it is the constrained optimum (exactly, by convexity).
-2. ``socp``: the sparse problem (states and inputs as variables) with the ellipsoid as the
-   second-order cone ``|L'e_N| <= sqrt(gamma)`` (``P = L L'``), solved by Clarabel's
-   interior-point method. The solver is built once; a cycle updates the vector ``b``.
+   at every stage, ``e_k = (Ad - Bd K)^k e_0``. One product with a precomputed matrix gives
+   the plan and every constrained quantity; if all limits and the ellipsoid hold, it is the
+   constrained optimum (exactly, by convexity).
+2. ``qp``: the condensed QP in ``V = [v_0 .. v_{N-1}]`` (2N variables): with
+   ``[e_1 .. e_N] = Phi e0 + Gamma V``, cost ``0.5 V'H V + (F e0)'V``, the input limits as
+   simple bounds and the 9 state rows of each stage as ``S V`` within bounds that move with
+   ``e0`` and ``x_ref``. ``H``, ``F``, ``S`` are built once; a cycle is one product with
+   ``[F; S_free]`` and one call of DAQP (dual active set, exact to machine precision). If
+   the optimum also meets the ellipsoid it is the optimum of the full problem.
+3. ``socp``: otherwise the ellipsoid binds: the sparse problem with the second-order cone
+   ``|L'e_N| <= sqrt(gamma)`` (``P = L L'``), solved by Clarabel (built once, a cycle
+   updates ``b``).
+4. ``qp_relaxed``, when the problem is infeasible from ``x0`` (the nonlinear truth has left
+   what the linear model can recover within the limits):
 
-Every solution of path 2 is verified before use: status solved (or almost solved),
-finite, inputs clipped to the limits, states re-rolled exactly from the clipped inputs,
-every state row within ``STATE_TOLERANCE`` of its limit, and the terminal point within
-``e_N'P e_N <= gamma (1 + TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR``. A solution that
-fails is reported as unusable, never applied.
+   * hard QP infeasible: the same QP with the state rows soft (DAQP sense 8; price
+     ``RELAXED_ROW_WEIGHT`` per unit of violation, an exact L1 penalty, plus DAQP's default
+     quadratic ``1e6``); input limits stay hard; ``relaxed = "state_limits"``.
+   * QP feasible but the SOCP primal infeasible (the ellipsoid is out of reach within the
+     limits): the hard QP solution, every limit met; ``relaxed = "terminal_set"``.
 
-Design choice, measured on this 2-core machine over the 24 constrained cycles of the
-stress flight (rest at (-9, -9) to (5, 5), N = 40; the other 126 take path 1 in
-~0.03 ms):
+Every applied solution of paths 2-4 is verified: solver status optimal, finite, inputs
+clipped to the limits, states re-rolled exactly from the clipped inputs, every state row
+within ``STATE_TOLERANCE`` of its limit and ``e_N'P e_N <= gamma (1 +
+TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR``, except the one check a ``qp_relaxed``
+solution names as relaxed. A solution that fails is reported as unusable, never applied.
 
-=====================================================  =======  =======  ==========
-iterative path (per constrained cycle)                  p50 ms   max ms   unusable
-=====================================================  =======  =======  ==========
-OSQP 1.1.3 sparse QP, eps 1e-3, polish, warm start        1.6      5.8     13 / 24
-OSQP 1.1.3 sparse QP, eps 1e-4, polish, warm start        4.3     21.9      4 / 24
-Clarabel 0.11 SOCP (ellipsoid included), default tol      3.3      4.8      0 / 24
-=====================================================  =======  =======  ==========
+The time limit (s) is shared by the DAQP solves (DAQP's ``time_limit``, which it checks
+every 32 iterations) and the conic solve; the closed-form path 1 always runs.
 
-OSQP needs hundreds of ADMM iterations on this problem (the terminal weight ``P`` is
-large against ``R``), and at a tolerance that converges quickly its solutions break the
-state limits by more than ``STATE_TOLERANCE`` once re-rolled. The interior-point solve
-takes about 11 iterations, is accurate to ~1e-8 and includes the cone, so one solver
-covers both the QP and the SOCP case.
+Design choice, measured on this 2-core machine on the stress flight (rest at (-9, -9) to
+(5, 5), N = 40, 150 cycles on the nonlinear model; ``benchmarks/controller_step.py``,
+controller timed alone, median of 3 runs):
 
-Full cycle (``python benchmarks/controller_step.py``, interleaved with the cvxpy baseline,
-one run): nominal p50 0.43 ms, p99 0.67 ms (all closed form, baseline p99 364 ms); stress
-p50 0.43 ms, p99 5.1 ms, 30 of 150 cycles fall back because the nonlinear plant leaves
-the linear model's feasible set (the stress bar of 2 ms p99 is not met).
+=========================================  =======  ========  ==========  ===========  ======
+constrained path                           p99 ms   fallback  max |psi -  settle s     QP
+                                                    cycles    theta| rad  (5 cm)       iters
+=========================================  =======  ========  ==========  ===========  ======
+Clarabel SOCP, else previous plan            5.1      30        1.17        8.9         ~11
+DAQP QP + SOCP, relax states only            5.2      29        1.17        8.5         <= 46
+DAQP QP + SOCP, relax states and terminal    6.0       2        0.44        7.2         <= 46
+=========================================  =======  ========  ==========  ===========  ======
 
-The time limit (s) bounds the conic solve; the closed-form path 1 always runs.
+(OSQP 1.1.3 was measured before and rejected: at eps 1e-3 its re-rolled solutions broke
+the state limits in 13 of 24 constrained cycles, at 1e-4 it needed up to 21.9 ms.) Once
+the truth swings further than the model allows, every plan that insists on the terminal
+set is infeasible, the previous plan runs open loop and the swing grows to 1.17 rad for
+~17 cycles; relaxing only what is infeasible keeps |psi - theta| within its pi/6 limit
+throughout. The terminal set is out of reach in 2 cycles (2 and 6): Clarabel needs 4-9 ms to
+prove that, and those two cycles set the p99. All other constrained cycles take 0.2-0.4 ms.
+
+DAQP warm start, linear-model loop over the same flight (total / largest iterations): cold
+start 244 / 40, the previous working set (DAQP's default on ``update``) 304 / 46, the
+previous working set shifted one stage 292 / 44; cold start is used (and makes every
+solve independent of history). Soft-row price, state-relaxed QP against the hard QP on the
+feasible cycles: 1e2 differs by 1.8e-4 N, 1e3 by 3.5e-4 N, 1e5 by 1e-13 N (the state-row
+multipliers exceed 1e3), so 1e5; it is solved only when the hard QP is infeasible.
+
+Full cycle (median of 3): nominal p50 0.078 ms, p99 0.20 ms (all closed form; baseline
+cvxpy rebuild p99 413 ms, ratio 2075); stress p50 0.082 ms, p99 6.0 ms (ratio 64).
+Timed right after the baseline solve instead, our cycle takes p50 0.42 ms: the cvxpy build
+evicts our matrices and code from the caches (touching a 64 MB array before each step
+gives 0.28 ms; disabling the garbage collector changes nothing), which is nearer what a
+loop that shares its core sees.
 """
 
 from __future__ import annotations
@@ -387,7 +414,8 @@ class MpcSolver:
                 target: Target, gamma: float, iterations: int) -> MpcSolution:
         x_plan = checked.e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
         u_plan = checked.v.reshape(self.horizon, N_INPUTS) + target.u_ref
-        active = checked.terminal >= gamma * (1.0 - _ACTIVE_REL) - TERMINAL_ABS_FLOOR
+        active = checked.terminal_ok and (
+            checked.terminal >= gamma * (1.0 - _ACTIVE_REL) - TERMINAL_ABS_FLOOR)
         return MpcSolution(True, source, status, relaxed, x_plan, u_plan, bool(active),
                            iterations, checked.cost)
 
