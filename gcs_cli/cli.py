@@ -10,6 +10,8 @@ Commands (vehicle instance ``i`` = ``--instance``, default 0)::
     gcs param set N V   set parameter N to V; a refusal prints the autopilot's reason
     gcs monitor         live Zenoh telemetry: state, target, d_hat, solve time, misses, who is alive
     gcs timing          the deadline report from Zenoh, or --file REPORT.json (autopilot --report)
+    gcs plot LOG        PNG figures of a flight log (autopilot --flight-log) into --out DIR
+    gcs animate LOG OUT an animation of a flight log, OUT.gif (or .mp4 when ffmpeg exists)
 
 MAVLink commands (goto, hold, status, param) take ``--link ENDPOINT`` (default
 ``udpout:127.0.0.1:18570+i``, the autopilot's ground-station server), ``--system-id``
@@ -26,8 +28,9 @@ setpoint stream; the autopilot then falls back to HOLD at its last accepted targ
 Exit codes (:class:`gcs_cli.exit_codes.ExitCode`):
 
 ===  ==================================================================================
-0    done: arrived, mode set, parameter set, report shown; ``monitor`` after Ctrl-C too
-2    usage: bad flags, arguments, files or endpoints
+0    done: arrived, mode set, parameter set, report shown, figures written; ``monitor``
+     after Ctrl-C too
+2    usage: bad flags, arguments, files (a missing or malformed flight log) or endpoints
 3    refused by the autopilot (its STATUSTEXT reason is printed)
 4    timed out: no arrival within ``--timeout``, no COMMAND_ACK / PARAM_VALUE after
      retries, status or parameter list incomplete, no timing report within ``--wait``
@@ -55,7 +58,7 @@ from rich.console import Console
 from autopilot import ports
 from autopilot.telemetry import default_endpoint
 from autopilot.transport import EndpointError
-from gcs_cli import goto, hold, monitor, params, status, timing
+from gcs_cli import animate, goto, hold, monitor, params, plot, status, timing
 from gcs_cli.exit_codes import ExitCode, GcsError, UsageError
 from gcs_cli.link import VehicleLink
 from gcs_cli.zenoh_link import open_telemetry
@@ -154,6 +157,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait", type=_positive, default=3.0, metavar="S",
                    help="wait at most S s for a report on Zenoh (default 3)")
     p.add_argument("--json", action="store_true", help="print JSON")
+
+    p = sub.add_parser("plot", help="PNG figures of a flight log")
+    p.add_argument("log", type=Path, metavar="LOG", help="flight log (autopilot --flight-log)")
+    p.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
+                   help="folder for the PNG files (default: the current folder)")
+
+    p = sub.add_parser("animate", help="an animation of a flight log")
+    p.add_argument("log", type=Path, metavar="LOG", help="flight log (autopilot --flight-log)")
+    p.add_argument("out", type=Path, metavar="OUT", help="output file, .gif (or .mp4 when ffmpeg exists)")
+    p.add_argument("--fps", type=_positive, default=10.0, metavar="FPS",
+                   help="frames per simulated second, played in real time (default 10)")
     return parser
 
 
@@ -167,6 +181,14 @@ def _system_id(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> None:
+    if args.command == "plot":
+        for path in plot.plot_flight(plot.load_flight(args.log), args.out):
+            console.print(str(path), soft_wrap=True, markup=False)
+        return
+    if args.command == "animate":
+        frames = animate.animate_flight(plot.load_flight(args.log), args.out, args.fps)
+        console.print(f"{args.out} ({frames} frames at {args.fps:g} fps)", soft_wrap=True, markup=False)
+        return
     system_id = _system_id(args)
     if args.command in ("monitor", "timing"):
         if args.command == "timing" and args.file is not None:
