@@ -29,5 +29,9 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/sim_speed.py
 	$(BIN)/python benchmarks/sitl_flight.py
 
+# The paper's experiments (Figs. 2-5): PNGs and paper_figures.json in out/figures.
+figures: $(STAMP)
+	$(BIN)/python benchmarks/paper_figures.py --out out/figures
+
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
