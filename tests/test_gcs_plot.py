@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from matplotlib import image as mpimg
 
 from autopilot.controller import Controller
 from autopilot.flight_log import FlightLog
 from autopilot.params import ControllerConfig, VehicleParams
 from gcs_cli.cli import main
 from gcs_cli.plot import Flight, load_flight, load_position
+from tests.images import assert_real_png
 from tests.procs import ROOT, free_port, programs
 from vehicle_sim.dynamics import simulate
 
@@ -45,15 +45,6 @@ def write_flight_log(path: Path, seconds: float = 4.0, reference_m: tuple[float,
         x = simulate(x, r.u_n, params, config.dt_s)
     log.close()
     return path
-
-
-def assert_real_png(path: Path, min_bytes: int = 8000) -> None:
-    """A valid PNG of some size whose pixels are not all one colour."""
-    assert path.is_file(), path
-    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", path
-    assert path.stat().st_size >= min_bytes, (path, path.stat().st_size)
-    pixels = mpimg.imread(path)
-    assert pixels.ndim == 3 and np.ptp(pixels[..., :3]) > 0.5, path
 
 
 @pytest.fixture(scope="module")
