@@ -296,7 +296,7 @@ def fig3(out: Path, duration_s: float, samples: int) -> dict:
     directions = rng.normal(size=(samples, 8))
     radii = rng.uniform(0.0, 1.0, samples)[:, None]
     e = directions / np.sqrt(np.einsum("ki,ij,kj->k", directions, term.p, directions))[:, None]
-    e *= np.sqrt(2.0 * gamma) * radii  # 0.5 e'P e <= gamma / 2, i.e. e'P e <= gamma
+    e *= np.sqrt(gamma) * radii  # e'P e = gamma r^2 <= gamma
     e_next = e @ term.closed_loop.T
     v = -e @ term.k.T
     dv = 0.5 * (np.einsum("ki,ij,kj->k", e_next, term.p, e_next) - np.einsum("ki,ij,kj->k", e, term.p, e))
