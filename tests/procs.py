@@ -50,7 +50,8 @@ class Ports:
                 "--zenoh-listen", self.zenoh_endpoint]
 
     def gcs_args(self) -> list[str]:
-        return ["--link", f"udpout:127.0.0.1:{self.gcs}", "--zenoh-connect", self.zenoh_endpoint]
+        """For the gcs commands that speak MAVLink (goto, hold, status, param)."""
+        return ["--link", f"udpout:127.0.0.1:{self.gcs}"]
 
 
 class Program:
