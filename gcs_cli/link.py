@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from autopilot.sim_protocol import mavlink2
+from autopilot.statustext import StatusTextAssembler
 from autopilot.transport import MavlinkLink, open_endpoint
 from gcs_cli.exit_codes import Interrupted, NoVehicle, TimedOut
 
@@ -76,6 +77,7 @@ class VehicleLink:
         self.heartbeat: mavlink2.MAVLink_heartbeat_message | None = None
         self.heartbeat_s = -math.inf  # when the latest vehicle heartbeat arrived
         self._next_keepalive_s = -math.inf
+        self._texts = StatusTextAssembler()
 
     @property
     def mav(self) -> mavlink2.MAVLink:
@@ -92,7 +94,10 @@ class VehicleLink:
         pending.next_s = now_s + pending.interval_s
 
     def receive(self, timeout_s: float) -> list[mavlink2.MAVLink_message]:
-        """Messages from the vehicle within at most ``timeout_s`` (capped at 0.1 s); keeps the link alive."""
+        """Messages from the vehicle within at most ``timeout_s`` (capped at 0.1 s); keeps the link alive.
+
+        Chunked STATUSTEXT comes out as one message carrying the whole text.
+        """
         now = self.clock()
         if now >= self._next_keepalive_s:
             self._next_keepalive_s = now + HEARTBEAT_INTERVAL_S
@@ -111,6 +116,12 @@ class VehicleLink:
             if msg.get_type() == "HEARTBEAT" and msg.autopilot != M.MAV_AUTOPILOT_INVALID:
                 self.heartbeat, self.heartbeat_s = msg, now
                 self.component_id = msg.get_srcComponent()
+            if msg.get_type() == "STATUSTEXT":  # pass on whole texts only, chunks joined
+                text = self._texts.add(msg.get_srcSystem(), msg.get_srcComponent(), text_of(msg.text),
+                                       msg.id, msg.chunk_seq)
+                if text is None:
+                    continue
+                msg.text = text
             out.append(msg)
         return out
 
