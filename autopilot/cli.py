@@ -1,7 +1,7 @@
 """``autopilot``: the flight software process. See ``autopilot --help``.
 
 Exit codes: 0 after a clean stop (SIGINT, SIGTERM or ``--duration``), 2 for bad flags,
-files or endpoints (one line on stderr naming the problem).
+files, signing keys or endpoints (one line on stderr naming the problem).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from autopilot.flight_log import FlightLog, TlogWriter
 from autopilot.frames import Home
 from autopilot.params import ControllerConfig, ParameterError, VehicleParams, load_toml
 from autopilot.report_view import print_report
+from autopilot.signing import load_key
 from autopilot.telemetry import Telemetry, default_endpoint, make_config
 from autopilot.transport import EndpointError
 
@@ -38,6 +39,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs", action="append", default=None, metavar="ENDPOINT",
                    help="ground-station link, repeatable; replaces the defaults udpin:127.0.0.1:18570+i (gcs), "
                         "udpout:127.0.0.1:14550 (QGroundControl, MAVProxy), udpout:127.0.0.1:14540+i (MAVSDK)")
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing on every ground-station link: sign all frames, accept only frames "
+                        "signed with this key (32 raw bytes or 64 hex characters; default: off)")
+    p.add_argument("--sim-signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing on the simulator link (vehicle-sim --signing-key; default: off)")
     p.add_argument("--lockstep", action="store_true", help="follow simulated time (vehicle-sim --lockstep)")
     p.add_argument("--deadline-ms", type=float, default=None,
                    help="release-to-command deadline (default: the parameter file's, else 20)")
@@ -86,7 +92,9 @@ def _options(args: argparse.Namespace) -> tuple[FlightOptions, VehicleParams, Co
         sim_endpoint=args.sim or ports.sim_autopilot_side(args.instance), gcs_endpoints=gcs,
         system_id=system_id, lockstep=args.lockstep, stale_periods=args.stale_periods,
         offboard_timeout_s=args.offboard_timeout_s, duration_s=args.duration,
-        home=Home(*args.home) if args.home else Home())
+        home=Home(*args.home) if args.home else Home(),
+        gcs_signing_key=load_key(args.signing_key) if args.signing_key else None,
+        sim_signing_key=load_key(args.sim_signing_key) if args.sim_signing_key else None)
     return options, model, config
 
 
@@ -128,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _request_stop)
     sims = "lockstep" if options.lockstep else "real time"
     print(f"autopilot[{options.system_id}]: {sims}, sim {options.sim_endpoint}, "
-          f"gcs {', '.join(options.gcs_endpoints)}", file=sys.stderr, flush=True)
+          f"gcs {', '.join(options.gcs_endpoints)}; signing: gcs {'on' if options.gcs_signing_key else 'off'}, "
+          f"sim {'on' if options.sim_signing_key else 'off'}", file=sys.stderr, flush=True)
     try:
         report = loop.run(lambda: stop["requested"])
     finally:

@@ -33,7 +33,7 @@ import select
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -44,6 +44,7 @@ from autopilot.flight_log import FlightLog
 from autopilot.ground_link import GroundLink
 from autopilot.modes import FlightMode
 from autopilot.params import ControllerConfig, VehicleParams
+from autopilot.signing import Signing
 from autopilot.sim_protocol import StateAssembler, StateUnit, encode_actuator, mavlink2
 from autopilot.telemetry import Telemetry
 from autopilot.transport import MavlinkLink, open_endpoint
@@ -71,6 +72,8 @@ class FlightOptions:
     duration_s: float | None = None
     home: frames.Home = field(default_factory=frames.Home)
     publish_plan: bool = True
+    gcs_signing_key: bytes | None = None  # MAVLink 2 signing on every ground-station link
+    sim_signing_key: bytes | None = None  # MAVLink 2 signing on the simulator link
 
 
 class FlightLoop:
@@ -92,9 +95,13 @@ class FlightLoop:
         self.component_id = options.component_id
         self.controller = Controller(model, config)
         self.monitor = TimingMonitor(self.period_s, config.deadline_s)
-        self.sim = MavlinkLink(open_endpoint(options.sim_endpoint), options.system_id, options.component_id)
+        sim_key, gcs_key = options.sim_signing_key, options.gcs_signing_key
+        self.sim = MavlinkLink(open_endpoint(options.sim_endpoint), options.system_id, options.component_id,
+                               signing=Signing(sim_key) if sim_key is not None else None)
         self.gcs_links = [MavlinkLink(open_endpoint(e), options.system_id, options.component_id,
-                                      recorder=gcs_recorder) for e in options.gcs_endpoints]
+                                      recorder=gcs_recorder,
+                                      signing=Signing(gcs_key, link_id=i + 1) if gcs_key is not None else None)
+                          for i, e in enumerate(options.gcs_endpoints)]
         self.ground = GroundLink(self.gcs_links, self, options.home, clock)
         self.assembler = StateAssembler()
         self.mode = FlightMode.HOLD
@@ -115,6 +122,7 @@ class FlightLoop:
         self._next_report_s = 0.0
         self._load_fraction = 0.0
         self.state_units = 0
+        self.targets_accepted = 0
         self.sim_restarts = 0
         self.stale_episodes = 0
         self.sim_time_start_usec: int | None = None
@@ -189,7 +197,7 @@ class FlightLoop:
         """A setpoint that could not be decoded: say why; the active target stays."""
         del now_s
         self._setpoint_refusal = reason
-        self.event(M.MAV_SEVERITY_WARNING, f"setpoint refused: {reason}", key=f"setpoint:{reason}")
+        self.event(M.MAV_SEVERITY_WARNING, f"setpoint refused: {reason}", key="setpoint")
 
     def set_param(self, name: str, value: float) -> str | None:
         try:
@@ -217,10 +225,11 @@ class FlightLoop:
         decision = self.controller.set_reference(reference_m)
         if not decision.accepted:
             self._refused = (reference_m, decision.reason)
-            self.event(M.MAV_SEVERITY_WARNING, f"target refused: {decision.reason}", key=f"ref:{decision.reason}")
+            self.event(M.MAV_SEVERITY_WARNING, f"target refused: {decision.reason}", key="target")
             return decision.reason
         self._refused = None
         self._has_reference = True
+        self.targets_accepted += 1
         if announce:
             self.event(M.MAV_SEVERITY_INFO, f"target accepted: x {reference_m[0]:.2f} m, y {reference_m[1]:.2f} m")
         self._publish_target()
@@ -402,9 +411,10 @@ class FlightLoop:
             "sim_restarts": self.sim_restarts,
             "wall_s": self.clock() - self.wall_start_s,
             "rejected_frames": {"sim": dict(self.sim.rejected),
-                                "gcs": {k: v for link in self.gcs_links for k, v in link.rejected.items()},
+                                "gcs": _sum_counts(link.rejected for link in self.gcs_links),
                                 "state": dict(self.assembler.rejected), "ground": dict(self.ground.ignored)},
             "setpoint_refusals": self.ground.setpoint_refusals,
+            "targets_accepted": self.targets_accepted,
         }
         if self.options.lockstep:
             sim_s = self.sim_elapsed_s()
@@ -482,3 +492,12 @@ class FlightLoop:
         self.sim.close()
         for link in self.gcs_links:
             link.close()
+
+
+def _sum_counts(counts: Iterable[dict[str, int]]) -> dict[str, int]:
+    """Counters by reason, added over several links."""
+    total: dict[str, int] = {}
+    for one in counts:
+        for reason, n in one.items():
+            total[reason] = total.get(reason, 0) + n
+    return total

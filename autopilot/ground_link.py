@@ -219,7 +219,8 @@ class GroundLink:
             return
         reason = self.vehicle.set_param(param_table.PARAMS[index].name, float(msg.param_value))
         if reason is not None:
-            self.vehicle.event(M.MAV_SEVERITY_WARNING, f"param set refused: {reason}", key=f"param:{reason}")
+            self.vehicle.event(M.MAV_SEVERITY_WARNING, f"param set refused: {reason}",
+                               key=f"param:{param_table.PARAMS[index].name}")
         # Either way, answer with the value now in force (the old one when refused).
         link.send_to(self._param_value(index), addr)
 

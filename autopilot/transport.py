@@ -10,8 +10,18 @@ Connection strings (pymavlink's own format):
 
 :class:`MavlinkLink` adds framing: it packs outgoing messages with its own sequence
 numbers and parses incoming bytes with one parser per peer, so a truncated frame from
-one peer cannot corrupt another's stream. Garbage never raises; it is counted in
-:attr:`MavlinkLink.rejected` by reason. Nothing here blocks: the owner waits on
+one peer cannot corrupt another's stream. Over UDP a frame never spans datagrams, so a
+partial frame left at the end of a datagram is dropped (``truncated``) rather than joined
+to the next one. A ``udpout`` link is point to point: datagrams from any address but its
+destination are dropped (``foreign_source``). With a :class:`~autopilot.signing.Signing`
+every frame sent is signed and every frame received must be (see :mod:`autopilot.signing`).
+
+Nothing received ever raises; what is dropped is counted in :attr:`MavlinkLink.rejected`
+by reason: ``foreign_source``, ``truncated``, ``parse_error``, ``bad_prefix`` (bytes
+before a frame start), ``bad_length``, ``bad_crc``, ``bad_flags`` (unknown incompatibility
+flags), ``bad_data`` (any other undecodable frame), ``unknown_message`` (an id outside the
+common dialect), and the signing reasons ``unsigned``, ``bad_signature``,
+``stale_timestamp``, ``replay``. Nothing here blocks: the owner waits on
 :meth:`MavlinkLink.fileno` with ``select`` and then calls :meth:`MavlinkLink.poll`.
 """
 
@@ -24,6 +34,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Callable, Protocol
 
+from autopilot.signing import Signing
 from autopilot.sim_protocol import mavlink2, new_mav
 
 __all__ = ["Endpoint", "EndpointError", "MavlinkLink", "Received", "open_endpoint", "parse_endpoint"]
@@ -31,6 +42,8 @@ __all__ = ["Endpoint", "EndpointError", "MavlinkLink", "Received", "open_endpoin
 Address = tuple[str, int]
 _MAX_DATAGRAM = 65535
 _MAX_PEERS = 64
+_BAD_DATA_REASONS = (("Bad prefix", "bad_prefix"), ("invalid MAVLink message length", "bad_length"),
+                     ("invalid MAVLink CRC", "bad_crc"), ("invalid incompat_flags", "bad_flags"))
 
 
 class EndpointError(ValueError):
@@ -64,8 +77,10 @@ def parse_endpoint(text: str) -> EndpointSpec:
 
 class Endpoint(Protocol):
     spec: EndpointSpec
+    datagram: bool  # True when every read is one whole datagram (UDP)
 
     def fileno(self) -> int: ...
+    def accepts(self, addr: Address) -> bool: ...
     def send(self, data: bytes) -> None: ...
     def receive(self) -> list[tuple[bytes, Address]]: ...
     def peers(self) -> list[Address]: ...
@@ -75,6 +90,8 @@ class Endpoint(Protocol):
 
 class UdpServer:
     """``udpin``: bound socket; replies go to every peer that sent valid MAVLink within ``peer_timeout_s``."""
+
+    datagram = True
 
     def __init__(self, spec: EndpointSpec, peer_timeout_s: float = 5.0,
                  clock: Callable[[], float] = time.monotonic) -> None:
@@ -93,6 +110,10 @@ class UdpServer:
 
     def fileno(self) -> int:
         return self.sock.fileno()
+
+    def accepts(self, addr: Address) -> bool:
+        del addr  # a server hears anyone
+        return True
 
     def peers(self) -> list[Address]:
         now = self._clock()
@@ -133,7 +154,9 @@ class UdpServer:
 
 
 class UdpClient:
-    """``udpout``: sends to one fixed address; reads whatever comes back on its port."""
+    """``udpout``: sends to one fixed address; accepts datagrams from that address only."""
+
+    datagram = True
 
     def __init__(self, spec: EndpointSpec) -> None:
         self.spec = spec
@@ -146,6 +169,9 @@ class UdpClient:
 
     def fileno(self) -> int:
         return self.sock.fileno()
+
+    def accepts(self, addr: Address) -> bool:
+        return addr == self.addr
 
     def peers(self) -> list[Address]:
         return [self.addr]
@@ -177,6 +203,8 @@ class UdpClient:
 class TcpClient:
     """``tcp``: a client connection that reconnects at most once a second."""
 
+    datagram = False
+
     def __init__(self, spec: EndpointSpec, clock: Callable[[], float] = time.monotonic) -> None:
         self.spec = spec
         self._clock = clock
@@ -200,6 +228,10 @@ class TcpClient:
 
     def fileno(self) -> int:
         return self.sock.fileno() if self.sock is not None else self._dummy.fileno()
+
+    def accepts(self, addr: Address) -> bool:
+        del addr  # bytes come from the one connected peer
+        return True
 
     def peers(self) -> list[Address]:
         return [(self.spec.host, self.spec.port)] if self._connected else []
@@ -259,13 +291,16 @@ class Received:
 
 
 class MavlinkLink:
-    """MAVLink 2 framing over one endpoint: pack with our ids, parse per peer, count garbage."""
+    """MAVLink 2 framing over one endpoint: pack with our ids, parse per peer, count what is dropped."""
 
     def __init__(self, endpoint: Endpoint, system_id: int, component_id: int,
-                 recorder: Callable[[bytes], None] | None = None) -> None:
+                 recorder: Callable[[bytes], None] | None = None, signing: Signing | None = None) -> None:
         self.endpoint = endpoint
         self.recorder = recorder  # receives every valid frame, in and out (e.g. a TlogWriter)
+        self.signing = signing
         self.mav = new_mav(system_id, component_id)
+        if signing is not None:
+            signing.attach(self.mav)
         self._parsers: OrderedDict[Address, mavlink2.MAVLink] = OrderedDict()
         self.rejected: dict[str, int] = {}
         self.received = 0
@@ -280,7 +315,7 @@ class MavlinkLink:
     def _parser(self, addr: Address) -> mavlink2.MAVLink:
         parser = self._parsers.get(addr)
         if parser is None:
-            parser = new_mav(self.mav.srcSystem, self.mav.srcComponent)
+            parser = new_mav(self.mav.srcSystem, self.mav.srcComponent)  # no key: signatures are checked here
             self._parsers[addr] = parser
             while len(self._parsers) > _MAX_PEERS:
                 self._parsers.popitem(last=False)
@@ -288,10 +323,17 @@ class MavlinkLink:
             self._parsers.move_to_end(addr)
         return parser
 
+    def _bad_data(self, msg: mavlink2.MAVLink_message) -> None:
+        reason = str(getattr(msg, "reason", ""))
+        self._reject(next((code for prefix, code in _BAD_DATA_REASONS if reason.startswith(prefix)), "bad_data"))
+
     def poll(self) -> list[Received]:
-        """Every complete, CRC-valid message that has arrived since the last call."""
+        """Every complete, CRC-valid (and, with signing, properly signed) message since the last call."""
         out: list[Received] = []
         for data, addr in self.endpoint.receive():
+            if not self.endpoint.accepts(addr):
+                self._reject("foreign_source")
+                continue
             parser = self._parser(addr)
             try:
                 msgs = parser.parse_buffer(data) or []
@@ -299,12 +341,17 @@ class MavlinkLink:
                 self._reject("parse_error")
                 self._parsers.pop(addr, None)  # start that peer's stream afresh
                 continue
+            if self.endpoint.datagram and parser.buf_len() > 0:
+                self._reject("truncated")
+                self._parsers.pop(addr, None)
             for msg in msgs:
                 kind = msg.get_type()
                 if kind == "BAD_DATA":
-                    self._reject("bad_data")
+                    self._bad_data(msg)
                 elif kind == "UNKNOWN" or kind.startswith("UNKNOWN_"):
                     self._reject("unknown_message")
+                elif self.signing is not None and (reason := self.signing.check(msg.get_msgbuf())) is not None:
+                    self._reject(reason)
                 else:
                     self.received += 1
                     self.endpoint.note_peer(addr)
@@ -314,7 +361,9 @@ class MavlinkLink:
         return out
 
     def _pack(self, msg: mavlink2.MAVLink_message) -> bytes:
-        data = msg.pack(self.mav)  # signs too, when signing is set up on self.mav
+        if self.signing is not None:
+            self.signing.before_pack(self.mav)
+        data = msg.pack(self.mav)  # signed when signing is attached to self.mav
         self.mav.seq = (self.mav.seq + 1) % 256
         self.sent += 1
         if self.recorder is not None:

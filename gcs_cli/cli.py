@@ -13,7 +13,8 @@ Commands (vehicle instance ``i`` = ``--instance``, default 0)::
 
 MAVLink commands (goto, hold, status, param) take ``--link ENDPOINT`` (default
 ``udpout:127.0.0.1:18570+i``, the autopilot's ground-station server), ``--system-id``
-(default 1+i) and ``--connect-timeout S`` (default 5). Zenoh commands (monitor, timing)
+(default 1+i), ``--connect-timeout S`` (default 5) and ``--signing-key FILE`` (MAVLink 2
+signing with the autopilot's key; off by default). Zenoh commands (monitor, timing)
 take ``--zenoh-connect ENDPOINT`` (repeatable; default ``tcp/127.0.0.1:7447+i``, the
 autopilot's session) or ``--zenoh-config FILE`` (a Zenoh JSON5 config, e.g. for a router on
 another host), and ``--system-id``.
@@ -53,6 +54,7 @@ from typing import Iterator
 from rich.console import Console
 
 from autopilot import ports
+from autopilot.signing import Signing, SigningError, load_key
 from autopilot.telemetry import default_endpoint
 from autopilot.transport import EndpointError
 from gcs_cli import goto, hold, monitor, params, status, timing
@@ -100,6 +102,9 @@ def _mavlink_flags() -> argparse.ArgumentParser:
                    help="MAVLink endpoint of the autopilot (default udpout:127.0.0.1:18570+i)")
     p.add_argument("--connect-timeout", type=_positive, default=5.0, metavar="S",
                    help="give up when no HEARTBEAT comes within S seconds (default 5)")
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing (the autopilot's --signing-key): sign every frame, accept only "
+                        "signed ones; 32 raw bytes or 64 hex characters (default: off)")
     return p
 
 
@@ -179,7 +184,8 @@ def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> N
             else:
                 timing.show_report(timing.wait_report(telemetry, args.wait, stop), console, args.json)
         return
-    with VehicleLink(args.link or ports.gcs_client(args.instance), system_id, stop) as link:
+    signing = Signing(load_key(args.signing_key), link_id=1) if args.signing_key else None
+    with VehicleLink(args.link or ports.gcs_client(args.instance), system_id, stop, signing=signing) as link:
         link.connect(args.connect_timeout)
         if args.command == "goto":
             options = goto.GotoOptions((args.x_m, args.y_m), tolerance_m=args.tolerance,
@@ -224,7 +230,7 @@ def main(argv: list[str] | None = None, *, stop: threading.Event | None = None) 
     except GcsError as exc:
         print(f"gcs {name}: {exc}", file=sys.stderr, flush=True)
         return int(exc.code)
-    except EndpointError as exc:
+    except (EndpointError, SigningError) as exc:
         print(f"gcs {name}: {exc}", file=sys.stderr, flush=True)
         return int(ExitCode.USAGE)
     return int(ExitCode.OK)

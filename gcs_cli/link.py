@@ -4,7 +4,8 @@
 endpoint as system 255, component ``MAV_COMP_ID_MISSIONPLANNER``. The server streams only
 to peers that send, so :class:`VehicleLink` sends a GCS HEARTBEAT every second while it
 waits. Every wait is bounded and returns within 0.1 s of the stop event being set
-(the SIGINT handler sets it), raising :class:`~gcs_cli.exit_codes.Interrupted`.
+(the SIGINT handler sets it), raising :class:`~gcs_cli.exit_codes.Interrupted`. With a
+:class:`~autopilot.signing.Signing` every frame is signed and unsigned replies are dropped.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
+from autopilot.signing import Signing
 from autopilot.sim_protocol import mavlink2
 from autopilot.transport import MavlinkLink, open_endpoint
 from gcs_cli.exit_codes import Interrupted, NoVehicle, TimedOut
@@ -66,8 +68,8 @@ class VehicleLink:
     """One vehicle (by system id) over one MAVLink endpoint."""
 
     def __init__(self, endpoint: str, system_id: int, stop: threading.Event,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        self.link = MavlinkLink(open_endpoint(endpoint), GCS_SYSTEM_ID, GCS_COMPONENT_ID)
+                 clock: Callable[[], float] = time.monotonic, signing: Signing | None = None) -> None:
+        self.link = MavlinkLink(open_endpoint(endpoint), GCS_SYSTEM_ID, GCS_COMPONENT_ID, signing=signing)
         self.endpoint = endpoint
         self.system_id = system_id
         self.component_id = 0  # broadcast until the autopilot's heartbeat names it

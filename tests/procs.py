@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
 
+from autopilot.signing import Signing
 from autopilot.transport import MavlinkLink, Received, open_endpoint
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -114,8 +115,10 @@ def programs(workdir: Path) -> Iterator[Callable[..., Program]]:
 class GroundStation:
     """A scripted pymavlink ground station on the autopilot's udpin server port."""
 
-    def __init__(self, port: int, system_id: int = 255, component_id: int = 190) -> None:
-        self.link = MavlinkLink(open_endpoint(f"udpout:127.0.0.1:{port}"), system_id, component_id)
+    def __init__(self, port: int, system_id: int = 255, component_id: int = 190,
+                 signing: Signing | None = None) -> None:
+        self.link = MavlinkLink(open_endpoint(f"udpout:127.0.0.1:{port}"), system_id, component_id,
+                                signing=signing)
         self.mav = self.link.mav
         self.seen: list[Received] = []
         self._unread: list[Received] = []  # polled but not yet offered to a predicate

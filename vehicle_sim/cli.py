@@ -17,6 +17,7 @@ import numpy as np
 
 from autopilot import ports
 from autopilot.params import ParameterError, VehicleParams, load_toml
+from autopilot.signing import Signing, SigningError, load_key
 from autopilot.telemetry import Telemetry, default_endpoint, make_config
 from autopilot.transport import EndpointError, MavlinkLink, open_endpoint
 from vehicle_sim.disturbances import DisturbanceError, StateNoise, Wind
@@ -58,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="simulator link endpoint (default: udpin:127.0.0.1:4560+I)")
     link.add_argument("--system-id", type=int, default=None,
                       help=f"MAVLink system id (default: 1+I); component id is {COMPONENT_ID}")
+    link.add_argument("--signing-key", metavar="FILE", default=None,
+                      help="MAVLink 2 signing: sign every frame, accept only frames signed with this key "
+                           "(32 raw bytes or 64 hex characters; the autopilot's --sim-signing-key; default: off)")
     link.add_argument("--lockstep", action="store_true",
                       help="advance only when the autopilot answers each state unit (deterministic, fast; "
                            "default: real time)")
@@ -117,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return _run(args)
-    except (ParameterError, EndpointError, SimulatorError, DisturbanceError, LinkFaultError) as exc:
+    except (ParameterError, EndpointError, SimulatorError, DisturbanceError, LinkFaultError, SigningError) as exc:
         _stderr(f"error: {exc}")
         return 2
 
@@ -145,7 +149,8 @@ def _run(args: argparse.Namespace) -> int:
     down = FaultyChannel(LinkFaults(args.drop_down, args.delay_down_ms * 1e-3), down_rng)
     endpoint = args.link or ports.sim_vehicle_side(args.instance)
     with ExitStack() as stack:
-        link = MavlinkLink(open_endpoint(endpoint), system_id, COMPONENT_ID)
+        signing = Signing(load_key(args.signing_key)) if args.signing_key else None
+        link = MavlinkLink(open_endpoint(endpoint), system_id, COMPONENT_ID, signing=signing)
         stack.callback(link.close)
         log = None
         if args.log:
@@ -161,7 +166,8 @@ def _run(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: runner.stop())
         mode = "lockstep" if args.lockstep else f"real time, {args.rate_hz:g} Hz"
-        _stderr(f"serving {endpoint} as system {system_id} component {COMPONENT_ID} ({mode})")
+        _stderr(f"serving {endpoint} as system {system_id} component {COMPONENT_ID} ({mode}, "
+                f"signing {'on' if signing else 'off'})")
         stats = runner.run()
     print(f"{PROG}: {stats.summary()}", flush=True)
     return 0

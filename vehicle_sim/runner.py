@@ -15,7 +15,8 @@ Link
 
     It accepts HIL_ACTUATOR_CONTROLS (``controls[0..1]`` x the truth's thrust limit = u1,
     u2 in N) and holds the latest accepted one (zero-order hold from the next
-    integration step). Other messages only register the peer.
+    integration step). Other messages only register the peer. With ``--signing-key`` the
+    link signs every frame and drops any not signed with the key (:mod:`autopilot.signing`).
 
 Real-time mode (default)
     State unit k is released at wall time ``t0 + k / rate`` (absolute schedule, no drift)
