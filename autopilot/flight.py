@@ -2,7 +2,8 @@
 
 Schedule. In real time, release k is due at ``t0 + k T`` on the monotonic clock (no drift);
 between releases the loop waits in ``select`` on its sockets, so messages are handled as
-they come. In lockstep (``lockstep=True``) the schedule follows *simulated* time: release k
+they come, at most ``_POLL_LIMIT`` datagrams per link per wake-up (a flood delays a release
+by one such batch, not by the whole backlog). In lockstep (``lockstep=True``) the schedule follows *simulated* time: release k
 happens when a state unit stamped at or after ``t0 + k T`` arrives, and the command goes
 back at once; compute is still measured in wall time. A state unit received twice (the
 simulator re-sends when its answer was lost) is answered with the same command again, so
@@ -12,6 +13,10 @@ Each cycle uses the newest state unit and hands the solver only the time left be
 deadline. A cycle over the deadline is an overrun; a cycle that ends after the next
 release is a slip, and the lost releases are skipped, not run late (see
 :mod:`autopilot.deadline`).
+
+Garbage collection. Start-up objects are frozen out of the collector, and automatic
+collection is paused inside a cycle, so a collection triggered by message parsing (a flood
+allocates a lot) runs between cycles, never within the measured compute.
 
 Stale state. No state unit for ``stale_periods`` periods (wall time in real time; in
 lockstep, simulated time cannot pass without the simulator, so a stall of
@@ -28,6 +33,7 @@ stream stops for that long the vehicle switches to HOLD and keeps the last accep
 
 from __future__ import annotations
 
+import gc
 import math
 import select
 import sys
@@ -55,6 +61,7 @@ M = mavlink2
 _SEND_MARGIN_S = 0.5e-3  # kept back from the solver's time limit for the send itself
 _EVENT_REPEAT_S = 2.0  # the same event (by key) is not repeated more often than this
 _CHORE_GUARD_S = 3e-3  # no housekeeping this close before a release, so it cannot delay the cycle
+_POLL_LIMIT = 16  # datagrams read per link per wake-up, so a flood cannot delay a release
 
 
 @dataclass(frozen=True)
@@ -269,7 +276,7 @@ class FlightLoop:
             return units
         now = self.clock()
         if self.sim.fileno() in ready:
-            for rec in self.sim.poll():
+            for rec in self.sim.poll(_POLL_LIMIT):
                 unit = self.assembler.add(rec.msg)
                 if unit is not None:
                     if self._on_state(unit, now):
@@ -278,7 +285,7 @@ class FlightLoop:
                         self.sim.send(self._last_command[1])  # lost answer: send it again
         for link in self.gcs_links:
             if link.fileno() in ready:
-                for rec in link.poll():
+                for rec in link.poll(_POLL_LIMIT):
                     self.ground.handle(link, rec)
         return units
 
@@ -309,6 +316,14 @@ class FlightLoop:
             self.telemetry.publish("timing", self.report())
 
     def _cycle(self, release_s: float, state_age_s: float, start_s: float) -> CycleRecord | None:
+        """One control cycle, with the garbage collector paused (it runs between cycles instead)."""
+        gc.disable()
+        try:
+            return self._cycle_body(release_s, state_age_s, start_s)
+        finally:
+            gc.enable()
+
+    def _cycle_body(self, release_s: float, state_age_s: float, start_s: float) -> CycleRecord | None:
         """One control cycle; returns its timing record (None when there is nothing to fly)."""
         if self._pending_config is not None:
             self._reconfigure()
@@ -430,6 +445,7 @@ class FlightLoop:
     def run(self, should_stop: Callable[[], bool]) -> dict[str, Any]:
         """Fly until ``should_stop()`` or the configured duration; returns the report."""
         self.wall_start_s = self.clock()
+        gc.freeze()  # start-up objects leave the collector's generations: collections stay short
         if self.options.lockstep:
             self._run_lockstep(should_stop)
         else:

@@ -82,7 +82,7 @@ class Endpoint(Protocol):
     def fileno(self) -> int: ...
     def accepts(self, addr: Address) -> bool: ...
     def send(self, data: bytes) -> None: ...
-    def receive(self) -> list[tuple[bytes, Address]]: ...
+    def receive(self, limit: int | None = None) -> list[tuple[bytes, Address]]: ...
     def peers(self) -> list[Address]: ...
     def note_peer(self, addr: Address) -> None: ...
     def close(self) -> None: ...
@@ -138,16 +138,18 @@ class UdpServer:
         except OSError:
             pass  # a vanished peer; it expires from the peer table by itself
 
-    def receive(self) -> list[tuple[bytes, Address]]:
+    def receive(self, limit: int | None = None) -> list[tuple[bytes, Address]]:
+        """Waiting datagrams, at most ``limit`` of them (the rest stay queued in the socket)."""
         out: list[tuple[bytes, Address]] = []
-        while True:
+        while limit is None or len(out) < limit:
             try:
                 data, addr = self.sock.recvfrom(_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
-                return out
+                break
             except OSError:
                 continue  # e.g. ECONNREFUSED from an ICMP error on an earlier send
             out.append((data, addr))
+        return out
 
     def close(self) -> None:
         self.sock.close()
@@ -185,16 +187,18 @@ class UdpClient:
         except OSError:
             pass  # nobody listening yet (ECONNREFUSED) or a full buffer: UDP semantics
 
-    def receive(self) -> list[tuple[bytes, Address]]:
+    def receive(self, limit: int | None = None) -> list[tuple[bytes, Address]]:
+        """Waiting datagrams, at most ``limit`` of them (the rest stay queued in the socket)."""
         out: list[tuple[bytes, Address]] = []
-        while True:
+        while limit is None or len(out) < limit:
             try:
                 data, addr = self.sock.recvfrom(_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
-                return out
+                break
             except OSError:
                 continue
             out.append((data, addr))
+        return out
 
     def close(self) -> None:
         self.sock.close()
@@ -251,7 +255,9 @@ class TcpClient:
             self._connected = False
             self._reconnect()
 
-    def receive(self) -> list[tuple[bytes, Address]]:
+    def receive(self, limit: int | None = None) -> list[tuple[bytes, Address]]:
+        """What one ``recv`` returns (``limit`` does not apply: a stream has no datagrams to count)."""
+        del limit
         if self.sock is None:
             return []
         try:
@@ -327,10 +333,13 @@ class MavlinkLink:
         reason = str(getattr(msg, "reason", ""))
         self._reject(next((code for prefix, code in _BAD_DATA_REASONS if reason.startswith(prefix)), "bad_data"))
 
-    def poll(self) -> list[Received]:
-        """Every complete, CRC-valid (and, with signing, properly signed) message since the last call."""
+    def poll(self, limit: int | None = None) -> list[Received]:
+        """Every complete, CRC-valid (and, with signing, properly signed) message since the last call.
+
+        ``limit`` bounds the datagrams read in one call, so a flood cannot hold the caller.
+        """
         out: list[Received] = []
-        for data, addr in self.endpoint.receive():
+        for data, addr in self.endpoint.receive(limit):
             if not self.endpoint.accepts(addr):
                 self._reject("foreign_source")
                 continue

@@ -1,13 +1,15 @@
 """``vehicle-sim``: the truth vehicle on the simulator link (see :mod:`vehicle_sim.runner` for the link).
 
 Exit codes: 0 after the duration or a clean stop (SIGINT/SIGTERM), printing a one-line
-summary on stdout; 2 for a bad flag, parameter file, endpoint or setting, with a one-line
+summary on stdout (ending with the ignored commands and the rejected frames by reason, as
+JSON); 2 for a bad flag, parameter file, endpoint or setting, with a one-line
 message on stderr. Warnings (failsafe engaged, commands resumed) go to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 from contextlib import ExitStack
@@ -169,7 +171,8 @@ def _run(args: argparse.Namespace) -> int:
         _stderr(f"serving {endpoint} as system {system_id} component {COMPONENT_ID} ({mode}, "
                 f"signing {'on' if signing else 'off'})")
         stats = runner.run()
-    print(f"{PROG}: {stats.summary()}", flush=True)
+    print(f"{PROG}: {stats.summary()}; ignored commands {json.dumps(stats.ignored, sort_keys=True)}; "
+          f"rejected frames {json.dumps(link.rejected, sort_keys=True)}", flush=True)
     return 0
 
 
