@@ -106,12 +106,13 @@ def soak(minutes: float, seed: int, workdir: Path) -> dict:
                  "--zenoh-listen", zenoh, "--report", str(report_path), "--quiet"], workdir, "autopilot")
     station = Station(gcs_port)
     windows = max(1, int(round(minutes * 60.0 / TARGET_PERIOD_S)))
-    reached, errors_m = 0, []
+    reached, errors_m, targets = 0, [], []
     rss_start_mb = rss_end_mb = math.nan
     try:
         proc = psutil.Process(ap.pid)
         for k in range(windows):
             target = (float(rng.uniform(-BOX_M, BOX_M)), float(rng.uniform(-BOX_M, BOX_M)))
+            targets.append(target)
             station.pump(target, time.monotonic() + TARGET_PERIOD_S)
             pos = station.position_m
             error = math.dist(pos, target) if pos is not None else math.inf
@@ -130,7 +131,8 @@ def soak(minutes: float, seed: int, workdir: Path) -> dict:
             "slips": report["slips"], "deadline_ms": report["deadline_ms"], "cycles": report["cycles"],
             "compute_ms": report["compute"], "response_ms": report["response"],
             "rss_start_mb": rss_start_mb, "rss_end_mb": rss_end_mb, "rss_growth_mb": rss_end_mb - rss_start_mb,
-            "fallbacks": report["fallbacks"], "cpu_hog_core": cores - 1}
+            "fallbacks": report["fallbacks"], "cpu_hog_core": cores - 1,
+            "windows": [{"target_m": t, "final_error_m": e} for t, e in zip(targets, errors_m)]}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,76 @@
+"""A lossy, slow simulator link: 20 % loss and 50 ms delay each way; the vehicle still reaches (5, 5).
+
+Real time (the simulator's loss and delay act on the wall clock). The settle time is truth
+time from the first cycle flying the (5, 5) target to the last truth sample outside 0.1 m,
+from the simulator's trajectory log, next to the same flight on a clean link.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from autopilot.flight_log import read_flight_log
+from autopilot.sim_protocol import mavlink2 as M
+from tests.procs import GroundStation, Ports, programs
+
+FLIGHT_S = 16.0
+TOLERANCE_M = 0.1
+FAULTS = ("--drop-up", "0.2", "--drop-down", "0.2", "--delay-up-ms", "50", "--delay-down-ms", "50")
+POSITION_ONLY = 0b0000_1101_1111_1000
+
+
+def _fly(workdir: Path, faults: tuple[str, ...]) -> dict:
+    workdir.mkdir()
+    ports = Ports()
+    truth, flight, report = workdir / "truth.csv", workdir / "flight.jsonl", workdir / "report.json"
+    with programs(workdir) as start:
+        sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh", "--log", str(truth), *faults)
+        ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh", "--duration", str(FLIGHT_S),
+                   "--flight-log", str(flight), "--report", str(report))
+        gs = GroundStation(ports.gcs)
+        setpoint = gs.mav.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY,
+                                                               5.0, 0.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0)
+        offboard = gs.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                              6, 0, 0, 0, 0, 0)
+        try:
+            ack = gs.wait_for(lambda r: r.msg.get_type() == "COMMAND_ACK", 10.0,
+                              tick=lambda: (gs.send(setpoint), gs.send(offboard)))
+            assert ack is not None and ack.msg.result == M.MAV_RESULT_ACCEPTED, ap.stderr()
+            assert ap.wait(FLIGHT_S + 20.0) == 0, ap.stderr()
+        finally:
+            gs.close()
+        assert sim.stop() == 0, sim.stderr()
+    _, log = read_flight_log(flight)
+    flying = np.all(np.isclose(np.vstack(log["reference_m"]), [5.0, 5.0]), axis=1)
+    t_goto = float(log["time_s"][np.argmax(flying)])
+    with truth.open() as fh:
+        rows = list(csv.DictReader(fh))
+    t = np.array([int(r["time_usec"]) for r in rows]) * 1e-6
+    err = np.hypot(np.array([float(r["x_m"]) for r in rows]) - 5.0, np.array([float(r["y_m"]) for r in rows]) - 5.0)
+    outside = np.nonzero(err >= TOLERANCE_M)[0]
+    settle_s = float(t[outside[-1]] - t_goto) if len(outside) else 0.0
+    rep = json.loads(report.read_text())
+    return {"settle_s": settle_s, "final_error_m": float(err[-1]),
+            "max_error_last_2s_m": float(err[t >= t[-1] - 2].max()),
+            "end_s": float(t[-1] - t_goto), "misses": rep["misses"], "stale_episodes": rep["stale_episodes"],
+            "state_units": rep["state_units"]}
+
+
+@pytest.mark.xfail(strict=True, reason="measured: with 20 % loss alone, or 25 ms delay alone, the vehicle diverges "
+                   "(final error ~1 km); the controller does not yet tolerate lost or late states/commands")
+@pytest.mark.timeout(120)
+def test_lossy_delayed_link_still_converges_to_5_5(tmp_path: Path) -> None:
+    clean = _fly(tmp_path / "clean", ())
+    lossy = _fly(tmp_path / "lossy", FAULTS)
+    print(f"\nlossy link ({' '.join(FAULTS)}): settle {lossy['settle_s']:.2f} s vs clean {clean['settle_s']:.2f} s; "
+          f"final error {lossy['final_error_m'] * 100:.1f} cm vs {clean['final_error_m'] * 100:.1f} cm; "
+          f"state units {lossy['state_units']} vs {clean['state_units']}; stale episodes "
+          f"{lossy['stale_episodes']} vs {clean['stale_episodes']}; misses {lossy['misses']} vs {clean['misses']}")
+    for run in (clean, lossy):
+        assert run["max_error_last_2s_m"] < TOLERANCE_M, run
+        assert run["settle_s"] < run["end_s"] - 2.0, run
