@@ -2,7 +2,8 @@
 
 Schedule. In real time, release k is due at ``t0 + k T`` on the monotonic clock (no drift);
 between releases the loop waits in ``select`` on its sockets, so messages are handled as
-they come. In lockstep (``lockstep=True``) the schedule follows *simulated* time: release k
+they come, at most ``_POLL_LIMIT`` datagrams per link per wake-up (a flood delays a release
+by one such batch, not by the whole backlog). In lockstep (``lockstep=True``) the schedule follows *simulated* time: release k
 happens when a state unit stamped at or after ``t0 + k T`` arrives, and the command goes
 back at once; compute is still measured in wall time. A state unit received twice (the
 simulator re-sends when its answer was lost) is answered with the same command again, so
@@ -12,6 +13,10 @@ Each cycle uses the newest state unit and hands the solver only the time left be
 deadline. A cycle over the deadline is an overrun; a cycle that ends after the next
 release is a slip, and the lost releases are skipped, not run late (see
 :mod:`autopilot.deadline`).
+
+Garbage collection. Start-up objects are frozen out of the collector, and automatic
+collection is paused inside a cycle, so a collection triggered by message parsing (a flood
+allocates a lot) runs between cycles, never within the measured compute.
 
 Stale state. No state unit for ``stale_periods`` periods (wall time in real time; in
 lockstep, simulated time cannot pass without the simulator, so a stall of
@@ -28,12 +33,13 @@ stream stops for that long the vehicle switches to HOLD and keeps the last accep
 
 from __future__ import annotations
 
+import gc
 import math
 import select
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -44,6 +50,7 @@ from autopilot.flight_log import FlightLog
 from autopilot.ground_link import GroundLink
 from autopilot.modes import FlightMode
 from autopilot.params import ControllerConfig, VehicleParams
+from autopilot.signing import Signing
 from autopilot.sim_protocol import StateAssembler, StateUnit, encode_actuator, mavlink2
 from autopilot.telemetry import Telemetry
 from autopilot.transport import MavlinkLink, open_endpoint
@@ -55,6 +62,7 @@ _SEND_MARGIN_S = 0.5e-3  # kept back from the solver's time limit for the send i
 _EVENT_REPEAT_S = 2.0  # the same event (by key) is not repeated more often than this
 _PLAN_INTERVAL_S = 0.05  # wall time between plan messages: 10 Hz in real time, capped in lockstep
 _CHORE_GUARD_S = 3e-3  # no housekeeping this close before a release, so it cannot delay the cycle
+_POLL_LIMIT = 16  # datagrams read per link per wake-up, so a flood cannot delay a release
 
 
 @dataclass(frozen=True)
@@ -72,6 +80,8 @@ class FlightOptions:
     duration_s: float | None = None
     home: frames.Home = field(default_factory=frames.Home)
     publish_plan: bool = True
+    gcs_signing_key: bytes | None = None  # MAVLink 2 signing on every ground-station link
+    sim_signing_key: bytes | None = None  # MAVLink 2 signing on the simulator link
 
 
 class FlightLoop:
@@ -93,9 +103,13 @@ class FlightLoop:
         self.component_id = options.component_id
         self.controller = Controller(model, config)
         self.monitor = TimingMonitor(self.period_s, config.deadline_s)
-        self.sim = MavlinkLink(open_endpoint(options.sim_endpoint), options.system_id, options.component_id)
+        sim_key, gcs_key = options.sim_signing_key, options.gcs_signing_key
+        self.sim = MavlinkLink(open_endpoint(options.sim_endpoint), options.system_id, options.component_id,
+                               signing=Signing(sim_key) if sim_key is not None else None)
         self.gcs_links = [MavlinkLink(open_endpoint(e), options.system_id, options.component_id,
-                                      recorder=gcs_recorder) for e in options.gcs_endpoints]
+                                      recorder=gcs_recorder,
+                                      signing=Signing(gcs_key, link_id=i + 1) if gcs_key is not None else None)
+                          for i, e in enumerate(options.gcs_endpoints)]
         self.ground = GroundLink(self.gcs_links, self, options.home, clock)
         self.assembler = StateAssembler()
         self.mode = FlightMode.HOLD
@@ -117,6 +131,7 @@ class FlightLoop:
         self._plan_published_s = -math.inf
         self._load_fraction = 0.0
         self.state_units = 0
+        self.targets_accepted = 0
         self.sim_restarts = 0
         self.stale_episodes = 0
         self.sim_time_start_usec: int | None = None
@@ -191,7 +206,7 @@ class FlightLoop:
         """A setpoint that could not be decoded: say why; the active target stays."""
         del now_s
         self._setpoint_refusal = reason
-        self.event(M.MAV_SEVERITY_WARNING, f"setpoint refused: {reason}", key=f"setpoint:{reason}")
+        self.event(M.MAV_SEVERITY_WARNING, f"setpoint refused: {reason}", key="setpoint")
 
     def set_param(self, name: str, value: float) -> str | None:
         try:
@@ -219,10 +234,11 @@ class FlightLoop:
         decision = self.controller.set_reference(reference_m)
         if not decision.accepted:
             self._refused = (reference_m, decision.reason)
-            self.event(M.MAV_SEVERITY_WARNING, f"target refused: {decision.reason}", key=f"ref:{decision.reason}")
+            self.event(M.MAV_SEVERITY_WARNING, f"target refused: {decision.reason}", key="target")
             return decision.reason
         self._refused = None
         self._has_reference = True
+        self.targets_accepted += 1
         if announce:
             self.event(M.MAV_SEVERITY_INFO, f"target accepted: x {reference_m[0]:.2f} m, y {reference_m[1]:.2f} m")
         self._publish_target()
@@ -262,7 +278,7 @@ class FlightLoop:
             return units
         now = self.clock()
         if self.sim.fileno() in ready:
-            for rec in self.sim.poll():
+            for rec in self.sim.poll(_POLL_LIMIT):
                 unit = self.assembler.add(rec.msg)
                 if unit is not None:
                     if self._on_state(unit, now):
@@ -271,7 +287,7 @@ class FlightLoop:
                         self.sim.send(self._last_command[1])  # lost answer: send it again
         for link in self.gcs_links:
             if link.fileno() in ready:
-                for rec in link.poll():
+                for rec in link.poll(_POLL_LIMIT):
                     self.ground.handle(link, rec)
         return units
 
@@ -304,6 +320,14 @@ class FlightLoop:
                 self._publish_target()  # also on every change; once a second for late joiners
 
     def _cycle(self, release_s: float, state_age_s: float, start_s: float) -> CycleRecord | None:
+        """One control cycle, with the garbage collector paused (it runs between cycles instead)."""
+        gc.disable()
+        try:
+            return self._cycle_body(release_s, state_age_s, start_s)
+        finally:
+            gc.enable()
+
+    def _cycle_body(self, release_s: float, state_age_s: float, start_s: float) -> CycleRecord | None:
         """One control cycle; returns its timing record (None when there is nothing to fly)."""
         if self._pending_config is not None:
             self._reconfigure()
@@ -408,9 +432,10 @@ class FlightLoop:
             "sim_restarts": self.sim_restarts,
             "wall_s": self.clock() - self.wall_start_s,
             "rejected_frames": {"sim": dict(self.sim.rejected),
-                                "gcs": {k: v for link in self.gcs_links for k, v in link.rejected.items()},
+                                "gcs": _sum_counts(link.rejected for link in self.gcs_links),
                                 "state": dict(self.assembler.rejected), "ground": dict(self.ground.ignored)},
             "setpoint_refusals": self.ground.setpoint_refusals,
+            "targets_accepted": self.targets_accepted,
         }
         if self.options.lockstep:
             sim_s = self.sim_elapsed_s()
@@ -426,6 +451,7 @@ class FlightLoop:
     def run(self, should_stop: Callable[[], bool]) -> dict[str, Any]:
         """Fly until ``should_stop()`` or the configured duration; returns the report."""
         self.wall_start_s = self.clock()
+        gc.freeze()  # start-up objects leave the collector's generations: collections stay short
         if self.options.lockstep:
             self._run_lockstep(should_stop)
         else:
@@ -488,3 +514,12 @@ class FlightLoop:
         self.sim.close()
         for link in self.gcs_links:
             link.close()
+
+
+def _sum_counts(counts: Iterable[dict[str, int]]) -> dict[str, int]:
+    """Counters by reason, added over several links."""
+    total: dict[str, int] = {}
+    for one in counts:
+        for reason, n in one.items():
+            total[reason] = total.get(reason, 0) + n
+    return total
