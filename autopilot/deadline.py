@@ -9,7 +9,9 @@ Vocabulary (as ArduPilot's scheduler uses it):
   at least one release never happened. Slips are counted apart from overruns.
 * **misses** counts every deadline not met: each overrun, plus each release lost to a
   slip (``misses = overruns + periods_lost``).
-* **state age** is how old the state used by the cycle was at its release.
+* **state age** is how old the state used by the cycle was at its release (since it
+  arrived); **loop delay** is the whole measurement-to-actuation delay the cycle
+  compensated (see :mod:`autopilot.delay`).
 
 All times in the report are milliseconds; the monitor itself holds seconds. It is a pure
 accumulator: the loop measures, :meth:`TimingMonitor.record` files a cycle,
@@ -30,7 +32,7 @@ __all__ = ["CycleRecord", "HISTOGRAM_EDGES_MS", "TimingMonitor"]
 
 # Response-time histogram bins (ms); the last bin is open-ended.
 HISTOGRAM_EDGES_MS: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0)
-_MEASURES = ("compute", "response", "release_jitter", "state_age", "estimator", "ots", "mpc")
+_MEASURES = ("compute", "response", "release_jitter", "state_age", "loop_delay", "estimator", "ots", "mpc")
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,7 @@ class CycleRecord:
     solver_status: str
     source: str  # which path produced the input (see autopilot.controller)
     fallback: str | None  # None when the optimal solution was applied
+    loop_delay_s: float = 0.0  # measurement-to-actuation delay compensated (autopilot.delay)
 
 
 class TimingMonitor:
@@ -75,6 +78,7 @@ class TimingMonitor:
         self.cycles += 1
         for name, value in (("compute", rec.compute_s), ("response", rec.response_s),
                             ("release_jitter", rec.release_jitter_s), ("state_age", rec.state_age_s),
+                            ("loop_delay", rec.loop_delay_s),
                             ("estimator", rec.estimator_s), ("ots", rec.ots_s), ("mpc", rec.mpc_s)):
             self._samples[name].append(value)
         response_ms = rec.response_s * 1e3

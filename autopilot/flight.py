@@ -46,8 +46,10 @@ import numpy as np
 from autopilot import frames, param_table
 from autopilot.controller import Controller, StepResult
 from autopilot.deadline import CycleRecord, TimingMonitor
+from autopilot.delay import DelayCompensator
 from autopilot.flight_log import FlightLog
 from autopilot.ground_link import GroundLink
+from autopilot.model import linearise
 from autopilot.modes import FlightMode
 from autopilot.params import ControllerConfig, VehicleParams
 from autopilot.signing import Signing
@@ -61,6 +63,7 @@ M = mavlink2
 _SEND_MARGIN_S = 0.5e-3  # kept back from the solver's time limit for the send itself
 _EVENT_REPEAT_S = 2.0  # the same event (by key) is not repeated more often than this
 _PLAN_INTERVAL_S = 0.05  # wall time between plan messages: 10 Hz in real time, capped in lockstep
+_REPEAT_AFTER_S = 0.005  # real time: each command is sent a second time this much later
 _CHORE_GUARD_S = 3e-3  # no housekeeping this close before a release, so it cannot delay the cycle
 _POLL_LIMIT = 16  # datagrams read per link per wake-up, so a flood cannot delay a release
 
@@ -102,6 +105,8 @@ class FlightLoop:
         self.system_id = options.system_id
         self.component_id = options.component_id
         self.controller = Controller(model, config)
+        self.delay = DelayCompensator(linearise(model), np.full(2, model.hover_thrust_n),
+                                      max_delay_s=2.0 * self.period_s)
         self.monitor = TimingMonitor(self.period_s, config.deadline_s)
         sim_key, gcs_key = options.sim_signing_key, options.gcs_signing_key
         self.sim = MavlinkLink(open_endpoint(options.sim_endpoint), options.system_id, options.component_id,
@@ -127,6 +132,7 @@ class FlightLoop:
         self._pending_config: ControllerConfig | None = None
         self._events_last: dict[str, float] = {}
         self._next_sim_heartbeat_s = 0.0
+        self._repeat_command_s = math.inf
         self._next_report_s = 0.0
         self._plan_published_s = -math.inf
         self._load_fraction = 0.0
@@ -258,6 +264,7 @@ class FlightLoop:
         self.latest = unit
         self._latest_arrival_s = now_s
         self.state_units += 1
+        self.delay.observe_unit(unit.actuation_latency_s)
         if not self._has_reference:  # start in HOLD where the vehicle is
             self._apply_reference((round(float(unit.state[0]), 2), round(float(unit.state[1]), 2)),
                                   announce=True)
@@ -308,6 +315,9 @@ class FlightLoop:
             self._next_sim_heartbeat_s = now_s + 1.0
             self.sim.send(self.sim.mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0,
                                                         M.MAV_STATE_ACTIVE))
+        if now_s >= self._repeat_command_s and self._last_command is not None:
+            self._repeat_command_s = math.inf
+            self.sim.send(self._last_command[1])  # once more: a lost command then acts 5 ms late, not a period
         self.ground.tick(now_s)
         self._check_stale(now_s)
         if (self.mode is FlightMode.OFFBOARD
@@ -334,17 +344,25 @@ class FlightLoop:
         unit = self.latest
         if unit is None or not self._has_reference:
             return None
+        loop_delay = 0.0
         if self._stale:
             result = self.controller.coast()
         else:
+            state = unit.state
+            if not self.options.lockstep:  # lockstep has no loop delay: the simulator waits
+                loop_delay = self.delay.delay_s(state_age_s)
+                state = self.delay.predict(state, unit.time_usec, state_age_s)
             time_left = self.config.deadline_s - (self.clock() - release_s) - _SEND_MARGIN_S
-            result = self.controller.step(unit.state, time_limit_s=max(time_left, 0.0))
+            result = self.controller.step(state, time_limit_s=max(time_left, 0.0))
         command = encode_actuator(self.sim.mav, unit.time_usec, result.u_n, self.model.thrust_limit_n,
                                   lockstep=self.options.lockstep)
         self.sim.send(command)
         sent_s = self.clock()
         self._last_command = (unit.time_usec, command)
+        if not self.options.lockstep:  # in lockstep a lost answer is re-requested by the simulator
+            self._repeat_command_s = sent_s + _REPEAT_AFTER_S
         self._last_result = result
+        self.delay.record_command(unit.time_usec, result.u_n, state_age_s, sent_s - release_s)
         if result.fallback is not None:
             self.event(M.MAV_SEVERITY_WARNING, f"fallback {result.fallback}: {result.status}",
                        key=f"fallback:{result.fallback}")
@@ -352,7 +370,8 @@ class FlightLoop:
             release_jitter_s=start_s - release_s, state_age_s=state_age_s,
             estimator_s=result.estimator_s, ots_s=result.ots_s, mpc_s=result.mpc_s,
             compute_s=result.total_s, response_s=sent_s - release_s, iterations=result.iterations,
-            solver_status=result.status, source=result.source.value, fallback=result.fallback)
+            solver_status=result.status, source=result.source.value, fallback=result.fallback,
+            loop_delay_s=loop_delay)
 
     def _reconfigure(self) -> None:
         new = self._pending_config
@@ -386,8 +405,8 @@ class FlightLoop:
             "cost": result.cost, "gamma": result.gamma, "terminal_active": result.terminal_active,
             "estimator_ms": rec.estimator_s * 1e3, "ots_ms": rec.ots_s * 1e3, "mpc_ms": rec.mpc_s * 1e3,
             "compute_ms": rec.compute_s * 1e3, "response_ms": rec.response_s * 1e3,
-            "deadline_ms": self.monitor.deadline_s * 1e3, "source": rec.source, "fallback": rec.fallback,
-            "status": rec.solver_status, "mode": self.mode.value, "stale": self._stale})
+            "loop_delay_ms": rec.loop_delay_s * 1e3, "deadline_ms": self.monitor.deadline_s * 1e3,
+            "source": rec.source, "fallback": rec.fallback, "status": rec.solver_status, "mode": self.mode.value, "stale": self._stale})
 
     # ---- telemetry ----------------------------------------------------------------------
     def _publish_target(self) -> None:
@@ -415,7 +434,8 @@ class FlightLoop:
                                  "u_plan_n": result.u_plan, "cost": result.cost})
         tel.publish("cycle", {
             "time_s": unit.time_s, "release_jitter_ms": rec.release_jitter_s * 1e3,
-            "state_age_ms": rec.state_age_s * 1e3, "estimator_ms": rec.estimator_s * 1e3,
+            "state_age_ms": rec.state_age_s * 1e3, "loop_delay_ms": rec.loop_delay_s * 1e3,
+            "estimator_ms": rec.estimator_s * 1e3,
             "ots_ms": rec.ots_s * 1e3, "mpc_ms": rec.mpc_s * 1e3, "compute_ms": rec.compute_s * 1e3,
             "response_ms": rec.response_s * 1e3, "iterations": rec.iterations, "status": rec.solver_status,
             "source": rec.source, "fallback": rec.fallback,
@@ -483,7 +503,7 @@ class FlightLoop:
 
     def _time_to_next_chore(self, now_s: float) -> float:
         """Seconds until the next housekeeping item is due (0 if one is overdue)."""
-        due = [self._next_sim_heartbeat_s, *(s.next_s for s in self.ground.streams.values())]
+        due = [self._next_sim_heartbeat_s, self._repeat_command_s, *(s.next_s for s in self.ground.streams.values())]
         if self.latest is not None and not self._stale:
             due.append(self._latest_arrival_s + self.options.stale_periods * self.period_s + 1e-4)
         return max(0.0, min(due) - now_s)

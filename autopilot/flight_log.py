@@ -10,6 +10,7 @@ cycle::
      "reference_m": [x, y], "x_ref": [8], "u_ref_n": [2], "d_hat": [8],
      "u_n": [2], "cost": 1.2, "gamma": 0.8, "terminal_active": false,
      "estimator_ms": .., "ots_ms": .., "mpc_ms": .., "compute_ms": .., "response_ms": ..,
+     "loop_delay_ms": ..,         # measurement-to-actuation delay compensated
      "deadline_ms": 20.0, "source": "qp", "fallback": null, "status": "solved",
      "mode": "OFFBOARD", "stale": false}
 

@@ -11,7 +11,7 @@ __all__ = ["render_report", "print_report"]
 
 _ROWS = (("compute", "compute (estimator + OTS + MPC)"), ("estimator", "  estimator"), ("ots", "  OTS"),
          ("mpc", "  MPC"), ("response", "response (release to command)"), ("release_jitter", "release jitter"),
-         ("state_age", "state age"))
+         ("state_age", "state age"), ("loop_delay", "loop delay compensated"))
 _BAR_WIDTH = 40
 
 

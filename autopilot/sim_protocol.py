@@ -10,7 +10,10 @@ The link is MAVLink 2, common dialect, as PX4 SITL does it:
     quaternion of psi; velocities in local NED; ``pitchspeed`` = psi_dot. All float32,
     so no precision is lost (unlike HIL_STATE_QUATERNION's int16 cm/s velocities).
   - ``DEBUG_VECT`` named ``LOAD``: ``x`` = theta (rad), ``y`` = theta_dot (rad/s),
-    ``z`` = 0. MAVLink has no message for a slung load; this is the documented container.
+    ``z`` = actuation latency (s): simulated time from the measurement of the unit that
+    the command now in force answered to the instant that command took effect (0 in
+    lockstep; in real time it is link delay both ways plus the autopilot's wait and
+    compute). MAVLink has no message for a slung load; this is the documented container.
 
   :class:`StateAssembler` joins the halves; a unit is complete only when both arrived.
 * **Actuator command** (autopilot -> simulator): ``HIL_ACTUATOR_CONTROLS`` with
@@ -66,13 +69,15 @@ class StateUnit:
 
     time_usec: int
     state: np.ndarray  # [x_m, y_m, psi_rad, theta_rad, vx_m_s, vy_m_s, psi_dot_rad_s, theta_dot_rad_s]
+    actuation_latency_s: float = 0.0  # measurement-to-actuation delay of the command in force
 
     @property
     def time_s(self) -> float:
         return self.time_usec * 1e-6
 
 
-def encode_state(mav: mavlink2.MAVLink, time_usec: int, state: np.ndarray) -> list[mavlink2.MAVLink_message]:
+def encode_state(mav: mavlink2.MAVLink, time_usec: int, state: np.ndarray,
+                 actuation_latency_s: float = 0.0) -> list[mavlink2.MAVLink_message]:
     """The two messages of one state unit (ODOMETRY, then DEBUG_VECT ``LOAD``)."""
     x, y, psi, theta, vx, vy, psi_dot, theta_dot = (float(v) for v in state)
     north, east, down = frames.ned_from_planar_position(x, y)
@@ -83,7 +88,7 @@ def encode_state(mav: mavlink2.MAVLink, time_usec: int, state: np.ndarray) -> li
         vn, ve, vd, 0.0, psi_dot, 0.0, _NAN_COV, _NAN_COV,
         0, mavlink2.MAV_ESTIMATOR_TYPE_NAIVE, 100,
     )
-    load = mav.debug_vect_encode(LOAD_VECT_NAME.encode(), time_usec, theta, theta_dot, 0.0)
+    load = mav.debug_vect_encode(LOAD_VECT_NAME.encode(), time_usec, theta, theta_dot, float(actuation_latency_s))
     return [odom, load]
 
 
@@ -97,7 +102,7 @@ class StateAssembler:
 
     def __init__(self) -> None:
         self._odom: tuple[int, tuple[float, ...]] | None = None
-        self._load: tuple[int, tuple[float, float]] | None = None
+        self._load: tuple[int, tuple[float, float, float]] | None = None
         self.rejected: dict[str, int] = {}
 
     def _reject(self, reason: str) -> None:
@@ -118,19 +123,19 @@ class StateAssembler:
             name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else str(msg.name)
             if name.rstrip("\x00") != LOAD_VECT_NAME:
                 return None
-            if not (math.isfinite(msg.x) and math.isfinite(msg.y)):
+            if not (math.isfinite(msg.x) and math.isfinite(msg.y) and math.isfinite(msg.z)):
                 self._reject("non_finite")
                 return None
-            self._load = (int(msg.time_usec), (msg.x, msg.y))
+            self._load = (int(msg.time_usec), (msg.x, msg.y, max(0.0, msg.z)))
         else:
             return None
         if self._odom is None or self._load is None or self._odom[0] != self._load[0]:
             return None
-        (t_usec, (north, down, psi, vn, vd, psi_dot)), (_, (theta, theta_dot)) = self._odom, self._load
+        (t_usec, (north, down, psi, vn, vd, psi_dot)), (_, (theta, theta_dot, latency_s)) = self._odom, self._load
         self._odom = self._load = None
         x, y = frames.planar_position_from_ned(north, down)
         vx, vy = frames.planar_velocity_from_ned(vn, vd)
-        return StateUnit(t_usec, np.array([x, y, psi, theta, vx, vy, psi_dot, theta_dot]))
+        return StateUnit(t_usec, np.array([x, y, psi, theta, vx, vy, psi_dot, theta_dot]), latency_s)
 
 
 def encode_actuator(

@@ -15,14 +15,18 @@ Link
 
     It accepts HIL_ACTUATOR_CONTROLS (``controls[0..1]`` x the truth's thrust limit = u1,
     u2 in N) and holds the latest accepted one (zero-order hold from the next
-    integration step). Other messages only register the peer. With ``--signing-key`` the
+    integration step). Other messages only register the peer. Each unit reports the
+    actuation latency of the command in force (simulated time from the measurement that
+    command answered to its taking effect), so the autopilot can compensate the loop
+    delay it cannot see (link latency both ways). With ``--signing-key`` the
     link signs every frame and drops any not signed with the key (:mod:`autopilot.signing`).
 
 Real-time mode (default)
     State unit k is released at wall time ``t0 + k / rate`` (absolute schedule, no drift)
     with simulated time ``k / rate``; between releases the loop waits in ``select`` on the
     socket. A command is accepted when its ``time_usec`` is not later than the latest
-    emitted unit's and not earlier than the last accepted command's; it acts from the
+    emitted unit's and later than the last accepted command's (a repeat of the command in
+    force is counted and ignored); it acts from the
     simulated instant it arrived (rounded down to a step). Releases the loop missed (the process was
     suspended) are skipped and counted as late, not replayed.
 
@@ -195,6 +199,7 @@ class Runner:
         self._unit_usec = 0  # time_usec of the latest emitted unit
         self._unit_sent_s = 0.0  # wall time the latest unit was last sent
         self._last_command_unit_usec = -1  # real-time: time_usec of the last accepted command
+        self._actuation_latency_usec = 0  # of the command in force (always 0 in lockstep)
         self._free_run_next_s: float | None = None  # lockstep failsafe: wall time of the next advance
         self._next_heartbeat_s = 0.0
         self._next_truth_s = 0.0
@@ -282,7 +287,7 @@ class Runner:
             self._next_truth_s = now_s + self.config.truth_period_s
         emitted = self._noise.apply(np.array(sample.state), self._noise_rng) if self._noise.active \
             else np.array(sample.state)
-        self._unit = encode_state(self.link.mav, sample.time_usec, emitted)
+        self._unit = encode_state(self.link.mav, sample.time_usec, emitted, self._actuation_latency_usec * 1e-6)
         self._unit_usec = sample.time_usec
         self.stats.units += 1
         self._send_unit(now_s)
@@ -325,9 +330,12 @@ class Runner:
                 self._emit(now_s)
         elif t_usec < self._last_command_unit_usec:
             self._ignore("stale")
+        elif t_usec == self._last_command_unit_usec:
+            self._ignore("repeat")  # the autopilot sends each command twice; the first copy is in force
         else:
             self._advance_realtime(self._elapsed_usec(now_s), self._unit_usec + self._period_usec)
             self._last_command_unit_usec = t_usec
+            self._actuation_latency_usec = self.sim.time_usec - t_usec  # reported in later units
             self._accept(thrust, self.sim.time_usec)
 
     def _accept(self, thrust_n: np.ndarray, watchdog_usec: int) -> None:
