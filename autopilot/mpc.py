@@ -29,8 +29,14 @@ Paths, tried in order:
    * hard QP infeasible: the same QP with the state rows soft (DAQP sense 8; price
      ``RELAXED_ROW_WEIGHT`` per unit of violation, an exact L1 penalty, plus DAQP's default
      quadratic ``1e6``); input limits stay hard; ``relaxed = "state_limits"``.
-   * QP feasible but the SOCP primal infeasible (the ellipsoid is out of reach within the
-     limits): the hard QP solution, every limit met; ``relaxed = "terminal_set"``.
+   * QP feasible but the ellipsoid out of reach within the limits: the hard QP solution,
+     every limit met; ``relaxed = "terminal_set"``. Unreachability is proven before the
+     cone is tried by a Lagrangian lower bound on ``min e_N'P e_N`` over the limits
+     (:meth:`MpcSolver.reach_bound`; valid for any multipliers, which a DAQP solve of the
+     MPC cost plus ``_REACH_WEIGHT 0.5 e_N'P e_N``, warm-started from the hard QP's working
+     set, supplies): when it exceeds ``gamma (1 + TERMINAL_REL_TOLERANCE) +
+     TERMINAL_ABS_FLOOR`` Clarabel is skipped; otherwise Clarabel decides (its proof of
+     primal infeasibility also gives ``relaxed = "terminal_set"``).
 
 Every applied solution of paths 2-4 is verified: solver status optimal, finite, inputs
 clipped to the limits, states re-rolled exactly from the clipped inputs, every state row
@@ -59,8 +65,26 @@ the state limits in 13 of 24 constrained cycles, at 1e-4 it needed up to 21.9 ms
 the truth swings further than the model allows, every plan that insists on the terminal
 set is infeasible, the previous plan runs open loop and the swing grows to 1.17 rad for
 ~17 cycles; relaxing only what is infeasible keeps |psi - theta| within its pi/6 limit
-throughout. The terminal set is out of reach in 2 cycles (2 and 6): Clarabel needs 4-9 ms to
-prove that, and those two cycles set the p99. All other constrained cycles take 0.2-0.4 ms.
+throughout. The terminal set is out of reach in 2 cycles (2 and 6; true minimum of
+``e_N'P e_N`` 126 and 79 against gamma 7.3 and 3.7): Clarabel needs 11-12 iterations,
+4-9 ms, to prove that. Options for the proof, the same two cycles (ms of the proof alone,
+this machine, noisy to +-50 %; bound / true minimum):
+
+==============================================================  ===========  =============
+unreachability proof                                            ms (c2, c6)  bound / min
+==============================================================  ===========  =============
+Clarabel SOCP, primal infeasibility (any linear solver, 1 thr)  4.5, 4.3     exact
+input box only (any solver)                                     0.05         0 (useless)
+DAQP, min e_N'P e_N + 1e-8 |v|^2, cold, bound min - eps max|v|  >= 5         ~1
+DAQP reach QP, w = 1e4, cold / warm-started (chosen: warm)      2.1 / 0.6,   0.41, 0.62
+                                                                2.0 / 1.8
+DAQP reach QP, w = 1e6, warm-started                            1.2, 2.1     0.99, 1.00
+==============================================================  ===========  =============
+
+``w = 1e4`` proves these two cycles in the fewest iterations; on random states (test) its
+bound is 0.75-0.96 of the true minimum when that is >= 10 and may be 0 below about 3, where
+Clarabel still decides. Re-using a previous proof does not apply here (the two cycles are
+not consecutive). All other constrained cycles take 0.2-0.4 ms.
 
 DAQP warm start, linear-model loop over the same flight (total / largest iterations): cold
 start 244 / 40, the previous working set (DAQP's default on ``update``) 304 / 46, the
@@ -113,6 +137,8 @@ RELAXED_STATUS = "infeasible: state limits relaxed"
 BOTH_RELAXED_STATUS = "infeasible: state limits and terminal set relaxed"
 TERMINAL_RELAXED_STATUS = "infeasible: terminal set relaxed"
 _ACTIVE_REL = 1e-4  # a terminal point this close to the boundary counts as active
+_REACH_WEIGHT = 1e4  # weight of 0.5 e_N'P e_N added to the MPC cost in the reach QP
+_ROUNDING_REL = 1e-12  # relative allowance for rounding in the evaluated reach bound
 _QP_ITER_LIMIT = 1000  # DAQP working-set changes per solve
 
 _CLARABEL_OK = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
@@ -120,6 +146,7 @@ _SOCP_INFEASIBLE = tuple(f"socp_{s}" for s in (clarabel.SolverStatus.PrimalInfea
                                                clarabel.SolverStatus.AlmostPrimalInfeasible))
 _DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL, _DAQP_INFEASIBLE, _DAQP_TIME_LIMIT = 1, 2, -1, -7
 _DAQP_SOFT = 8  # sense flag: the row may be violated at the price of its slack weights
+_DAQP_ACTIVE_UPPER, _DAQP_ACTIVE_LOWER = 1, 3  # sense flags of a warm-start working set
 _DAQP_FAILURES = {-2: "cycling", -3: "unbounded", -4: "iteration_limit", -5: "nonconvex",
                   -6: "overdetermined_initial", -8: "unsupported"}
 
@@ -234,6 +261,22 @@ class MpcSolver:
         weight = np.full(self._qp_upper.size, RELAXED_ROW_WEIGHT)
         self._qp_soft.soft_weights(w_l=weight, w_u=weight)
 
+        # Reach bound: L'e_N = R0 e0 + M v. The reach QP (the MPC cost plus
+        # _REACH_WEIGHT 0.5 e_N'P e_N, the same rows) supplies the multipliers of the bound.
+        self._reach_r0 = terminal.p_sqrt_t @ a_powers[horizon]
+        self._reach_m = terminal.p_sqrt_t @ t_e[-n:]
+        self._reach_f = self._qp_e0[:n_v] + _REACH_WEIGHT * self._reach_m.T @ self._reach_r0
+        self._rows_t = np.ascontiguousarray(rows.T)
+        self._reach_sense = self._sense_hard.copy()
+        self._qp_reach = daqp.Model()
+        reach_hessian = hessian + _REACH_WEIGHT * self._reach_m.T @ self._reach_m
+        self._qp_reach.setup(0.5 * (reach_hessian + reach_hessian.T), self._qp_f, rows,
+                             np.ones(self._qp_upper.size), -np.ones(self._qp_upper.size),
+                             self._reach_sense)
+        self._qp_reach.settings = {"iter_limit": _QP_ITER_LIMIT, "time_limit": 0.0}
+        self._qp_time_limit[self._qp_reach] = 0.0
+        self._reach_f_e0 = np.zeros(n_v)
+
         # Path 3: z = [e_0 .. e_N, v_0 .. v_{N-1}]; rows: dynamics with e_0 = e0, then the
         # box rows H e_k (k = 1..N) and v_k, each within [lo, hi].
         eye_n = sp.eye(horizon, format="csc")
@@ -284,10 +327,7 @@ class MpcSolver:
         n, horizon, n_h = N_STATES, self.horizon, self._n_h
         x_ref, u_ref = target.x_ref, target.u_ref
         e0 = x0 - x_ref
-        centre = self._centre
-        np.matmul(self._h, x_ref, out=centre[:n_h])
-        centre[n_h:] = u_ref
-        np.negative(centre, out=centre)
+        centre = self._set_centre(target)
         terminal_bound = gamma * (1.0 + TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR
 
         lqr = self._lqr @ e0
@@ -299,19 +339,11 @@ class MpcSolver:
             cost = 0.5 * float(e0 @ self._terminal.p @ e0)
             return self._accept_lqr(e_all, v_all, target, cost)
 
-        # Path 2: bounds of the condensed QP for this e0 and target.
-        y = self._qp_e0 @ e0
-        self._qp_f[:] = y[:n_v]
-        free = y[n_v:].reshape(horizon, n_h)
-        half = self._half_width
-        np.subtract(centre[:n_h] + half[:n_h], free, out=self._hi_h)
-        np.subtract(centre[:n_h] - half[:n_h], free, out=self._lo_h)
-        self._hi_v[:] = centre[n_h:] + half[n_h:]
-        self._lo_v[:] = centre[n_h:] - half[n_h:]
-
+        self._set_qp_vectors(e0)
         iterations = 0
         if not relaxed:
-            flag, v, used = self._solve_qp(self._qp_hard, self._sense_hard, start_s, time_limit_s)
+            flag, v, used, lam = self._solve_qp(self._qp_hard, self._sense_hard, self._qp_f,
+                                                start_s, time_limit_s)
             iterations += used
             if flag != _DAQP_INFEASIBLE:
                 if flag != _DAQP_OPTIMAL:
@@ -322,6 +354,11 @@ class MpcSolver:
                     return self._unusable(f"qp_{reason}", e_all, v_all, target, iterations)
                 if checked.terminal_ok:
                     return self._accept("qp", "solved", None, checked, target, gamma, iterations)
+                bound, used = self._reach_bound(e0, lam, start_s, time_limit_s)
+                iterations += used
+                if bound > terminal_bound:
+                    return self._accept("qp_relaxed", TERMINAL_RELAXED_STATUS, "terminal_set",
+                                        checked, target, gamma, iterations)
                 socp = self._terminal_socp(e0, gamma, terminal_bound, target, start_s,
                                            time_limit_s, iterations, e_all, v_all)
                 if socp.status not in _SOCP_INFEASIBLE:
@@ -329,7 +366,8 @@ class MpcSolver:
                 return self._accept("qp_relaxed", TERMINAL_RELAXED_STATUS, "terminal_set",
                                     checked, target, gamma, socp.iterations)
 
-        flag, v, used = self._solve_qp(self._qp_soft, self._sense_soft, start_s, time_limit_s)
+        flag, v, used, _ = self._solve_qp(self._qp_soft, self._sense_soft, self._qp_f, start_s,
+                                          time_limit_s)
         iterations += used
         if flag not in (_DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL):
             return self._unusable(_qp_status(flag, "qp_relaxed"), e_all, v_all, target, iterations)
@@ -350,21 +388,91 @@ class MpcSolver:
         e_all = self._verify[:self._n_e] @ e0_v
         return e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
 
-    def _solve_qp(self, qp: daqp.Model, sense: np.ndarray, start_s: float,
-                  time_limit_s: float | None) -> tuple[int, np.ndarray, int]:
-        """One cold-started DAQP solve with the current vectors: exit flag, v, iterations."""
+    def _set_centre(self, target: Target) -> np.ndarray:
+        """Centre of the per-stage rows ``[H e_{k+1}; v_k]`` for ``target`` (stored, returned)."""
+        centre, n_h = self._centre, self._n_h
+        np.matmul(self._h, target.x_ref, out=centre[:n_h])
+        centre[n_h:] = target.u_ref
+        np.negative(centre, out=centre)
+        return centre
+
+    def _set_qp_vectors(self, e0: np.ndarray) -> None:
+        """Linear cost and row bounds of the condensed QPs for ``e0`` and the current centre."""
+        n_v, n_h, centre, half = self._n_v, self._n_h, self._centre, self._half_width
+        y = self._qp_e0 @ e0
+        self._qp_f[:] = y[:n_v]
+        free = y[n_v:].reshape(self.horizon, n_h)
+        np.subtract(centre[:n_h] + half[:n_h], free, out=self._hi_h)
+        np.subtract(centre[:n_h] - half[:n_h], free, out=self._lo_h)
+        self._hi_v[:] = centre[n_h:] + half[n_h:]
+        self._lo_v[:] = centre[n_h:] - half[n_h:]
+
+    def _solve_qp(self, qp: daqp.Model, sense: np.ndarray, f: np.ndarray, start_s: float,
+                  time_limit_s: float | None) -> tuple[int, np.ndarray, int, np.ndarray]:
+        """One DAQP solve with linear cost ``f`` and the current bounds from the working set
+        ``sense``: exit flag, v, iterations and the multipliers (one per row, > 0 at an
+        active upper bound)."""
         if time_limit_s is None:
             limit_s = 0.0  # DAQP: no limit
         else:
             limit_s = time_limit_s - (self._timer() - start_s)
             if limit_s <= 0.0:
-                return _DAQP_TIME_LIMIT, self._qp_f, 0
+                return _DAQP_TIME_LIMIT, self._qp_f, 0, self._qp_f
         if self._qp_time_limit[qp] != limit_s:
             qp.settings = {"time_limit": limit_s}
             self._qp_time_limit[qp] = limit_s
-        qp.update(f=self._qp_f, bupper=self._qp_upper, blower=self._qp_lower, sense=sense)
+        qp.update(f=f, bupper=self._qp_upper, blower=self._qp_lower, sense=sense)
         v, _, flag, info = qp.solve()
-        return int(flag), v, int(info["iterations"])
+        return int(flag), v, int(info["iterations"]), info["lam"]
+
+    def reach_bound(self, x0: np.ndarray, target: Target,
+                    time_limit_s: float | None = None) -> float:
+        """A rigorous lower bound on ``min e_N'P e_N`` over the input sequences that meet
+        every limit from ``x0`` (cold-started reach QP); ``0.0`` when none is found."""
+        start_s = self._timer()
+        e0 = np.asarray(x0, dtype=float) - target.x_ref
+        self._set_centre(target)
+        self._set_qp_vectors(e0)
+        return self._reach_bound(e0, np.zeros(self._qp_upper.size), start_s, time_limit_s)[0]
+
+    def _reach_bound(self, e0: np.ndarray, warm_lam: np.ndarray, start_s: float,
+                     time_limit_s: float | None) -> tuple[float, int]:
+        """Lower bound on ``min e_N'P e_N`` over the current limits, and the QP iterations.
+
+        With ``r = L'e_N = r0 + M v``, any ``y`` and row multipliers ``mu`` give, for every
+        ``v`` in the input box with ``lo <= S v <= hi``::
+
+            |r|^2 >= y'r - |y|^2/4 >= y'r0 - |y|^2/4 - mu+'hi + mu-'lo + (M'y + S'mu)'v
+
+        and the last term is bounded below over the box in closed form; maximising over the
+        scale of ``(y, mu)`` gives ``max(a, 0)^2 / |y|^2``. The bound holds for any
+        ``(y, mu)``, so it is rigorous whatever the solver returns; the reach QP, warm-started
+        from the working set of ``warm_lam``, makes it tight.
+        """
+        sense = self._reach_sense
+        sense[:] = 0
+        sense[warm_lam > 0.0] = _DAQP_ACTIVE_UPPER
+        sense[warm_lam < 0.0] = _DAQP_ACTIVE_LOWER
+        n_v = self._n_v
+        np.matmul(self._reach_f, e0, out=self._reach_f_e0)
+        flag, v, used, lam = self._solve_qp(self._qp_reach, sense, self._reach_f_e0, start_s,
+                                            time_limit_s)
+        if flag != _DAQP_OPTIMAL:
+            return 0.0, used
+        r0 = self._reach_r0 @ e0
+        y = 2.0 * (r0 + self._reach_m @ v)
+        mu = (2.0 / _REACH_WEIGHT) * lam[n_v:]
+        mu_hi, mu_lo = np.maximum(mu, 0.0), np.maximum(-mu, 0.0)
+        hi_h, lo_h = self._qp_upper[n_v:], self._qp_lower[n_v:]
+        hi_v, lo_v = self._qp_upper[:n_v], self._qp_lower[:n_v]
+        c = self._reach_m.T @ y + self._rows_t @ mu
+        box = np.minimum(c * lo_v, c * hi_v)
+        terms = (float(y @ r0), float(mu_lo @ lo_h - mu_hi @ hi_h), float(box.sum()))
+        scale = (abs(terms[0]) + float(mu_lo @ np.abs(lo_h) + mu_hi @ np.abs(hi_h))
+                 + float(np.abs(box).sum()))
+        a = sum(terms) - _ROUNDING_REL * scale
+        yy = float(y @ y)
+        return (a * a / yy if a > 0.0 and yy > 0.0 else 0.0), used
 
     def _terminal_socp(self, e0: np.ndarray, gamma: float, terminal_bound: float, target: Target,
                        start_s: float, time_limit_s: float | None, iterations: int,

@@ -58,3 +58,22 @@ def ots_oracle(ad, bd, cd, c_out, d_hat, y_ref, *, psi_lim=np.pi / 6, rel_lim=np
     if prob.status not in ("optimal", "optimal_inaccurate"):
         return None
     return x.value, u.value
+
+
+def terminal_reach_oracle(ad, bd, cd, d_hat, x0, x_ref, p, horizon, *, psi_lim=np.pi / 6,
+                          rel_lim=np.pi / 6, box=10.0, u_lim=20.0):
+    """``min (x_N - x_ref)'P (x_N - x_ref)`` over input sequences meeting every limit from
+    ``x0``, solved by Clarabel via cvxpy; ``None`` when no sequence meets the limits."""
+    n, m = ad.shape[0], bd.shape[1]
+    x = cp.Variable((horizon + 1, n))
+    u = cp.Variable((horizon, m))
+    cons = [x[0] == x0]
+    for k in range(horizon):
+        cons.append(x[k + 1] == ad @ x[k] + bd @ u[k] + cd + d_hat)
+        cons += state_rows(x[k + 1], psi_lim, rel_lim, box)
+        cons.append(cp.abs(u[k]) <= u_lim)
+    prob = cp.Problem(cp.Minimize(cp.quad_form(x[horizon] - x_ref, p)), cons)
+    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
+    if prob.status not in ("optimal", "optimal_inaccurate"):
+        return None
+    return float(prob.value)

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from autopilot.model import constraint_set, discretise, linearise
-from autopilot.mpc import MpcSolver
+from autopilot.mpc import TERMINAL_ABS_FLOOR, TERMINAL_REL_TOLERANCE, MpcSolver
 from autopilot.params import ControllerConfig, VehicleParams
 from autopilot.targets import TargetSelector
 from autopilot.terminal_set import terminal_set
-from oracles import mpc_oracle
+from oracles import mpc_oracle, terminal_reach_oracle
 
 
 def _setup(horizon: int = 40):
@@ -139,3 +139,37 @@ def test_relaxed_qp_equals_the_hard_one_when_that_is_feasible() -> None:
         if compared >= 5:
             break
     assert compared >= 5
+
+
+def test_reach_bound_verdict_agrees_with_cvxpy() -> None:
+    """The bound never exceeds the true minimum, so "unreachable" is never claimed for a
+    reachable set; far from the boundary (true minimum >= 10, gamma at half of it) it proves
+    unreachability and the MPC then applies the hard QP without the cone."""
+    rng = np.random.default_rng(23)
+    scale = np.array([9.5, 9.5, 0.5, 0.5, 6.0, 6.0, 2.0, 2.0])
+    compared = far = 0
+    for _ in range(80):
+        x0 = rng.uniform(-1, 1, 8) * scale
+        target = SELECTOR.solve(tuple(rng.uniform(-9, 9, 2)), np.zeros(8)).target
+        reach_min = terminal_reach_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0,
+                                          target.x_ref, TERMINAL.p, CFG.horizon)
+        if reach_min is None:
+            continue
+        bound = MPC.reach_bound(x0, target)
+        assert 0.0 <= bound <= reach_min * (1 + 1e-6) + 1e-7
+        for factor in (0.5, 0.9, 0.99, 1.0, 1.01, 1.1, 2.0):
+            gamma = factor * reach_min
+            proven = bound > gamma * (1 + TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR
+            assert not (proven and factor >= 1.0)
+        compared += 1
+        if reach_min >= 10.0:
+            gamma = 0.5 * reach_min
+            assert bound > gamma * (1 + TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR
+            sol = MPC.solve(x0, target, gamma)
+            assert sol.usable and sol.source == "qp_relaxed" and sol.relaxed == "terminal_set"
+            e_n = sol.x_plan[-1] - target.x_ref
+            assert e_n @ TERMINAL.p @ e_n > gamma
+            far += 1
+        if compared >= 15 and far >= 5:
+            break
+    assert compared >= 15 and far >= 5
