@@ -12,7 +12,8 @@ Fallbacks, in order, when the MPC gives no verified solution: the next input of 
 previous plan (shifted one period per cycle), else the LQR law ``u_ref - K (x - x_ref)``
 saturated at the input limit; their published state plans are the linear model's
 prediction from the measured state under the input plan. The output is always finite and
-within the limits.
+within the limits. A :class:`~autopilot.fault_injection.FaultPlan` (tests only, none by
+default) makes the MPC solve of its cycles fail with status ``"injected_fault"``.
 """
 
 from __future__ import annotations
@@ -27,13 +28,17 @@ import numpy as np
 
 from autopilot.errors import ControllerError
 from autopilot.estimator import DisturbanceEstimator
+from autopilot.fault_injection import FaultPlan
 from autopilot.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
-from autopilot.mpc import MpcSolver
+from autopilot.mpc import MpcSolution, MpcSolver
 from autopilot.params import ControllerConfig, VehicleParams
 from autopilot.targets import Target, TargetSelector
 from autopilot.terminal_set import TerminalSet, terminal_set
 
-__all__ = ["Controller", "ControllerError", "Source", "StepResult", "TargetDecision"]
+__all__ = ["INJECTED_FAULT_STATUS", "Controller", "ControllerError", "Source", "StepResult",
+           "TargetDecision"]
+
+INJECTED_FAULT_STATUS = "injected_fault"
 
 
 class Source(str, Enum):
@@ -86,8 +91,11 @@ class Controller:
     """Offset-free MPC of the paper for one vehicle model and configuration."""
 
     def __init__(self, model_params: VehicleParams, config: ControllerConfig,
-                 timer: Callable[[], float] = time.perf_counter) -> None:
+                 timer: Callable[[], float] = time.perf_counter,
+                 fault_plan: FaultPlan | None = None) -> None:
         self._params = model_params
+        self._fault_plan = fault_plan
+        self._cycle = 0  # step() and coast() calls so far
         self._config = config
         self._timer = timer
         self._model = discretise(linearise(model_params), config.dt_s)
@@ -162,6 +170,8 @@ class Controller:
     def step(self, state: np.ndarray, time_limit_s: float | None = None) -> StepResult:
         """One control cycle from the measured ``state`` (8,) with ``time_limit_s`` for the solver."""
         t0 = self._timer()
+        cycle = self._cycle
+        self._cycle += 1
         x0 = np.asarray(state, dtype=float)
         if x0.shape != (N_STATES,):
             raise ControllerError(f"state has shape {x0.shape}; expected ({N_STATES},)")
@@ -178,7 +188,10 @@ class Controller:
         else:
             target_status = f"held_previous: {solution.reason}"
         t2 = self._timer()
-        mpc = self._mpc.solve(x0, self._target, self._gamma, time_limit_s)
+        if self._fault_plan is not None and cycle in self._fault_plan.cycles:
+            mpc = self._injected_fault(x0)
+        else:
+            mpc = self._mpc.solve(x0, self._target, self._gamma, time_limit_s)
         t3 = self._timer()
 
         if mpc.usable:
@@ -202,6 +215,7 @@ class Controller:
     def coast(self) -> StepResult:
         """A cycle without a state: next input of the previous plan, else the trim input."""
         t0 = self._timer()
+        self._cycle += 1
         self._estimator.invalidate()
         return self._without_state("no_state", t0)
 
@@ -227,7 +241,8 @@ class Controller:
         Raises :class:`ControllerError` when the active reference is not admissible under
         the new limits.
         """
-        new = Controller(self._params, config, self._timer)
+        new = Controller(self._params, config, self._timer, self._fault_plan)
+        new._cycle = self._cycle
         new._estimator = DisturbanceEstimator(new._model, config.filter_coefficient,
                                               self._estimator.d_hat)
         decision = new.set_reference(self._reference_m)
@@ -239,6 +254,14 @@ class Controller:
         return new
 
     # --- internals --------------------------------------------------------------------
+    def _injected_fault(self, x0: np.ndarray) -> MpcSolution:
+        """A failed solve, as the MPC reports one (plans for inspection only)."""
+        horizon = self._config.horizon
+        u_plan = np.tile(self._target.u_ref, (horizon, 1))
+        return MpcSolution(False, "", INJECTED_FAULT_STATUS, None,
+                           self._mpc.rollout(x0, u_plan, self._target), u_plan, False, 0,
+                           math.nan)
+
     def _set_target(self, target: Target) -> None:
         if not (np.array_equal(target.x_ref, self._target.x_ref)
                 and np.array_equal(target.u_ref, self._target.u_ref)):
