@@ -263,8 +263,8 @@ class Controller:
                            math.nan)
 
     def _set_target(self, target: Target) -> None:
-        if not (np.array_equal(target.x_ref, self._target.x_ref)
-                and np.array_equal(target.u_ref, self._target.u_ref)):
+        if not ((target.x_ref == self._target.x_ref).all()
+                and (target.u_ref == self._target.u_ref).all()):
             self._gamma = self._terminal.gamma(target.x_ref, target.u_ref)
         self._target = target
 

@@ -7,7 +7,9 @@ The offset-free target (Pannocchia & Rawlings 2003) satisfies::
 plus the state and input limits; the paper's objective is ``|x_ref|^2 + |u_ref|^2``. For
 this model the equalities are 10 equations in 10 unknowns with a nonsingular matrix (hover
 is the only steady state at a given position), so the feasible set is one point and the
-objective plays no part: the target is one LU solve (factored once), then a limit check.
+objective plays no part: the target is one LU solve (factored once; LAPACK ``getrs``
+called directly, as ``scipy.linalg.lu_solve`` does after its input checks), then a limit
+check.
 :class:`TargetSelector` verifies that structure when it is built and raises
 :class:`~autopilot.errors.ModelStructureError` otherwise.
 """
@@ -63,7 +65,8 @@ class TargetSelector:
             raise ModelStructureError(
                 f"target system is singular (condition number {condition:.3g}); "
                 "the steady state for a reference is not unique")
-        self._lu = scipy.linalg.lu_factor(lhs)
+        self._lu, self._piv = scipy.linalg.lu_factor(lhs)
+        (self._getrs,) = scipy.linalg.get_lapack_funcs(("getrs",), (self._lu,))
         self._rhs = np.zeros(n + p)
         self._cd = model.cd.copy()
         self._limits = limits
@@ -77,13 +80,17 @@ class TargetSelector:
         rhs[:N_STATES] = self._cd + d_hat
         rhs[N_STATES] = y0
         rhs[N_STATES + 1] = y1
-        z = scipy.linalg.lu_solve(self._lu, rhs, check_finite=False)
+        z, info = self._getrs(self._lu, self._piv, rhs)
+        if info != 0:
+            raise ModelStructureError(f"LAPACK getrs failed (info {info})")
         target = Target(x_ref=z[:N_STATES], u_ref=z[N_STATES:], y_ref_m=(y0, y1))
         return TargetSolution(*self._check(target), target)
 
     def _check(self, target: Target) -> tuple[bool, str]:
         lim = self._limits
         rows = lim.h @ target.x_ref
+        if (np.abs(rows) <= lim.h_limit).all() and (np.abs(target.u_ref) <= lim.u_limit_n).all():
+            return True, ""
         bad = np.flatnonzero(np.abs(rows) > lim.h_limit)
         if bad.size:
             i = int(bad[0])

@@ -55,9 +55,9 @@ class TerminalSet:
     def gamma(self, x_ref: np.ndarray, u_ref: np.ndarray) -> float:
         """Exact largest ``gamma`` such that the ellipsoid and ``u_ref - K e`` meet every limit."""
         margin = self.margins(x_ref, u_ref)
-        if not np.all(margin > 0.0):
+        if not (margin > 0.0).all():
             return 0.0
-        return float(np.min(margin * margin / self.row_weight))
+        return float((margin * margin / self.row_weight).min())
 
 
 def terminal_set(model: DiscreteModel, limits: ConstraintSet, config: ControllerConfig) -> TerminalSet:
