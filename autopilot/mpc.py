@@ -58,6 +58,7 @@ constrained path                           p99 ms   fallback  max |psi -  settle
 Clarabel SOCP, else previous plan            5.1      30        1.17        8.9         ~11
 DAQP QP + SOCP, relax states only            5.2      29        1.17        8.5         <= 46
 DAQP QP + SOCP, relax states and terminal    6.0       2        0.44        7.2         <= 46
+same, reach-bound proof before the SOCP      0.82      2        0.44        7.2         <= 46
 =========================================  =======  ========  ==========  ===========  ======
 
 (OSQP 1.1.3 was measured before and rejected: at eps 1e-3 its re-rolled solutions broke
@@ -67,24 +68,26 @@ set is infeasible, the previous plan runs open loop and the swing grows to 1.17 
 ~17 cycles; relaxing only what is infeasible keeps |psi - theta| within its pi/6 limit
 throughout. The terminal set is out of reach in 2 cycles (2 and 6; true minimum of
 ``e_N'P e_N`` 126 and 79 against gamma 7.3 and 3.7): Clarabel needs 11-12 iterations,
-4-9 ms, to prove that. Options for the proof, the same two cycles (ms of the proof alone,
-this machine, noisy to +-50 %; bound / true minimum):
+4-9 ms, to prove that. Options for the proof on those two cycles (ms of the proof alone,
+this machine, which is noisy to +-50 %; bound / true minimum):
 
-==============================================================  ===========  =============
-unreachability proof                                            ms (c2, c6)  bound / min
-==============================================================  ===========  =============
-Clarabel SOCP, primal infeasibility (any linear solver, 1 thr)  4.5, 4.3     exact
-input box only (any solver)                                     0.05         0 (useless)
-DAQP, min e_N'P e_N + 1e-8 |v|^2, cold, bound min - eps max|v|  >= 5         ~1
-DAQP reach QP, w = 1e4, cold / warm-started (chosen: warm)      2.1 / 0.6,   0.41, 0.62
-                                                                2.0 / 1.8
-DAQP reach QP, w = 1e6, warm-started                            1.2, 2.1     0.99, 1.00
-==============================================================  ===========  =============
+=================================================  ========  ========  ===========
+unreachability proof                               cycle 2   cycle 6   bound / min
+=================================================  ========  ========  ===========
+Clarabel SOCP, primal infeasibility (qdldl, faer)  4.5       4.3       exact
+input box only (DAQP)                              0.05      0.05      0, useless
+DAQP min e_N'P e_N + 1e-8 |v|^2, cold (option a)   3-11      3-11      ~1
+DAQP reach QP, w = 1e4, cold                       2.1       2.0       0.41, 0.62
+DAQP reach QP, w = 1e4, warm-started (chosen)      0.6       1.8       0.41, 0.62
+DAQP reach QP, w = 1e6, warm-started               1.2       2.1       0.99, 1.00
+=================================================  ========  ========  ===========
 
-``w = 1e4`` proves these two cycles in the fewest iterations; on random states (test) its
-bound is 0.75-0.96 of the true minimum when that is >= 10 and may be 0 below about 3, where
-Clarabel still decides. Re-using a previous proof does not apply here (the two cycles are
-not consecutive). All other constrained cycles take 0.2-0.4 ms.
+The bound only has to exceed gamma, so ``w = 1e4`` (fewest iterations) is used; on random
+states (test) its bound is 0.8-0.96 of the true minimum when that is >= 10 and 0 for minima
+of about 2 or less, where Clarabel still decides (the pre-check then adds its time).
+Re-using the previous cycle's proof does not apply here (the two cycles are not
+consecutive), and Clarabel's settings change its time little (12 iterations either way).
+All other constrained cycles take 0.2-0.4 ms.
 
 DAQP warm start, linear-model loop over the same flight (total / largest iterations): cold
 start 244 / 40, the previous working set (DAQP's default on ``update``) 304 / 46, the
@@ -93,12 +96,13 @@ solve independent of history). Soft-row price, state-relaxed QP against the hard
 feasible cycles: 1e2 differs by 1.8e-4 N, 1e3 by 3.5e-4 N, 1e5 by 1e-13 N (the state-row
 multipliers exceed 1e3), so 1e5; it is solved only when the hard QP is infeasible.
 
-Full cycle (median of 3): nominal p50 0.078 ms, p99 0.20 ms (all closed form; baseline
-cvxpy rebuild p99 413 ms, ratio 2075); stress p50 0.082 ms, p99 6.0 ms (ratio 64).
-Timed right after the baseline solve instead, our cycle takes p50 0.42 ms: the cvxpy build
-evicts our matrices and code from the caches (touching a 64 MB array before each step
-gives 0.28 ms; disabling the garbage collector changes nothing), which is nearer what a
-loop that shares its core sees.
+Full cycle (median of 3 repeats of ``benchmarks/controller_step.py``): nominal p50
+0.054 ms, p99 0.096 ms (all closed form; baseline cvxpy rebuild p99 337 ms, ratio 3500);
+stress p50 0.052 ms, p99 0.82 ms, max 2.4 ms (cycle 6, the reach QP's 300 iterations;
+ratio p99 420). Timed right after the baseline solve instead, our cycle takes p50
+0.34-0.35 ms (stress p99 1.17 ms): the cvxpy build evicts our matrices and code from the
+caches (touching a 64 MB array before each step gave 0.28 ms; disabling the garbage
+collector changes nothing), which is nearer what a loop that shares its core sees.
 """
 
 from __future__ import annotations
