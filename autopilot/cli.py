@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 from pathlib import Path
@@ -20,6 +21,7 @@ from autopilot.flight_log import FlightLog, TlogWriter
 from autopilot.frames import Home
 from autopilot.params import ControllerConfig, ParameterError, VehicleParams, load_toml
 from autopilot.report_view import print_report
+from autopilot.fault_injection import TEST_HOOKS_ENV, parse_fault_spec, require_test_hooks
 from autopilot.signing import load_key
 from autopilot.telemetry import Telemetry, default_endpoint, make_config
 from autopilot.transport import EndpointError
@@ -68,6 +70,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="Zenoh JSON5 config file; replaces the loopback defaults (routers, TLS, access control)")
     p.add_argument("--no-zenoh", action="store_true", help="publish no telemetry")
     p.add_argument("--quiet", action="store_true", help="do not print the report on exit")
+    p.add_argument("--inject-solver-faults", default=None, metavar="SPEC",
+                   help=f"test hook, refused unless {TEST_HOOKS_ENV}=1: fail the MPC solve in planned cycles, "
+                        "e.g. seed=3,count=100,max_streak=10 (see autopilot.fault_injection)")
     return p
 
 
@@ -116,10 +121,15 @@ def main(argv: list[str] | None = None) -> int:
     telemetry = flight_log = tlog = None
     try:
         options, model, config = _options(args)
+        fault_plan = None
+        if args.inject_solver_faults is not None:
+            require_test_hooks(os.environ)
+            fault_plan = parse_fault_spec(args.inject_solver_faults)
         flight_log = FlightLog(args.flight_log, model, config) if args.flight_log else None
         tlog = TlogWriter(args.tlog) if args.tlog else None
         telemetry = _telemetry(args, options.system_id)
-        loop = FlightLoop(options, model, config, telemetry=telemetry, flight_log=flight_log, gcs_recorder=tlog)
+        loop = FlightLoop(options, model, config, telemetry=telemetry, flight_log=flight_log, gcs_recorder=tlog,
+                          fault_plan=fault_plan)
     except (ParameterError, EndpointError, ValueError, OSError) as exc:
         for resource in (telemetry, flight_log, tlog):
             if resource is not None:

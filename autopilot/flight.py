@@ -47,6 +47,7 @@ from autopilot import frames, param_table
 from autopilot.controller import Controller, StepResult
 from autopilot.deadline import CycleRecord, TimingMonitor
 from autopilot.delay import DelayCompensator
+from autopilot.fault_injection import FaultPlan
 from autopilot.flight_log import FlightLog
 from autopilot.ground_link import GroundLink
 from autopilot.model import linearise
@@ -92,7 +93,7 @@ class FlightLoop:
 
     def __init__(self, options: FlightOptions, model: VehicleParams, config: ControllerConfig,
                  telemetry: Telemetry | None = None, flight_log: FlightLog | None = None,
-                 gcs_recorder: Callable[[bytes], None] | None = None,
+                 gcs_recorder: Callable[[bytes], None] | None = None, fault_plan: FaultPlan | None = None,
                  clock: Callable[[], float] = time.monotonic, log: Callable[[str], None] | None = None) -> None:
         self.options = options
         self.model = model
@@ -104,7 +105,7 @@ class FlightLoop:
         self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.system_id = options.system_id
         self.component_id = options.component_id
-        self.controller = Controller(model, config)
+        self.controller = Controller(model, config, fault_plan=fault_plan)
         self.delay = DelayCompensator(linearise(model), np.full(2, model.hover_thrust_n),
                                       max_delay_s=2.0 * self.period_s)
         self.monitor = TimingMonitor(self.period_s, config.deadline_s)
