@@ -117,6 +117,14 @@ def _telemetry(args: argparse.Namespace, system_id: int) -> Telemetry | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # SIGINT before the loop's own handler was installed
+        print("autopilot: interrupted while starting", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
     telemetry = flight_log = tlog = None
     try:

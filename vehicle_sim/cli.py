@@ -126,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ParameterError, EndpointError, SimulatorError, DisturbanceError, LinkFaultError, SigningError) as exc:
         _stderr(f"error: {exc}")
         return 2
+    except KeyboardInterrupt:  # SIGINT before the loop's own handler was installed
+        _stderr("interrupted while starting")
+        return 130
 
 
 def _run(args: argparse.Namespace) -> int:
