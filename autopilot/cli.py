@@ -107,11 +107,9 @@ def _telemetry(args: argparse.Namespace, system_id: int) -> Telemetry | None:
     if args.no_zenoh:
         return None
     listen = [args.zenoh_listen or default_endpoint(args.instance)]
+    conf = make_config(listen=listen, connect=args.zenoh_connect, config_file=args.zenoh_config, mode="router")
     try:
-        conf = make_config(listen=listen, connect=args.zenoh_connect, config_file=args.zenoh_config, mode="router")
         return Telemetry(conf, system_id, "autopilot")
-    except ValueError:
-        raise
     except Exception as exc:  # noqa: BLE001 - zenoh.ZError, e.g. the port is taken
         raise ValueError(f"cannot open Zenoh session listening on {listen[0]}: {exc}") from exc
 

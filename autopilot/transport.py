@@ -88,6 +88,20 @@ class Endpoint(Protocol):
     def close(self) -> None: ...
 
 
+def _drain(sock: socket.socket, limit: int | None) -> list[tuple[bytes, Address]]:
+    """Read waiting datagrams from a non-blocking UDP socket, at most ``limit`` of them."""
+    out: list[tuple[bytes, Address]] = []
+    while limit is None or len(out) < limit:
+        try:
+            data, addr = sock.recvfrom(_MAX_DATAGRAM)
+        except (BlockingIOError, InterruptedError):
+            break
+        except OSError:
+            continue  # e.g. ECONNREFUSED from an ICMP error on an earlier send
+        out.append((data, addr))
+    return out
+
+
 class UdpServer:
     """``udpin``: bound socket; replies go to every peer that sent valid MAVLink within ``peer_timeout_s``."""
 
@@ -140,16 +154,7 @@ class UdpServer:
 
     def receive(self, limit: int | None = None) -> list[tuple[bytes, Address]]:
         """Waiting datagrams, at most ``limit`` of them (the rest stay queued in the socket)."""
-        out: list[tuple[bytes, Address]] = []
-        while limit is None or len(out) < limit:
-            try:
-                data, addr = self.sock.recvfrom(_MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                continue  # e.g. ECONNREFUSED from an ICMP error on an earlier send
-            out.append((data, addr))
-        return out
+        return _drain(self.sock, limit)
 
     def close(self) -> None:
         self.sock.close()
@@ -189,16 +194,7 @@ class UdpClient:
 
     def receive(self, limit: int | None = None) -> list[tuple[bytes, Address]]:
         """Waiting datagrams, at most ``limit`` of them (the rest stay queued in the socket)."""
-        out: list[tuple[bytes, Address]] = []
-        while limit is None or len(out) < limit:
-            try:
-                data, addr = self.sock.recvfrom(_MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                continue
-            out.append((data, addr))
-        return out
+        return _drain(self.sock, limit)
 
     def close(self) -> None:
         self.sock.close()
