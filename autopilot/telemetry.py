@@ -74,7 +74,8 @@ def make_config(
         try:
             return zenoh.Config.from_file(str(config_file))
         except Exception as exc:  # zenoh raises its own ZError; re-raise as ValueError
-            raise ValueError(f"cannot load Zenoh config {config_file}: {exc}") from exc
+            reason = str(exc).split(" at /", 1)[0]  # drop the Rust source location
+            raise ValueError(f"cannot load Zenoh config {config_file}: {reason}") from exc
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
