@@ -234,3 +234,33 @@ def test_a_zenoh_subscriber_receives_every_documented_topic(tmp_path: Path) -> N
     assert {"compute_ms", "response_ms", "release_jitter_ms", "source"} <= set(seen["cycle"])
     assert {"cycles", "misses", "response"} <= set(seen["timing"])
     assert len(seen["d_hat"]["d_hat"]) == 8
+
+
+def test_a_target_no_admissible_steady_state_reaches_is_refused(tmp_path: Path) -> None:
+    # 8 N of wind needs a steady tilt of 8 / (m g) = 0.74 rad > pi/6 (linear model): once the
+    # estimator has seen the wind, no target in the box is reachable within the tilt limit.
+    ports = Ports()
+    with programs(tmp_path) as start:
+        start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh", "--wind-n", "8", "0")
+        ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh")
+        gs = GroundStation(ports.gcs)
+        try:
+            assert _heartbeat(gs) is not None, ap.stderr()
+            joined = StatusTextAssembler()
+            texts: list[str] = []
+
+            def refusal(rec) -> bool:  # noqa: ANN001
+                if rec.msg.get_type() != "STATUSTEXT":
+                    return False
+                text = joined.add(1, 1, rec.msg.text, rec.msg.id, rec.msg.chunk_seq)
+                texts.append(text or "")
+                return text is not None and "refused" in text and "psi" in text
+
+            gs.wait_for(lambda r: False, 2.0)  # the estimator learns the wind meanwhile
+            got = gs.wait_for(refusal, 5.0, tick=lambda: (gs.send(_setpoint(gs, 1.0, 1.0)), gs.send(_offboard(gs))))
+            assert got is not None, texts
+            # The binding angle row depends on the estimate: |psi| or |psi - theta|, both <= pi/6.
+            assert any("at the target is outside |psi" in t and "<= 0.52" in t for t in texts), texts
+        finally:
+            gs.close()
+        assert ap.stop() == 0
