@@ -237,11 +237,11 @@ def test_a_zenoh_subscriber_receives_every_documented_topic(tmp_path: Path) -> N
 
 
 def test_a_target_no_admissible_steady_state_reaches_is_refused(tmp_path: Path) -> None:
-    # 8 N of wind needs a steady tilt of 8 / (m g) = 0.74 rad > pi/6 (linear model): once the
+    # 6.5 N of wind needs a steady tilt of atan(6.5 / (m g)) = 0.54 rad > pi/6: once the
     # estimator has seen the wind, no target in the box is reachable within the tilt limit.
     ports = Ports()
     with programs(tmp_path) as start:
-        start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh", "--wind-n", "8", "0")
+        start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh", "--wind-n", "6.5", "0")
         ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh")
         gs = GroundStation(ports.gcs)
         try:
@@ -256,8 +256,15 @@ def test_a_target_no_admissible_steady_state_reaches_is_refused(tmp_path: Path) 
                 texts.append(text or "")
                 return text is not None and "refused" in text and "psi" in text
 
-            gs.wait_for(lambda r: False, 2.0)  # the estimator learns the wind meanwhile
-            got = gs.wait_for(refusal, 5.0, tick=lambda: (gs.send(_setpoint(gs, 1.0, 1.0)), gs.send(_offboard(gs))))
+            gs.wait_for(lambda r: False, 3.0)  # the estimator learns the wind meanwhile
+            tries = iter(range(1000))  # a new target each tick: each is judged with the estimate of its moment
+
+            def ask() -> None:
+                x = 1.0 + 0.1 * next(tries)
+                gs.send(_setpoint(gs, x, 1.0))
+                gs.send(_offboard(gs))
+
+            got = gs.wait_for(refusal, 8.0, tick=ask, tick_s=0.3)
             assert got is not None, texts
             # The binding angle row depends on the estimate: |psi| or |psi - theta|, both <= pi/6.
             assert any("at the target is outside |psi" in t and "<= 0.52" in t for t in texts), texts
