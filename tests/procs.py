@@ -19,9 +19,11 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from autopilot.signing import Signing
+from autopilot.sim_protocol import mavlink2 as M
 from autopilot.transport import MavlinkLink, Received, open_endpoint
 
 ROOT = Path(__file__).resolve().parent.parent
+POSITION_ONLY = 0b0000_1101_1111_1000  # SET_POSITION_TARGET_LOCAL_NED type_mask: x, y, z only
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
@@ -150,6 +152,26 @@ class GroundStation:
                         self._unread.extend(batch[i + 1:])
                         return rec
         return None
+
+    def heartbeat(self, system_id: int = 1, timeout_s: float = 10.0) -> Received | None:
+        """The vehicle's first HEARTBEAT, sending ours every 0.5 s so the autopilot learns this station."""
+        return self.wait_for(lambda r: r.msg.get_type() == "HEARTBEAT" and r.msg.get_srcSystem() == system_id,
+                             timeout_s, tick=lambda: self.send(self.mav.heartbeat_encode(6, 8, 0, 0, 0)), tick_s=0.5)
+
+    def _setpoint(self, x_m: float, y_m: float, system_id: int):  # noqa: ANN202 - a pymavlink message
+        return self.mav.set_position_target_local_ned_encode(0, system_id, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY,
+                                                             x_m, 0.0, -y_m, 0, 0, 0, 0, 0, 0, 0, 0)
+
+    def goto(self, x_m: float, y_m: float, system_id: int = 1, timeout_s: float = 5.0) -> Received | None:
+        """Stream the setpoint (north x, up y) and ask for OFFBOARD; returns the COMMAND_ACK (or None).
+
+        The stream stops with the ACK, so the autopilot then falls back to HOLD at that setpoint.
+        """
+        offboard = self.mav.command_long_encode(system_id, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                                M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)
+        self.send(self._setpoint(x_m, y_m, system_id))
+        return self.wait_for(lambda r: r.msg.get_type() == "COMMAND_ACK" and r.msg.command == M.MAV_CMD_DO_SET_MODE,
+                             timeout_s, tick=lambda: (self.send(self._setpoint(x_m, y_m, system_id)), self.send(offboard)))
 
     def close(self) -> None:
         self.link.close()

@@ -21,30 +21,7 @@ from autopilot.statustext import StatusTextAssembler
 from autopilot.telemetry import key, make_config
 from tests.procs import GroundStation, Ports, programs
 
-POSITION_ONLY = 0b0000_1101_1111_1000
 SYSID = 1
-
-
-def _setpoint(gs: GroundStation, x_m: float, y_m: float):
-    return gs.mav.set_position_target_local_ned_encode(0, SYSID, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY,
-                                                       x_m, 0.0, -y_m, 0, 0, 0, 0, 0, 0, 0, 0)
-
-
-def _offboard(gs: GroundStation):
-    return gs.mav.command_long_encode(SYSID, 1, M.MAV_CMD_DO_SET_MODE, 0,
-                                      M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)
-
-
-def _goto(gs: GroundStation, x_m: float, y_m: float, timeout_s: float = 5.0):
-    """Stream the setpoint and ask for OFFBOARD; returns the COMMAND_ACK (or None)."""
-    gs.send(_setpoint(gs, x_m, y_m))
-    return gs.wait_for(lambda r: r.msg.get_type() == "COMMAND_ACK" and r.msg.command == M.MAV_CMD_DO_SET_MODE,
-                       timeout_s, tick=lambda: (gs.send(_setpoint(gs, x_m, y_m)), gs.send(_offboard(gs))))
-
-
-def _heartbeat(gs: GroundStation, timeout_s: float = 10.0):
-    return gs.wait_for(lambda r: r.msg.get_type() == "HEARTBEAT" and r.msg.get_srcSystem() == SYSID, timeout_s,
-                       tick=lambda: gs.send(gs.mav.heartbeat_encode(6, 8, 0, 0, 0)), tick_s=0.5)
 
 
 def test_lockstep_flight_to_5_5_over_three_processes(tmp_path: Path) -> None:
@@ -54,8 +31,8 @@ def test_lockstep_flight_to_5_5_over_three_processes(tmp_path: Path) -> None:
                    "--report", str(tmp_path / "report.json"), "--flight-log", str(tmp_path / "flight.jsonl"))
         gs = GroundStation(ports.gcs)
         try:
-            assert _heartbeat(gs) is not None, ap.stderr()
-            ack = _goto(gs, 5.0, 5.0)
+            assert gs.heartbeat() is not None, ap.stderr()
+            ack = gs.goto(5.0, 5.0)
             assert ack is not None and ack.msg.result == M.MAV_RESULT_ACCEPTED, ap.stderr()
             sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--lockstep", "--no-zenoh",
                         "--duration", "8")
@@ -84,8 +61,8 @@ def test_realtime_flight_report_is_complete_and_plausible(tmp_path: Path) -> Non
                    "--report", str(tmp_path / "report.json"))
         gs = GroundStation(ports.gcs)
         try:
-            assert _heartbeat(gs) is not None, ap.stderr()
-            ack = _goto(gs, 2.0, 3.0)
+            assert gs.heartbeat() is not None, ap.stderr()
+            ack = gs.goto(2.0, 3.0)
             assert ack is not None and ack.msg.result == M.MAV_RESULT_ACCEPTED
             assert ap.wait(timeout_s=40) == 0, ap.stderr()
         finally:
@@ -114,14 +91,14 @@ def test_refused_targets_keep_the_previous_one(tmp_path: Path) -> None:
         ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh")
         gs = GroundStation(ports.gcs)
         try:
-            assert _heartbeat(gs) is not None, ap.stderr()
-            assert _goto(gs, 1.0, 2.0).msg.result == M.MAV_RESULT_ACCEPTED
+            assert gs.heartbeat() is not None, ap.stderr()
+            assert gs.goto(1.0, 2.0).msg.result == M.MAV_RESULT_ACCEPTED
             for (x, y), words in (((12.0, 0.0), "x = 12 m at the target is outside |x| <= 10 m"),
                                   ((0.0, -10.5), "y = -10.5 m at the target is outside |y| <= 10 m"),
                                   ((math.nan, 1.0), "not a finite"),
                                   ((math.inf, 1.0), "not a finite")):
                 gs.seen.clear()
-                ack = _goto(gs, x, y)
+                ack = gs.goto(x, y)
                 assert ack is not None and ack.msg.result == M.MAV_RESULT_DENIED, (x, y)
                 gs.wait_for(lambda r: False, 0.3)  # collect the STATUSTEXT chunks that follow the ACK
                 joined = StatusTextAssembler()
@@ -215,8 +192,8 @@ def test_a_zenoh_subscriber_receives_every_documented_topic(tmp_path: Path) -> N
                     pass
             gs = GroundStation(ports.gcs)  # a goto now makes an event the subscriber can see
             try:
-                assert _heartbeat(gs) is not None
-                assert _goto(gs, 1.0, 1.0).msg.result == M.MAV_RESULT_ACCEPTED
+                assert gs.heartbeat() is not None
+                assert gs.goto(1.0, 1.0).msg.result == M.MAV_RESULT_ACCEPTED
             finally:
                 gs.close()
             with got:
