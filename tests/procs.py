@@ -158,20 +158,25 @@ class GroundStation:
         return self.wait_for(lambda r: r.msg.get_type() == "HEARTBEAT" and r.msg.get_srcSystem() == system_id,
                              timeout_s, tick=lambda: self.send(self.mav.heartbeat_encode(6, 8, 0, 0, 0)), tick_s=0.5)
 
-    def _setpoint(self, x_m: float, y_m: float, system_id: int):  # noqa: ANN202 - a pymavlink message
+    def setpoint(self, x_m: float, y_m: float, system_id: int = 1):  # noqa: ANN201 - a pymavlink message
+        """A position-only SET_POSITION_TARGET_LOCAL_NED for planar (x, y-up)."""
         return self.mav.set_position_target_local_ned_encode(0, system_id, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY,
                                                              x_m, 0.0, -y_m, 0, 0, 0, 0, 0, 0, 0, 0)
+
+    def offboard(self, system_id: int = 1):  # noqa: ANN201 - a pymavlink message
+        """COMMAND_LONG DO_SET_MODE to PX4 OFFBOARD."""
+        return self.mav.command_long_encode(system_id, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)
 
     def goto(self, x_m: float, y_m: float, system_id: int = 1, timeout_s: float = 5.0) -> Received | None:
         """Stream the setpoint (north x, up y) and ask for OFFBOARD; returns the COMMAND_ACK (or None).
 
         The stream stops with the ACK, so the autopilot then falls back to HOLD at that setpoint.
         """
-        offboard = self.mav.command_long_encode(system_id, 1, M.MAV_CMD_DO_SET_MODE, 0,
-                                                M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)
-        self.send(self._setpoint(x_m, y_m, system_id))
+        self.send(self.setpoint(x_m, y_m, system_id))
         return self.wait_for(lambda r: r.msg.get_type() == "COMMAND_ACK" and r.msg.command == M.MAV_CMD_DO_SET_MODE,
-                             timeout_s, tick=lambda: (self.send(self._setpoint(x_m, y_m, system_id)), self.send(offboard)))
+                             timeout_s, tick=lambda: (self.send(self.setpoint(x_m, y_m, system_id)),
+                                                      self.send(self.offboard(system_id))))
 
     def close(self) -> None:
         self.link.close()

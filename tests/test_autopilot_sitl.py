@@ -222,7 +222,7 @@ def test_a_target_no_admissible_steady_state_reaches_is_refused(tmp_path: Path) 
         ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh")
         gs = GroundStation(ports.gcs)
         try:
-            assert _heartbeat(gs) is not None, ap.stderr()
+            assert gs.heartbeat() is not None, ap.stderr()
             joined = StatusTextAssembler()
             texts: list[str] = []
 
@@ -238,8 +238,8 @@ def test_a_target_no_admissible_steady_state_reaches_is_refused(tmp_path: Path) 
 
             def ask() -> None:
                 x = 1.0 + 0.1 * next(tries)
-                gs.send(_setpoint(gs, x, 1.0))
-                gs.send(_offboard(gs))
+                gs.send(gs.setpoint(x, 1.0))
+                gs.send(gs.offboard())
 
             got = gs.wait_for(refusal, 8.0, tick=ask, tick_s=0.3)
             assert got is not None, texts

@@ -14,7 +14,6 @@ from autopilot.fault_injection import TEST_HOOKS_ENV, parse_fault_spec
 from autopilot.flight_log import read_flight_log
 from autopilot.sim_protocol import mavlink2 as M
 from tests.procs import ROOT, GroundStation, Ports, programs
-from tests.test_autopilot_sitl import _goto, _heartbeat
 
 SPEC = "seed=0,count=100,max_streak=10"  # streaks of 1 to 10 cycles
 
@@ -37,8 +36,8 @@ def test_100_injected_faults_are_handled_counted_and_control_recovers(tmp_path: 
                    "--flight-log", str(tmp_path / "flight.jsonl"))
         gs = GroundStation(ports.gcs)
         try:
-            assert _heartbeat(gs) is not None, ap.stderr()
-            assert _goto(gs, 5.0, 5.0).msg.result == M.MAV_RESULT_ACCEPTED
+            assert gs.heartbeat() is not None, ap.stderr()
+            assert gs.goto(5.0, 5.0).msg.result == M.MAV_RESULT_ACCEPTED
             duration_s = (plan.last_cycle + 1) / 10.0 + 8.0
             sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--lockstep", "--no-zenoh",
                         "--duration", f"{duration_s:.1f}")
