@@ -3,8 +3,9 @@
 Schedule. In real time, release k is due at ``t0 + k T`` on the monotonic clock (no drift);
 between releases the loop waits in ``select`` on its sockets, so messages are handled as
 they come, at most ``_POLL_LIMIT`` datagrams per link per wake-up (a flood delays a release
-by one such batch, not by the whole backlog). In lockstep (``lockstep=True``) the schedule follows *simulated* time: release k
-happens when a state unit stamped at or after ``t0 + k T`` arrives, and the command goes
+by one such batch, not by the whole backlog). In lockstep (``lockstep=True``) the schedule
+follows *simulated* time: release k happens when a state unit stamped at or after
+``t0 + k T`` arrives, and the command goes
 back at once; compute is still measured in wall time. A state unit received twice (the
 simulator re-sends when its answer was lost) is answered with the same command again, so
 lockstep runs stay deterministic.
@@ -13,6 +14,12 @@ Each cycle uses the newest state unit and hands the solver only the time left be
 deadline. A cycle over the deadline is an overrun; a cycle that ends after the next
 release is a slip, and the lost releases are skipped, not run late (see
 :mod:`autopilot.deadline`).
+
+Loop delay. In real time the state handed to the controller is the measured one predicted
+to the instant its command will act, through the commands still in flight
+(:mod:`autopilot.delay`, from the actuation latency the simulator reports), and every
+command is sent a second time ``_REPEAT_AFTER_S`` later, so a lost command acts a few
+milliseconds late rather than a period late. Lockstep has no loop delay.
 
 Garbage collection. Start-up objects are frozen out of the collector, and automatic
 collection is paused inside a cycle, so a collection triggered by message parsing (a flood
