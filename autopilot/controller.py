@@ -212,6 +212,11 @@ class Controller:
             mpc_s=t3 - t2, total_s=t4 - t0,
         )
 
+    def forget_last_state(self) -> None:
+        """The next state does not follow the last one (the simulator restarted): the
+        estimator will not compare them. The reference, d_hat and plan stay."""
+        self._estimator.invalidate()
+
     def coast(self) -> StepResult:
         """A cycle without a state: next input of the previous plan, else the trim input."""
         t0 = self._timer()

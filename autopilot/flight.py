@@ -265,7 +265,7 @@ class FlightLoop:
         if self.latest is not None and unit.time_usec < self.latest.time_usec:
             self.sim_restarts += 1
             self.sim_time_start_usec = unit.time_usec
-            self.controller.coast()  # the estimator must not bridge two simulator runs
+            self.controller.forget_last_state()  # the estimator must not bridge two simulator runs
             self.event(M.MAV_SEVERITY_WARNING, "simulator restarted (its clock went back)")
         if self.sim_time_start_usec is None:
             self.sim_time_start_usec = unit.time_usec
@@ -393,7 +393,7 @@ class FlightLoop:
     def _finish_cycle(self, rec: CycleRecord | None) -> None:
         if rec is None:
             return
-        if self.monitor.record(rec) and rec.response_s > self.monitor.deadline_s:
+        if self.monitor.record(rec):  # an overrun
             self.event(M.MAV_SEVERITY_WARNING,
                        f"deadline miss: response {rec.response_s * 1e3:.1f} ms > {self.monitor.deadline_s * 1e3:.0f} ms",
                        key="deadline")
