@@ -70,6 +70,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="Zenoh JSON5 config file; replaces the loopback defaults (routers, TLS, access control)")
     p.add_argument("--no-zenoh", action="store_true", help="publish no telemetry")
     p.add_argument("--quiet", action="store_true", help="do not print the report on exit")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="PRIO",
+                   help="run the loop under SCHED_FIFO at this priority (1..99; needs root or CAP_SYS_NICE), "
+                        "so other processes cannot delay a release (default: the normal scheduler)")
     p.add_argument("--inject-solver-faults", default=None, metavar="SPEC",
                    help=f"test hook, refused unless {TEST_HOOKS_ENV}=1: fail the MPC solve in planned cycles, "
                         "e.g. seed=3,count=100,max_streak=10 (see autopilot.fault_injection)")
@@ -103,6 +106,17 @@ def _options(args: argparse.Namespace) -> tuple[FlightOptions, VehicleParams, Co
     return options, model, config
 
 
+def _realtime_priority(priority: int) -> None:
+    """Put this process under SCHED_FIFO at ``priority``; ParameterError if refused."""
+    if not 1 <= priority <= 99:
+        raise ParameterError(f"--rt-priority {priority} is outside 1..99")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        raise ParameterError(f"--rt-priority {priority}: SCHED_FIFO refused ({exc}); run as root or grant "
+                             "CAP_SYS_NICE") from exc
+
+
 def _telemetry(args: argparse.Namespace, system_id: int) -> Telemetry | None:
     if args.no_zenoh:
         return None
@@ -127,6 +141,8 @@ def _main(argv: list[str] | None) -> int:
     telemetry = flight_log = tlog = None
     try:
         options, model, config = _options(args)
+        if args.rt_priority is not None:
+            _realtime_priority(args.rt_priority)
         fault_plan = None
         if args.inject_solver_faults is not None:
             require_test_hooks(os.environ)

@@ -158,7 +158,7 @@ def lockstep_flight(workdir: Path, duration_s: float) -> dict[str, Any]:
     }
 
 
-def realtime_flight(workdir: Path, duration_s: float) -> dict[str, Any]:
+def realtime_flight(workdir: Path, duration_s: float, extra_args: tuple[str, ...] = ()) -> dict[str, Any]:
     sim_port, gcs_port, z_port = _port(), _port(), _port(socket.SOCK_STREAM)
     report = workdir / "realtime-report.json"
     gcs_args = ["--link", f"udpout:127.0.0.1:{gcs_port}", "--connect-timeout", "20"]
@@ -167,7 +167,7 @@ def realtime_flight(workdir: Path, duration_s: float) -> dict[str, Any]:
         sim = procs.start("sim-rt", "vehicle_sim", "--link", f"udpin:127.0.0.1:{sim_port}", "--no-zenoh")
         ap = procs.start("ap-rt", "autopilot", "--sim", f"udpout:127.0.0.1:{sim_port}", "--gcs",
                          f"udpin:127.0.0.1:{gcs_port}", "--zenoh-listen", f"tcp/127.0.0.1:{z_port}",
-                         "--report", str(report), "--duration", str(duration_s), "--quiet")
+                         "--report", str(report), "--duration", str(duration_s), "--quiet", *extra_args)
         t0 = time.monotonic()
         for _, (x, y) in TARGETS:
             start = time.monotonic()
@@ -191,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
     parser.add_argument("--duration-s", type=float, default=60.0, help="length of each flight")
     parser.add_argument("--only", choices=("lockstep", "realtime"), default=None)
+    parser.add_argument("--rt-priority", type=int, default=None,
+                        help="also fly the real-time flight with autopilot --rt-priority PRIO (SCHED_FIFO)")
     args = parser.parse_args(argv)
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="sitl-bench-") as tmp:
@@ -199,6 +201,9 @@ def main(argv: list[str] | None = None) -> int:
             results["lockstep"] = lockstep_flight(workdir, args.duration_s)
         if args.only in (None, "realtime"):
             results["realtime"] = realtime_flight(workdir, args.duration_s)
+            if args.rt_priority is not None:
+                results["realtime_fifo"] = realtime_flight(workdir, args.duration_s,
+                                                           ("--rt-priority", str(args.rt_priority)))
     table = Table(title="SITL flight, three processes")
     table.add_column("flight")
     table.add_column("figure")
@@ -211,9 +216,12 @@ def main(argv: list[str] | None = None) -> int:
                       f"{ls['state_to_command_ms']['p50']:.3f} / {ls['state_to_command_ms']['p99']:.3f}", "p99 <= 3")
         table.add_row("", "misses", str(ls["misses"]), "")
         table.add_row("", "error before each switch (m)", ", ".join(f"{e:.3f}" for e in ls["arrival_error_m"]), "")
-    if "realtime" in results:
-        rt = results["realtime"]
-        table.add_row("real time", "misses", str(rt["misses"]), "0")
+    for name in ("realtime", "realtime_fifo"):
+        if name not in results:
+            continue
+        rt = results[name]
+        table.add_row("real time" if name == "realtime" else "real time, SCHED_FIFO", "misses", str(rt["misses"]),
+                      "0")
         table.add_row("", "release_jitter_ms p50 / p99",
                       f"{rt['release_jitter_ms']['p50']:.3f} / {rt['release_jitter_ms']['p99']:.3f}", "p99 <= 2")
         table.add_row("", "compute_ms p50 / p99", f"{rt['compute_ms']['p50']:.3f} / {rt['compute_ms']['p99']:.3f}", "")
