@@ -75,9 +75,10 @@ class DelayCompensator:
         response = statistics.median(self._response) if self._response else 0.0
         return min(self.max_delay_s, self.link_latency_s + state_age_s + response)
 
-    def predict(self, state: np.ndarray, time_usec: int, state_age_s: float) -> np.ndarray:
-        """``state`` measured at ``time_usec`` propagated to when this cycle's command will act."""
-        end_usec = time_usec + int(round(self.delay_s(state_age_s) * 1e6))
+    def predict(self, state: np.ndarray, time_usec: int, delay_s: float) -> np.ndarray:
+        """``state`` measured at ``time_usec`` propagated by ``delay_s`` (this cycle's :meth:`delay_s`),
+        to when this cycle's command will act."""
+        end_usec = time_usec + int(round(delay_s * 1e6))
         if end_usec <= time_usec:
             return state
         link_usec = self.link_latency_s * 1e6

@@ -359,7 +359,7 @@ class FlightLoop:
             state = unit.state
             if not self.options.lockstep:  # lockstep has no loop delay: the simulator waits
                 loop_delay = self.delay.delay_s(state_age_s)
-                state = self.delay.predict(state, unit.time_usec, state_age_s)
+                state = self.delay.predict(state, unit.time_usec, loop_delay)
             time_left = self.config.deadline_s - (self.clock() - release_s) - _SEND_MARGIN_S
             result = self.controller.step(state, time_limit_s=max(time_left, 0.0))
         command = encode_actuator(self.sim.mav, unit.time_usec, result.u_n, self.model.thrust_limit_n,

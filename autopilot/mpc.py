@@ -329,7 +329,7 @@ class MpcSolver:
         """
         start_s = self._timer()
         n, horizon, n_h = N_STATES, self.horizon, self._n_h
-        x_ref, u_ref = target.x_ref, target.u_ref
+        x_ref = target.x_ref
         e0 = x0 - x_ref
         centre = self._set_centre(target)
         terminal_bound = gamma * (1.0 + TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR

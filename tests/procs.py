@@ -7,6 +7,7 @@ and every process started is killed (SIGKILL by pid) when the ``with`` block end
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import select
 import signal
@@ -18,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
 
+from autopilot.flight_log import read_flight_log
 from autopilot.signing import Signing
 from autopilot.sim_protocol import mavlink2 as M
 from autopilot.transport import MavlinkLink, Received, open_endpoint
@@ -180,3 +182,28 @@ class GroundStation:
 
     def close(self) -> None:
         self.link.close()
+
+
+def lockstep_flight(workdir: Path, target_m: tuple[float, float], duration_s: float,
+                    *autopilot_args: str) -> tuple[dict, dict]:
+    """Fly ``target_m`` in lockstep for ``duration_s`` simulated seconds; returns (report, flight-log columns).
+
+    The autopilot starts first and is put in OFFBOARD before the simulator exists, so the
+    flight starts at simulated time 0 with that target.
+    """
+    ports, report, flight = Ports(), workdir / "report.json", workdir / "flight.jsonl"
+    with programs(workdir) as start:
+        ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--lockstep", "--no-zenoh",
+                   "--report", str(report), "--flight-log", str(flight), *autopilot_args)
+        gs = GroundStation(ports.gcs)
+        try:
+            assert gs.heartbeat() is not None, ap.stderr()
+            ack = gs.goto(*target_m)
+            assert ack is not None and ack.msg.result == M.MAV_RESULT_ACCEPTED, ap.stderr()
+            sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--lockstep", "--no-zenoh",
+                        "--duration", f"{duration_s:.1f}")
+            assert sim.wait(timeout_s=120) == 0, sim.stderr()
+        finally:
+            gs.close()
+        assert ap.stop() == 0, ap.stderr()
+    return json.loads(report.read_text()), read_flight_log(flight)[1]

@@ -15,34 +15,16 @@ import numpy as np
 import pytest
 import zenoh
 
-from autopilot.flight_log import read_flight_log
 from autopilot.sim_protocol import mavlink2 as M
 from autopilot.statustext import StatusTextAssembler
 from autopilot.telemetry import key, make_config
-from tests.procs import GroundStation, Ports, programs
+from tests.procs import GroundStation, Ports, lockstep_flight, programs
 
 SYSID = 1
 
 
 def test_lockstep_flight_to_5_5_over_three_processes(tmp_path: Path) -> None:
-    ports = Ports()
-    with programs(tmp_path) as start:
-        ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--lockstep", "--no-zenoh",
-                   "--report", str(tmp_path / "report.json"), "--flight-log", str(tmp_path / "flight.jsonl"))
-        gs = GroundStation(ports.gcs)
-        try:
-            assert gs.heartbeat() is not None, ap.stderr()
-            ack = gs.goto(5.0, 5.0)
-            assert ack is not None and ack.msg.result == M.MAV_RESULT_ACCEPTED, ap.stderr()
-            sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--lockstep", "--no-zenoh",
-                        "--duration", "8")
-            gs.wait_for(lambda r: False, 0.0)
-            assert sim.wait(timeout_s=60) == 0, sim.stderr()
-        finally:
-            gs.close()
-        assert ap.stop() == 0, ap.stderr()
-    report = json.loads((tmp_path / "report.json").read_text())
-    _, log = read_flight_log(tmp_path / "flight.jsonl")
+    report, log = lockstep_flight(tmp_path, (5.0, 5.0), 8.0)
     t, pos = log["time_s"], log["state"][:, :2]
     err = np.linalg.norm(pos - np.array([5.0, 5.0]), axis=1)
     assert t[-1] >= 7.5
@@ -97,14 +79,19 @@ def test_refused_targets_keep_the_previous_one(tmp_path: Path) -> None:
                                   ((0.0, -10.5), "y = -10.5 m at the target is outside |y| <= 10 m"),
                                   ((math.nan, 1.0), "not a finite"),
                                   ((math.inf, 1.0), "not a finite")):
-                gs.seen.clear()
                 ack = gs.goto(x, y)
                 assert ack is not None and ack.msg.result == M.MAV_RESULT_DENIED, (x, y)
-                gs.wait_for(lambda r: False, 0.3)  # collect the STATUSTEXT chunks that follow the ACK
-                joined = StatusTextAssembler()
-                texts = [t for r in gs.seen if r.msg.get_type() == "STATUSTEXT"
-                         and (t := joined.add(1, 1, r.msg.text, r.msg.id, r.msg.chunk_seq)) is not None]
-                assert any(t.startswith("offboard refused") and words in t for t in texts), texts
+                joined, texts = StatusTextAssembler(), []
+
+                def denial(rec) -> bool:  # noqa: ANN001 - the reason follows the ACK, perhaps in chunks
+                    if rec.msg.get_type() != "STATUSTEXT":
+                        return False
+                    text = joined.add(1, 1, rec.msg.text, rec.msg.id, rec.msg.chunk_seq)
+                    texts.append(text)
+                    return text is not None and text.startswith("offboard refused")
+
+                assert gs.wait_for(denial, 2.0) is not None, texts
+                assert words in texts[-1], texts
                 target = gs.wait_for(lambda r: r.msg.get_type() == "POSITION_TARGET_LOCAL_NED", 2.0)
                 assert target is not None
                 assert (target.msg.x, -target.msg.z) == pytest.approx((1.0, 2.0))

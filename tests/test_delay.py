@@ -29,7 +29,7 @@ def test_no_latency_reported_means_no_prediction_beyond_the_own_share() -> None:
     comp = DelayCompensator(LIN, HOVER, max_delay_s=0.2)
     x = np.array([1.0, 2.0, 0.1, -0.1, 0.5, -0.5, 0.2, 0.0])
     assert comp.delay_s(0.0) == 0.0
-    np.testing.assert_array_equal(comp.predict(x, 1_000_000, 0.0), x)
+    np.testing.assert_array_equal(comp.predict(x, 1_000_000, comp.delay_s(0.0)), x)
 
 
 def test_prediction_follows_the_command_timeline() -> None:
@@ -43,7 +43,7 @@ def test_prediction_follows_the_command_timeline() -> None:
     assert abs(comp.link_latency_s - 0.100) < 1e-12
     # A unit measured at 0.95 s, 20 ms old at the release: its command acts at 0.95 + 0.1 + 0.021 s.
     x0 = np.array([0.0, 0.0, 0.05, 0.0, 1.0, 0.0, 0.3, 0.0])
-    got = comp.predict(x0, 950_000, state_age_s=0.020)
+    got = comp.predict(x0, 950_000, comp.delay_s(0.020))
     # u_new acts from 0.9 + 0.111 = 1.011 s: so u_old for 61 ms, then u_new for 60 ms.
     want = _rk4(_rk4(x0, u_old, 0.061), u_new, 0.060)
     np.testing.assert_allclose(got, want, atol=1e-9)
@@ -56,4 +56,4 @@ def test_a_simulator_restart_forgets_the_old_timeline() -> None:
     for _ in range(3):
         comp.observe_unit(0.011)
     x0 = np.zeros(8)
-    np.testing.assert_allclose(comp.predict(x0, 200_000, 0.01), _rk4(x0, HOVER, 0.021), atol=1e-9)
+    np.testing.assert_allclose(comp.predict(x0, 200_000, comp.delay_s(0.01)), _rk4(x0, HOVER, 0.021), atol=1e-9)
