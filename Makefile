@@ -28,6 +28,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/controller_step.py
 	$(BIN)/python benchmarks/sim_speed.py
 	$(BIN)/python benchmarks/sitl_flight.py
+	$(BIN)/python benchmarks/hostile_flood.py
 
 # The paper's experiments (Figs. 2-5): PNGs and paper_figures.json in out/figures.
 figures: $(STAMP)

@@ -10,9 +10,12 @@ Connection strings (pymavlink's own format):
 
 :class:`MavlinkLink` adds framing: it packs outgoing messages with its own sequence
 numbers and parses incoming bytes with one parser per peer, so a truncated frame from
-one peer cannot corrupt another's stream. Over UDP a frame never spans datagrams, so a
-partial frame left at the end of a datagram is dropped (``truncated``) rather than joined
-to the next one. A ``udpout`` link is point to point: datagrams from any address but its
+one peer cannot corrupt another's stream. Over UDP a frame never spans datagrams, and
+every MAVLink sender puts whole frames in a datagram, so a datagram is cut into frames by
+their headers before pymavlink sees them: bytes where a frame should start end the
+datagram (``bad_prefix``, counted once per datagram), and a frame that runs past its end
+is dropped (``truncated``) rather than joined to the next datagram. Junk thus costs a
+header check, not a byte-by-byte resynchronisation (``benchmarks/parse_flood.py``). A ``udpout`` link is point to point: datagrams from any address but its
 destination are dropped (``foreign_source``). With a :class:`~autopilot.signing.Signing`
 every frame sent is signed and every frame received must be (see :mod:`autopilot.signing`).
 
@@ -44,6 +47,39 @@ _MAX_DATAGRAM = 65535
 _MAX_PEERS = 64
 _BAD_DATA_REASONS = (("Bad prefix", "bad_prefix"), ("invalid MAVLink message length", "bad_length"),
                      ("invalid MAVLink CRC", "bad_crc"), ("invalid incompat_flags", "bad_flags"))
+_V1_MAGIC, _V2_MAGIC = 0xFE, 0xFD
+_V1_OVERHEAD = 8  # magic, len, seq, sysid, compid, msgid; CRC
+_V2_OVERHEAD = 12  # magic, len, incompat, compat, seq, sysid, compid, 3-byte msgid; CRC
+_V2_SIGNATURE = 13
+_V2_SIGNED = 0x01
+
+
+def split_datagram(data: bytes) -> tuple[list[bytes], str | None]:
+    """The whole MAVLink frames one datagram holds, by their headers (no CRC check here).
+
+    Returns the frames and why the rest was dropped: ``None`` when the frames fill the
+    datagram exactly, ``"bad_prefix"`` when a byte that should start a frame does not, and
+    ``"truncated"`` when the last frame runs past the end.
+    """
+    frames: list[bytes] = []
+    i, end = 0, len(data)
+    while i < end:
+        magic = data[i]
+        if magic == _V2_MAGIC:
+            if end - i < 3:
+                return frames, "truncated"
+            size = _V2_OVERHEAD + data[i + 1] + (_V2_SIGNATURE if data[i + 2] & _V2_SIGNED else 0)
+        elif magic == _V1_MAGIC:
+            if end - i < 2:
+                return frames, "truncated"
+            size = _V1_OVERHEAD + data[i + 1]
+        else:
+            return frames, "bad_prefix"
+        if i + size > end:
+            return frames, "truncated"
+        frames.append(data[i:i + size])
+        i += size
+    return frames, None
 
 
 class EndpointError(ValueError):
@@ -339,30 +375,43 @@ class MavlinkLink:
             if not self.endpoint.accepts(addr):
                 self._reject("foreign_source")
                 continue
-            parser = self._parser(addr)
-            try:
-                msgs = parser.parse_buffer(data) or []
-            except Exception:  # noqa: BLE001 - pymavlink raises assorted errors on hostile bytes
-                self._reject("parse_error")
-                self._parsers.pop(addr, None)  # start that peer's stream afresh
-                continue
-            if self.endpoint.datagram and parser.buf_len() > 0:
-                self._reject("truncated")
-                self._parsers.pop(addr, None)
-            for msg in msgs:
-                kind = msg.get_type()
-                if kind == "BAD_DATA":
-                    self._bad_data(msg)
-                elif kind == "UNKNOWN" or kind.startswith("UNKNOWN_"):
-                    self._reject("unknown_message")
-                elif self.signing is not None and (reason := self.signing.check(msg.get_msgbuf())) is not None:
-                    self._reject(reason)
-                else:
-                    self.received += 1
-                    self.endpoint.note_peer(addr)
-                    if self.recorder is not None:
-                        self.recorder(bytes(msg.get_msgbuf()))
-                    out.append(Received(msg, addr))
+            if self.endpoint.datagram:
+                frames, dropped = split_datagram(data)
+                if dropped is not None:
+                    self._reject(dropped)
+            else:
+                frames = [data]  # a stream: the peer's parser joins and resynchronises it
+            for frame in frames:
+                out.extend(self._parse(frame, addr))
+        return out
+
+    def _parse(self, data: bytes, addr: Address) -> list[Received]:
+        """The messages pymavlink decodes from ``data`` (one frame, or stream bytes), checked."""
+        out: list[Received] = []
+        parser = self._parser(addr)
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except Exception:  # noqa: BLE001 - pymavlink raises assorted errors on hostile bytes
+            self._reject("parse_error")
+            self._parsers.pop(addr, None)  # start that peer's stream afresh
+            return out
+        if self.endpoint.datagram and parser.buf_len() > 0:  # a frame's header lied about it
+            self._reject("truncated")
+            self._parsers.pop(addr, None)
+        for msg in msgs:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self._bad_data(msg)
+            elif kind == "UNKNOWN" or kind.startswith("UNKNOWN_"):
+                self._reject("unknown_message")
+            elif self.signing is not None and (reason := self.signing.check(msg.get_msgbuf())) is not None:
+                self._reject(reason)
+            else:
+                self.received += 1
+                self.endpoint.note_peer(addr)
+                if self.recorder is not None:
+                    self.recorder(bytes(msg.get_msgbuf()))
+                out.append(Received(msg, addr))
         return out
 
     def _pack(self, msg: mavlink2.MAVLink_message) -> bytes:

@@ -14,7 +14,10 @@ datagrams to each of three targets, at ``--rate`` per target per second:
 
 It sniffs every HIL_ACTUATOR_CONTROLS the autopilot sends and counts non-finite controls.
 On SIGINT it writes the counts (sent by kind and target, commands seen) to ``--json``.
-Every hostile frame is drawn from a seeded ``numpy`` Generator; see :func:`hostile_frame`.
+Every hostile frame is drawn from a seeded ``numpy`` Generator (see :func:`hostile_frame`)
+before ``ready`` is printed (``--pool`` per target, sent in turn; all distinct by default),
+so the flood itself costs one ``sendto`` per datagram: the relay shares a core with the
+simulator, and making frames on the fly at this rate would starve it.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ KINDS = ("random_bytes", "truncated", "oversized", "random_payload", "mavlink1",
 _EXTREMES = (math.nan, math.inf, -math.inf, 1e38, -1e38)
 _NON_FINITE = (math.nan, math.inf, -math.inf)
 _MSG_IDS = sorted(M.mavlink_map)
+_TARGETS = ("autopilot_sim", "sim", "autopilot_gcs")
 _POSITION_ONLY = 0b0000_1101_1111_1000
 
 
@@ -157,9 +161,15 @@ class Relay:
         self.flood_started_s: float | None = None
         self.rounds = 0  # flood rounds sent (one datagram to each target per round)
         self.stop = False
-        self.counts = {"sent": {t: dict.fromkeys(KINDS, 0) for t in ("autopilot_sim", "sim", "autopilot_gcs")},
+        pool = min(args.pool, args.count) if args.pool else args.count
+        self.frames = {target: [self._draw() for _ in range(pool)] for target in _TARGETS}
+        self.counts = {"sent": {t: dict.fromkeys(KINDS, 0) for t in _TARGETS},
                        "relayed_up": 0, "relayed_down": 0, "commands": 0, "non_finite_commands": 0,
                        "flood_s": 0.0, "rate_per_target_hz": args.rate}
+
+    def _draw(self) -> tuple[str, bytes]:
+        kind = KINDS[int(self.rng.integers(len(KINDS)))]
+        return kind, hostile_frame(kind, self.rng, self.mav)
 
     def _sniff(self, data: bytes) -> None:
         for msg in self.sniffer.parse_buffer(data) or []:
@@ -201,9 +211,9 @@ class Relay:
         sent = self.counts["sent"]
         for _ in range(due - self.rounds):
             self.rounds += 1
-            for target in ("autopilot_sim", "sim", "autopilot_gcs"):
-                kind = KINDS[int(self.rng.integers(len(KINDS)))]
-                data = hostile_frame(kind, self.rng, self.mav)
+            for target in _TARGETS:
+                frames = self.frames[target]
+                kind, data = frames[(self.rounds - 1) % len(frames)]
                 addr = {"autopilot_sim": self.ap_addr, "sim": self.sim_addr, "autopilot_gcs": self.gcs_addr}[target]
                 sock = {"autopilot_sim": self.to_ap, "sim": self.to_sim, "autopilot_gcs": self.to_gcs}[target]
                 if addr is None:
@@ -236,6 +246,8 @@ def main() -> None:
     p.add_argument("--sim", type=int, required=True, help="the simulator's udpin port")
     p.add_argument("--gcs", type=int, required=True, help="the autopilot's ground-station udpin port")
     p.add_argument("--count", type=int, default=100_000, help="hostile datagrams per target")
+    p.add_argument("--pool", type=int, default=0,
+                   help="distinct datagrams drawn per target and sent in turn (default: --count)")
     p.add_argument("--rate", type=float, default=4000.0, help="hostile datagrams per target per second")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", required=True)
