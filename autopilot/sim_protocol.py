@@ -55,6 +55,14 @@ LOAD_VECT_NAME = "LOAD"
 LOCKSTEP_FLAG = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
 _NAN_COV = [math.nan] + [0.0] * 20  # first element NaN: covariance unknown (MAVLink convention)
 
+# Magnitudes no state of this vehicle can reach, however badly it flies: a half beyond one
+# is rejected (``implausible``), so a corrupted or forged state never reaches the solver
+# (which would spend its whole time limit on a state absurdly far outside its box).
+PLAUSIBLE_POSITION_M = 1e3
+PLAUSIBLE_SPEED_M_S = 100.0
+PLAUSIBLE_RATE_RAD_S = 100.0
+PLAUSIBLE_LOAD_ANGLE_RAD = 1e3  # theta is not wrapped: the load may have swung round
+
 
 def new_mav(system_id: int, component_id: int) -> mavlink2.MAVLink:
     """A MAVLink 2 encoder/parser with no file attached (the caller owns the socket)."""
@@ -97,7 +105,9 @@ class StateAssembler:
 
     Feed it every message from the link; :meth:`add` returns a :class:`StateUnit` when a
     unit completes. A half whose partner never comes is dropped when a newer half arrives.
-    Non-finite or malformed halves are rejected; :attr:`rejected` counts them by reason.
+    Malformed (``odometry_frame``), non-finite (``non_finite``) and physically implausible
+    halves (``implausible``: beyond the ``PLAUSIBLE_*`` magnitudes) are rejected and do not
+    displace a pending half; :attr:`rejected` counts them by reason.
     """
 
     def __init__(self) -> None:
@@ -118,6 +128,11 @@ class StateAssembler:
             if not all(math.isfinite(v) for v in values) or not all(math.isfinite(v) for v in msg.q):
                 self._reject("non_finite")
                 return None
+            north, down, _, vn, vd, rate = values
+            if (max(abs(north), abs(down)) > PLAUSIBLE_POSITION_M or math.hypot(vn, vd) > PLAUSIBLE_SPEED_M_S
+                    or abs(rate) > PLAUSIBLE_RATE_RAD_S):
+                self._reject("implausible")
+                return None
             self._odom = (int(msg.time_usec), values)
         elif kind == "DEBUG_VECT":
             name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else str(msg.name)
@@ -125,6 +140,9 @@ class StateAssembler:
                 return None
             if not (math.isfinite(msg.x) and math.isfinite(msg.y) and math.isfinite(msg.z)):
                 self._reject("non_finite")
+                return None
+            if abs(msg.x) > PLAUSIBLE_LOAD_ANGLE_RAD or abs(msg.y) > PLAUSIBLE_RATE_RAD_S:
+                self._reject("implausible")
                 return None
             self._load = (int(msg.time_usec), (msg.x, msg.y, max(0.0, msg.z)))
         else:

@@ -80,6 +80,35 @@ def test_non_finite_state_half_is_rejected_and_counted() -> None:
     assert assembler.rejected == {"non_finite": 1}
 
 
+@pytest.mark.parametrize(("index", "value"), [
+    (0, 1e38), (1, -2e3), (4, 150.0), (5, -101.0), (6, 1e6), (3, 2e3), (7, -500.0)])
+def test_implausible_state_half_is_rejected_without_losing_the_genuine_one(index: int, value: float) -> None:
+    mav = new_mav(1, 51)
+    good_odom, good_load = _wire(encode_state(mav, 7, np.full(8, 0.1)), mav)
+    bad = np.full(8, 0.1)
+    bad[index] = value
+    bad_odom, bad_load = _wire(encode_state(mav, 99, bad), mav)
+    hostile = bad_load if index in (3, 7) else bad_odom  # theta and theta_dot travel in DEBUG_VECT
+    assembler = StateAssembler()
+    assert assembler.add(good_odom) is None
+    assert assembler.add(hostile) is None
+    assert assembler.rejected == {"implausible": 1}
+    unit = assembler.add(good_load)  # the pending genuine half was not displaced
+    assert unit is not None and unit.time_usec == 7
+    np.testing.assert_allclose(unit.state, np.full(8, 0.1), rtol=1e-6)
+
+
+def test_a_fast_but_possible_state_is_accepted() -> None:
+    mav = new_mav(1, 51)
+    x = np.array([-900.0, 950.0, 3.0, -40.0, 60.0, -70.0, -90.0, 95.0])  # speed 92 m/s: under 100
+    odom, load = _wire(encode_state(mav, 3, x), mav)
+    assembler = StateAssembler()
+    assembler.add(odom)
+    unit = assembler.add(load)
+    assert unit is not None and assembler.rejected == {}
+    np.testing.assert_allclose(unit.state[[0, 1, 3, 4, 5, 6, 7]], x[[0, 1, 3, 4, 5, 6, 7]], rtol=1e-6)
+
+
 def test_actuator_round_trip_and_refusal_of_nan() -> None:
     mav = new_mav(1, 1)
     (msg,) = _wire([encode_actuator(mav, 42, np.array([5.3955, -25.0]), 20.0, lockstep=True)], mav)
