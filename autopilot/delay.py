@@ -50,9 +50,14 @@ class DelayCompensator:
         self._initial = np.asarray(initial_thrust_n, dtype=float)
         self._propagators: dict[int, DiscreteModel] = {}
 
-    def observe_unit(self, actuation_latency_s: float) -> None:
-        """File the latency a state unit reports for the command in force."""
-        self._reported.append(actuation_latency_s)
+    def observe_unit(self, actuation_latency_s: float | None) -> None:
+        """File the latency a state unit reports for the command in force (None: none of ours is).
+
+        Units with no command of ours in force say nothing about the link: counted as zero
+        latency, the first ones after start-up hid the real delay and the take-off diverged.
+        """
+        if actuation_latency_s is not None:
+            self._reported.append(actuation_latency_s)
 
     def record_command(self, unit_time_usec: int, thrust_n: np.ndarray, state_age_s: float,
                        response_s: float) -> None:

@@ -13,7 +13,9 @@ The link is MAVLink 2, common dialect, as PX4 SITL does it:
     ``z`` = actuation latency (s): simulated time from the measurement of the unit that
     the command now in force answered to the instant that command took effect (0 in
     lockstep; in real time it is link delay both ways plus the autopilot's wait and
-    compute). MAVLink has no message for a slung load; this is the documented container.
+    compute), or ``NO_COMMAND`` (-1) when no autopilot command is in force (before the
+    first one, and while the simulator's failsafe flies). MAVLink has no message for a
+    slung load; this is the documented container.
 
   :class:`StateAssembler` joins the halves; a unit is complete only when both arrived.
 * **Actuator command** (autopilot -> simulator): ``HIL_ACTUATOR_CONTROLS`` with
@@ -42,6 +44,7 @@ from autopilot import frames  # noqa: E402
 __all__ = [
     "LOAD_VECT_NAME",
     "LOCKSTEP_FLAG",
+    "NO_COMMAND",
     "StateAssembler",
     "StateUnit",
     "decode_actuator",
@@ -52,6 +55,7 @@ __all__ = [
 ]
 
 LOAD_VECT_NAME = "LOAD"
+NO_COMMAND = -1.0  # the LOAD vector's latency field when no autopilot command is in force
 LOCKSTEP_FLAG = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
 _NAN_COV = [math.nan] + [0.0] * 20  # first element NaN: covariance unknown (MAVLink convention)
 
@@ -77,7 +81,8 @@ class StateUnit:
 
     time_usec: int
     state: np.ndarray  # [x_m, y_m, psi_rad, theta_rad, vx_m_s, vy_m_s, psi_dot_rad_s, theta_dot_rad_s]
-    actuation_latency_s: float = 0.0  # measurement-to-actuation delay of the command in force
+    # measurement-to-actuation delay of the command in force; None when none of the autopilot's is
+    actuation_latency_s: float | None = None
 
     @property
     def time_s(self) -> float:
@@ -85,8 +90,11 @@ class StateUnit:
 
 
 def encode_state(mav: mavlink2.MAVLink, time_usec: int, state: np.ndarray,
-                 actuation_latency_s: float = 0.0) -> list[mavlink2.MAVLink_message]:
-    """The two messages of one state unit (ODOMETRY, then DEBUG_VECT ``LOAD``)."""
+                 actuation_latency_s: float | None = None) -> list[mavlink2.MAVLink_message]:
+    """The two messages of one state unit (ODOMETRY, then DEBUG_VECT ``LOAD``).
+
+    ``actuation_latency_s`` is None when no autopilot command is in force (sent as ``NO_COMMAND``).
+    """
     x, y, psi, theta, vx, vy, psi_dot, theta_dot = (float(v) for v in state)
     north, east, down = frames.ned_from_planar_position(x, y)
     vn, ve, vd = frames.ned_from_planar_velocity(vx, vy)
@@ -96,7 +104,8 @@ def encode_state(mav: mavlink2.MAVLink, time_usec: int, state: np.ndarray,
         vn, ve, vd, 0.0, psi_dot, 0.0, _NAN_COV, _NAN_COV,
         0, mavlink2.MAV_ESTIMATOR_TYPE_NAIVE, 100,
     )
-    load = mav.debug_vect_encode(LOAD_VECT_NAME.encode(), time_usec, theta, theta_dot, float(actuation_latency_s))
+    latency = NO_COMMAND if actuation_latency_s is None else max(0.0, float(actuation_latency_s))
+    load = mav.debug_vect_encode(LOAD_VECT_NAME.encode(), time_usec, theta, theta_dot, latency)
     return [odom, load]
 
 
@@ -144,7 +153,7 @@ class StateAssembler:
             if abs(msg.x) > PLAUSIBLE_LOAD_ANGLE_RAD or abs(msg.y) > PLAUSIBLE_RATE_RAD_S:
                 self._reject("implausible")
                 return None
-            self._load = (int(msg.time_usec), (msg.x, msg.y, max(0.0, msg.z)))
+            self._load = (int(msg.time_usec), (msg.x, msg.y, msg.z))
         else:
             return None
         if self._odom is None or self._load is None or self._odom[0] != self._load[0]:
@@ -153,7 +162,8 @@ class StateAssembler:
         self._odom = self._load = None
         x, y = frames.planar_position_from_ned(north, down)
         vx, vy = frames.planar_velocity_from_ned(vn, vd)
-        return StateUnit(t_usec, np.array([x, y, psi, theta, vx, vy, psi_dot, theta_dot]), latency_s)
+        return StateUnit(t_usec, np.array([x, y, psi, theta, vx, vy, psi_dot, theta_dot]),
+                         None if latency_s < 0.0 else latency_s)
 
 
 def encode_actuator(

@@ -32,6 +32,17 @@ def test_no_latency_reported_means_no_prediction_beyond_the_own_share() -> None:
     np.testing.assert_array_equal(comp.predict(x, 1_000_000, comp.delay_s(0.0)), x)
 
 
+def test_units_with_no_command_in_force_do_not_pull_the_latency_estimate_down() -> None:
+    comp = DelayCompensator(LIN, HOVER, max_delay_s=0.2)
+    comp.record_command(100_000, HOVER, state_age_s=0.010, response_s=0.001)
+    for _ in range(15):  # start-up: the simulator has no command of ours in force yet
+        comp.observe_unit(None)
+    assert comp.link_latency_s == 0.0
+    for _ in range(3):
+        comp.observe_unit(0.111)
+    assert abs(comp.link_latency_s - 0.100) < 1e-12  # not the median of 15 zeros and 3 reports
+
+
 def test_prediction_follows_the_command_timeline() -> None:
     comp = DelayCompensator(LIN, HOVER, max_delay_s=0.2)
     u_old, u_new = np.array([6.0, 5.0]), np.array([4.0, 7.0])

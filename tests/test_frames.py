@@ -59,6 +59,18 @@ def test_state_unit_survives_the_wire_with_float_precision() -> None:
     np.testing.assert_allclose(unit.state, x, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("latency_s", [None, 0.0, 0.1234])
+def test_actuation_latency_or_its_absence_crosses_the_wire(latency_s: float | None) -> None:
+    mav = new_mav(1, 51)
+    odom, load = _wire(encode_state(mav, 10, np.zeros(8), latency_s), mav)
+    assert load.z == (-1.0 if latency_s is None else pytest.approx(latency_s))  # NO_COMMAND on the wire
+    assembler = StateAssembler()
+    assembler.add(odom)
+    unit = assembler.add(load)
+    assert unit is not None
+    assert unit.actuation_latency_s == (None if latency_s is None else pytest.approx(latency_s))
+
+
 def test_halves_of_different_instants_do_not_join() -> None:
     mav = new_mav(1, 51)
     a = _wire(encode_state(mav, 100, np.zeros(8)), mav)

@@ -1,8 +1,8 @@
-"""A lossy, slow simulator link: 20 % loss each way and 50 ms added round trip; the vehicle still reaches (5, 5).
+"""A lossy, slow simulator link: 20 % loss and 50 ms added delay, each way; the vehicle still reaches (5, 5).
 
 The autopilot compensates the loop delay the simulator reports (autopilot.delay) and sends
-each command twice, 5 ms apart. With 50 ms each way (100 ms round trip) and 20 % loss it
-converges in most runs but not all, so that case is not asserted here.
+each command twice, 5 ms apart. Measured by hand on this arrangement: 75 ms each way still
+converges; 100 ms each way (a loop delay of about 2.5 periods) does not.
 
 Real time (the simulator's loss and delay act on the wall clock). The settle time is truth
 time from the first cycle flying the (5, 5) target to the last truth sample outside 0.1 m,
@@ -24,7 +24,7 @@ from tests.procs import GroundStation, Ports, programs
 
 FLIGHT_S = 16.0
 TOLERANCE_M = 0.1
-FAULTS = ("--drop-up", "0.2", "--drop-down", "0.2", "--delay-up-ms", "25", "--delay-down-ms", "25")
+FAULTS = ("--drop-up", "0.2", "--drop-down", "0.2", "--delay-up-ms", "50", "--delay-down-ms", "50")
 POSITION_ONLY = 0b0000_1101_1111_1000
 
 

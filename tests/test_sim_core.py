@@ -136,6 +136,7 @@ class _ScriptedAutopilot:
         self._assembler = StateAssembler()
         self._pending: list[Received] = []
         self.units: list[tuple[float, int]] = []  # (wall time, time_usec) of every unit received
+        self.latency: dict[int, float | None] = {}  # time_usec -> the actuation latency it reported
 
     def fileno(self) -> int:
         return -1
@@ -145,6 +146,7 @@ class _ScriptedAutopilot:
         if unit is None:
             return
         self.units.append((self._clock.now_s, unit.time_usec))
+        self.latency[unit.time_usec] = unit.actuation_latency_s
         if not self._silent(unit.time_usec, self._clock.now_s):  # type: ignore[operator]
             cmd = encode_actuator(self._peer, unit.time_usec, np.full(2, P.hover_thrust_n), 20.0, lockstep=True)
             self._pending.append(Received(cmd, ("127.0.0.1", 1)))
@@ -184,6 +186,11 @@ def test_lockstep_failsafe_free_runs_on_the_wall_clock_and_resumes() -> None:
     walls, times = np.array(free).T
     np.testing.assert_allclose(np.diff(walls), 0.1, atol=1e-6)
     np.testing.assert_allclose(np.diff(times), 100_000)
+    # The latency field: none of the autopilot's commands before the first answer and while the
+    # failsafe flies (so the autopilot's delay estimate ignores those units), 0 under lockstep control.
+    assert link.latency[0] is None and link.latency[500_000] == 0.0
+    assert all(link.latency[int(t)] is None for t in times[1:])
+    assert link.latency[4_900_000] == 0.0
 
 
 def test_lockstep_waits_for_the_first_answer_without_advancing() -> None:

@@ -17,8 +17,9 @@ Link
     u2 in N) and holds the latest accepted one (zero-order hold from the next
     integration step). Other messages only register the peer. Each unit reports the
     actuation latency of the command in force (simulated time from the measurement that
-    command answered to its taking effect), so the autopilot can compensate the loop
-    delay it cannot see (link latency both ways). With ``--signing-key`` the
+    command answered to its taking effect; "none" before the first command and while the
+    failsafe flies), so the autopilot can compensate the loop delay it cannot see (link
+    latency both ways). With ``--signing-key`` the
     link signs every frame and drops any not signed with the key (:mod:`autopilot.signing`).
 
 Real-time mode (default)
@@ -199,7 +200,8 @@ class Runner:
         self._unit_usec = 0  # time_usec of the latest emitted unit
         self._unit_sent_s = 0.0  # wall time the latest unit was last sent
         self._last_command_unit_usec = -1  # real-time: time_usec of the last accepted command
-        self._actuation_latency_usec = 0  # of the command in force (always 0 in lockstep)
+        # of the autopilot command in force (always 0 in lockstep); None before the first and in failsafe
+        self._actuation_latency_usec: int | None = None
         self._free_run_next_s: float | None = None  # lockstep failsafe: wall time of the next advance
         self._next_heartbeat_s = 0.0
         self._next_truth_s = 0.0
@@ -287,7 +289,9 @@ class Runner:
             self._next_truth_s = now_s + self.config.truth_period_s
         emitted = self._noise.apply(np.array(sample.state), self._noise_rng) if self._noise.active \
             else np.array(sample.state)
-        self._unit = encode_state(self.link.mav, sample.time_usec, emitted, self._actuation_latency_usec * 1e-6)
+        latency_usec = self._actuation_latency_usec
+        self._unit = encode_state(self.link.mav, sample.time_usec, emitted,
+                                  None if latency_usec is None else latency_usec * 1e-6)
         self._unit_usec = sample.time_usec
         self.stats.units += 1
         self._send_unit(now_s)
@@ -325,6 +329,7 @@ class Runner:
                 self._ignore("stale")
             else:
                 self._accept(thrust, self._elapsed_usec(now_s))
+                self._actuation_latency_usec = 0  # the simulator waited for it
                 self._free_run_next_s = None
                 self.sim.advance_steps(self._period_usec // self.sim.step_usec)
                 self._emit(now_s)
@@ -348,6 +353,7 @@ class Runner:
 
     def _engage(self) -> None:
         self.sim.set_failsafe()
+        self._actuation_latency_usec = None  # the failsafe flies: no autopilot command in force
         self._report(f"warning: no actuator command for {self.config.failsafe_timeout_s:g} s: failsafe "
                      f"(attitude hold at hover thrust) engaged at t = {self.sim.time_s:.3f} s")
 
