@@ -15,13 +15,15 @@ every MAVLink sender puts whole frames in a datagram, so a datagram is cut into 
 their headers before pymavlink sees them: bytes where a frame should start end the
 datagram (``bad_prefix``, counted once per datagram), and a frame that runs past its end
 is dropped (``truncated``) rather than joined to the next datagram. Junk thus costs a
-header check, not a byte-by-byte resynchronisation (``benchmarks/parse_flood.py``). A ``udpout`` link is point to point: datagrams from any address but its
-destination are dropped (``foreign_source``). With a :class:`~autopilot.signing.Signing`
-every frame sent is signed and every frame received must be (see :mod:`autopilot.signing`).
+header check, not a byte-by-byte resynchronisation (``benchmarks/hostile_flood.py``: x14
+for oversized frames, x48 for random bytes). A ``udpout`` link is point to point:
+datagrams from any address but its destination are dropped (``foreign_source``). With a
+:class:`~autopilot.signing.Signing` every frame sent is signed and every frame received
+must be (see :mod:`autopilot.signing`).
 
 Nothing received ever raises; what is dropped is counted in :attr:`MavlinkLink.rejected`
 by reason: ``foreign_source``, ``truncated``, ``parse_error``, ``bad_prefix`` (bytes
-before a frame start), ``bad_length``, ``bad_crc``, ``bad_flags`` (unknown incompatibility
+where a frame should start), ``bad_length``, ``bad_crc``, ``bad_flags`` (unknown incompatibility
 flags), ``bad_data`` (any other undecodable frame), ``unknown_message`` (an id outside the
 common dialect), and the signing reasons ``unsigned``, ``bad_signature``,
 ``stale_timestamp``, ``replay``. Nothing here blocks: the owner waits on

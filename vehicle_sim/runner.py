@@ -19,8 +19,8 @@ Link
     actuation latency of the command in force (simulated time from the measurement that
     command answered to its taking effect; "none" before the first command and while the
     failsafe flies), so the autopilot can compensate the loop delay it cannot see (link
-    latency both ways). With ``--signing-key`` the
-    link signs every frame and drops any not signed with the key (:mod:`autopilot.signing`).
+    latency both ways). With ``--signing-key`` the link signs every frame and drops any
+    not signed with the key (:mod:`autopilot.signing`).
 
 Real-time mode (default)
     State unit k is released at wall time ``t0 + k / rate`` (absolute schedule, no drift)
