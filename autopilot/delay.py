@@ -75,10 +75,14 @@ class DelayCompensator:
             return 0.0
         return max(0.0, statistics.median(self._reported) - statistics.median(self._own))
 
-    def delay_s(self, state_age_s: float) -> float:
-        """Loop delay of a cycle whose state is ``state_age_s`` old at its release (s), capped."""
+    def measured_delay_s(self, state_age_s: float) -> float:
+        """Loop delay of a cycle whose state is ``state_age_s`` old at its release (s)."""
         response = statistics.median(self._response) if self._response else 0.0
-        return min(self.max_delay_s, self.link_latency_s + state_age_s + response)
+        return self.link_latency_s + state_age_s + response
+
+    def delay_s(self, state_age_s: float) -> float:
+        """:meth:`measured_delay_s`, capped at ``max_delay_s``: the delay the prediction covers."""
+        return min(self.max_delay_s, self.measured_delay_s(state_age_s))
 
     def predict(self, state: np.ndarray, time_usec: int, delay_s: float) -> np.ndarray:
         """``state`` measured at ``time_usec`` propagated by ``delay_s`` (this cycle's :meth:`delay_s`),

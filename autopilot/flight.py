@@ -148,6 +148,7 @@ class FlightLoop:
         self.targets_accepted = 0
         self.sim_restarts = 0
         self.stale_episodes = 0
+        self.delay_capped_cycles = 0  # real time: cycles whose loop delay exceeded what is compensated
         self.sim_time_start_usec: int | None = None
         self.wall_start_s = clock()
 
@@ -374,6 +375,12 @@ class FlightLoop:
         if result.fallback is not None:
             self.event(M.MAV_SEVERITY_WARNING, f"fallback {result.fallback}: {result.status}",
                        key=f"fallback:{result.fallback}")
+        if loop_delay >= self.delay.max_delay_s:  # capped: said after the command went out
+            self.delay_capped_cycles += 1
+            self.event(M.MAV_SEVERITY_WARNING,
+                       f"loop delay {self.delay.measured_delay_s(state_age_s) * 1e3:.0f} ms exceeds the "
+                       f"{self.delay.max_delay_s * 1e3:.0f} ms the delay compensation covers: control may be "
+                       "unstable", key="loop_delay")
         return CycleRecord(
             release_jitter_s=start_s - release_s, state_age_s=state_age_s,
             estimator_s=result.estimator_s, ots_s=result.ots_s, mpc_s=result.mpc_s,
@@ -457,6 +464,7 @@ class FlightLoop:
             "mode": "lockstep" if self.options.lockstep else "realtime",
             "state_units": self.state_units,
             "stale_episodes": self.stale_episodes,
+            "delay_capped_cycles": self.delay_capped_cycles,
             "sim_restarts": self.sim_restarts,
             "wall_s": self.clock() - self.wall_start_s,
             "rejected_frames": {"sim": dict(self.sim.rejected),

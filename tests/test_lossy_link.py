@@ -62,7 +62,7 @@ def _fly(workdir: Path, faults: tuple[str, ...]) -> dict:
     return {"settle_s": settle_s, "final_error_m": float(err[-1]),
             "max_error_last_2s_m": float(err[t >= t[-1] - 2].max()),
             "end_s": float(t[-1] - t_goto), "misses": rep["misses"], "stale_episodes": rep["stale_episodes"],
-            "state_units": rep["state_units"]}
+            "state_units": rep["state_units"], "delay_capped_cycles": rep["delay_capped_cycles"]}
 
 
 @pytest.mark.timeout(120)
@@ -72,7 +72,26 @@ def test_lossy_delayed_link_still_converges_to_5_5(tmp_path: Path) -> None:
     print(f"\nlossy link ({' '.join(FAULTS)}): settle {lossy['settle_s']:.2f} s vs clean {clean['settle_s']:.2f} s; "
           f"final error {lossy['final_error_m'] * 100:.1f} cm vs {clean['final_error_m'] * 100:.1f} cm; "
           f"state units {lossy['state_units']} vs {clean['state_units']}; stale episodes "
-          f"{lossy['stale_episodes']} vs {clean['stale_episodes']}; misses {lossy['misses']} vs {clean['misses']}")
+          f"{lossy['stale_episodes']} vs {clean['stale_episodes']}; misses {lossy['misses']} vs {clean['misses']}; "
+          f"cycles over the compensated delay {lossy['delay_capped_cycles']} vs {clean['delay_capped_cycles']}")
     for run in (clean, lossy):
         assert run["max_error_last_2s_m"] < TOLERANCE_M, run
         assert run["settle_s"] < run["end_s"] - 2.0, run
+    assert clean["delay_capped_cycles"] == 0, clean
+
+
+@pytest.mark.timeout(60)
+def test_a_loop_delay_beyond_the_compensation_is_reported(tmp_path: Path) -> None:
+    ports, report = Ports(), tmp_path / "report.json"
+    with programs(tmp_path) as start:
+        sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh",
+                    "--delay-up-ms", "120", "--delay-down-ms", "120")
+        ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh", "--duration", "4",
+                   "--report", str(report))
+        assert ap.wait(30.0) == 0, ap.stderr()
+        assert sim.stop() == 0, sim.stderr()
+    rep = json.loads(report.read_text())
+    warnings = [line for line in ap.stderr().splitlines() if "the delay compensation covers" in line]
+    print(f"\n240 ms of link delay: {rep['delay_capped_cycles']} of {rep['cycles']} cycles capped; {warnings[:1]}")
+    assert rep["delay_capped_cycles"] > 0 and warnings, ap.stderr()
+    assert "exceeds the 200 ms" in warnings[0]
