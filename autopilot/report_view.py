@@ -33,6 +33,9 @@ def render_report(rep: dict[str, Any]) -> Group:
         ("fallbacks", ", ".join(f"{k} {v}" for k, v in rep["fallbacks"].items()) or "none"),
         ("input sources", ", ".join(f"{k} {v}" for k, v in rep["sources"].items()) or "-"),
     ]
+    if "stale_episodes" in rep:  # the autopilot's own counts (a bare TimingMonitor report has none)
+        summary.append(("simulator link", f"stale {rep['stale_episodes']}x, restarts {rep.get('sim_restarts', 0)}, "
+                                          f"loop delay over the compensation {rep.get('delay_capped_cycles', 0)}x"))
     if rep.get("realtime_factor") is not None:
         summary.append(("real-time factor", f"{rep['realtime_factor']:.1f}x ({rep['sim_s']:.1f} s simulated)"))
     for label, value in summary:
