@@ -27,7 +27,9 @@ allocates a lot) runs between cycles, never within the measured compute.
 
 Stale state. No state unit for ``stale_periods`` periods (wall time in real time; in
 lockstep, simulated time cannot pass without the simulator, so a stall of
-``lockstep_stall_s`` wall seconds counts) -> "state stale" is reported (STATUSTEXT,
+``lockstep_stall_s`` wall seconds counts), or a sign since the latest unit that the
+simulator is gone (its port answered a command with ICMP "port unreachable": the process
+died; over TCP, the connection closed) -> "state stale" is reported (STATUSTEXT,
 Zenoh ``events``, stderr) and every cycle sends the core's coast command: the next input
 of the last plan while it lasts, then the target's trim thrust. Closed-loop control
 resumes by itself with the first fresh state; the estimator skips the gap. A simulator
@@ -129,6 +131,7 @@ class FlightLoop:
         self.boot_s = clock()
         self.latest: StateUnit | None = None
         self._latest_arrival_s = -math.inf
+        self._gone_at_latest = 0  # the sim link's peer_gone count when the latest unit arrived
         self._stale = False
         self._has_reference = False
         self._setpoint: tuple[float, float] | None = None
@@ -272,6 +275,7 @@ class FlightLoop:
             self.sim_time_start_usec = unit.time_usec
         self.latest = unit
         self._latest_arrival_s = now_s
+        self._gone_at_latest = self.sim.peer_gone
         self.state_units += 1
         self.delay.observe_unit(unit.actuation_latency_s)
         if not self._has_reference:  # start in HOLD where the vehicle is
@@ -310,10 +314,17 @@ class FlightLoop:
     def _check_stale(self, now_s: float) -> None:
         limit = (self.options.lockstep_stall_s if self.options.lockstep
                  else self.options.stale_periods * self.period_s)
-        if self.latest is not None and not self._stale and now_s - self._latest_arrival_s > limit:
-            self._stale = True
-            self.stale_episodes += 1
-            self.event(M.MAV_SEVERITY_WARNING, f"state stale: none for {limit:.2f} s; coasting on the last plan")
+        if self.latest is None or self._stale:
+            return
+        if now_s - self._latest_arrival_s > limit:
+            why = f"none for {limit:.2f} s"
+        elif self.sim.peer_gone > self._gone_at_latest:
+            why = "the simulator is gone (its port is closed)"
+        else:
+            return
+        self._stale = True
+        self.stale_episodes += 1
+        self.event(M.MAV_SEVERITY_WARNING, f"state stale: {why}; coasting on the last plan")
 
     def _chores(self, now_s: float) -> None:
         """Wall-clock housekeeping: heartbeats, streams, stale and offboard timeouts, reports.

@@ -16,8 +16,11 @@ their headers before pymavlink sees them: bytes where a frame should start end t
 datagram (``bad_prefix``, counted once per datagram), and a frame that runs past its end
 is dropped (``truncated``) rather than joined to the next datagram. Junk thus costs a
 header check, not a byte-by-byte resynchronisation (``benchmarks/hostile_flood.py``: x14
-for oversized frames, x48 for random bytes). A ``udpout`` link is point to point:
-datagrams from any address but its destination are dropped (``foreign_source``). With a
+for oversized frames, x48 for random bytes). A ``udpout`` link is point to point: its
+socket is connected to the destination, so the kernel drops datagrams from any other
+address (and the link drops any that slip through, ``foreign_source``), and an ICMP "port
+unreachable" answering a send is seen: :attr:`MavlinkLink.peer_gone` counts such signs
+that the peer is gone (over TCP: a refused, reset or closed connection). With a
 :class:`~autopilot.signing.Signing` every frame sent is signed and every frame received
 must be (see :mod:`autopilot.signing`).
 
@@ -117,6 +120,8 @@ class Endpoint(Protocol):
     spec: EndpointSpec
     datagram: bool  # True when every read is one whole datagram (UDP)
 
+    peer_gone: int  # signs that the peer is gone (ICMP port unreachable, a closed connection)
+
     def fileno(self) -> int: ...
     def accepts(self, addr: Address) -> bool: ...
     def send(self, data: bytes) -> None: ...
@@ -126,7 +131,8 @@ class Endpoint(Protocol):
     def close(self) -> None: ...
 
 
-def _drain(sock: socket.socket, limit: int | None) -> list[tuple[bytes, Address]]:
+def _drain(sock: socket.socket, limit: int | None,
+           on_refused: Callable[[], None] | None = None) -> list[tuple[bytes, Address]]:
     """Read waiting datagrams from a non-blocking UDP socket, at most ``limit`` of them."""
     out: list[tuple[bytes, Address]] = []
     while limit is None or len(out) < limit:
@@ -134,8 +140,12 @@ def _drain(sock: socket.socket, limit: int | None) -> list[tuple[bytes, Address]
             data, addr = sock.recvfrom(_MAX_DATAGRAM)
         except (BlockingIOError, InterruptedError):
             break
+        except ConnectionRefusedError:  # ICMP port unreachable, answering an earlier send
+            if on_refused is not None:
+                on_refused()
+            continue
         except OSError:
-            continue  # e.g. ECONNREFUSED from an ICMP error on an earlier send
+            continue
         out.append((data, addr))
     return out
 
@@ -144,6 +154,7 @@ class UdpServer:
     """``udpin``: bound socket; replies go to every peer that sent valid MAVLink within ``peer_timeout_s``."""
 
     datagram = True
+    peer_gone = 0  # an unconnected socket hears no ICMP errors; peers expire instead
 
     def __init__(self, spec: EndpointSpec, peer_timeout_s: float = 5.0,
                  clock: Callable[[], float] = time.monotonic) -> None:
@@ -209,11 +220,20 @@ class UdpClient:
             self.addr = (socket.gethostbyname(spec.host), spec.port)
         except OSError as exc:
             raise EndpointError(f"cannot resolve {spec}: {exc}") from exc
+        self.peer_gone = 0
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.connect(self.addr)  # no traffic: it filters the source and reports ICMP errors
+        except OSError as exc:
+            self.sock.close()
+            raise EndpointError(f"cannot reach {spec}: {exc.strerror}") from exc
         self.sock.setblocking(False)
 
     def fileno(self) -> int:
         return self.sock.fileno()
+
+    def _refused(self) -> None:
+        self.peer_gone += 1
 
     def accepts(self, addr: Address) -> bool:
         return addr == self.addr
@@ -225,14 +245,18 @@ class UdpClient:
         del addr  # the destination is fixed
 
     def send(self, data: bytes) -> None:
-        try:
-            self.sock.sendto(data, self.addr)
-        except OSError:
-            pass  # nobody listening yet (ECONNREFUSED) or a full buffer: UDP semantics
+        for _ in range(2):
+            try:
+                self.sock.send(data)
+                return
+            except ConnectionRefusedError:  # an earlier send met a closed port; reporting it clears it
+                self._refused()
+            except OSError:
+                return  # a full buffer: UDP semantics
 
     def receive(self, limit: int | None = None) -> list[tuple[bytes, Address]]:
         """Waiting datagrams, at most ``limit`` of them (the rest stay queued in the socket)."""
-        return _drain(self.sock, limit)
+        return _drain(self.sock, limit, self._refused)
 
     def close(self) -> None:
         self.sock.close()
@@ -249,6 +273,7 @@ class TcpClient:
         self._last_attempt = -1e9
         self.sock: socket.socket | None = None
         self._connected = False
+        self.peer_gone = 0
         self._dummy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a quiet fd while disconnected
         self._reconnect()
 
@@ -286,8 +311,7 @@ class TcpClient:
         except (BlockingIOError, InterruptedError):
             pass  # drop rather than block the loop
         except OSError:
-            self._connected = False
-            self._reconnect()
+            self._lost()
 
     def receive(self, limit: int | None = None) -> list[tuple[bytes, Address]]:
         """What one ``recv`` returns (``limit`` does not apply: a stream has no datagrams to count)."""
@@ -299,14 +323,18 @@ class TcpClient:
         except (BlockingIOError, InterruptedError):
             return []
         except OSError:
-            self._connected = False
-            self._reconnect()
+            self._lost()
             return []
         if not data:  # orderly close by the peer
-            self._connected = False
-            self._reconnect()
+            self._lost()
             return []
         return [(data, (self.spec.host, self.spec.port))]
+
+    def _lost(self) -> None:
+        if self._connected:
+            self.peer_gone += 1
+        self._connected = False
+        self._reconnect()
 
     def close(self) -> None:
         if self.sock is not None:
@@ -441,6 +469,11 @@ class MavlinkLink:
 
     def peers(self) -> list[Address]:
         return self.endpoint.peers()
+
+    @property
+    def peer_gone(self) -> int:
+        """Signs so far that the peer is gone: ICMP port unreachable (``udpout``), a lost connection (``tcp``)."""
+        return self.endpoint.peer_gone
 
     def close(self) -> None:
         self.endpoint.close()

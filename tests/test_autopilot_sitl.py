@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import threading
 import time
 from pathlib import Path
@@ -100,7 +101,9 @@ def test_refused_targets_keep_the_previous_one(tmp_path: Path) -> None:
         assert ap.stop() == 0
 
 
-def test_stale_state_is_reported_and_control_resumes(tmp_path: Path) -> None:
+def test_a_frozen_simulator_is_reported_stale_after_three_periods_and_control_resumes(tmp_path: Path) -> None:
+    """SIGSTOP keeps the simulator's port open, so only the 3-period timeout can tell (a killed one is
+    seen sooner, by its closed port: tests/test_peer_death.py)."""
     ports = Ports()
     events: list[tuple[float, str]] = []
     got = threading.Condition()
@@ -133,12 +136,12 @@ def test_stale_state_is_reported_and_control_resumes(tmp_path: Path) -> None:
             sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh")
             ap = start("autopilot", "autopilot", *ports.autopilot_args())
             assert wait_event("state sample", 15.0) is not None, ap.stderr()
-            sim.kill()
-            killed = time.monotonic()
-            stale_at = wait_event("state stale", 3.0)
+            sim.signal(signal.SIGSTOP)
+            frozen = time.monotonic()
+            stale_at = wait_event("state stale: none for 0.30 s", 3.0)
             assert stale_at is not None, ap.stderr()
-            assert stale_at - killed <= 0.35
-            start("vehicle-sim-2", "vehicle_sim", *ports.sim_args(), "--no-zenoh")
+            assert 0.25 <= stale_at - frozen <= 0.35, stale_at - frozen  # 3 periods after the last unit
+            sim.signal(signal.SIGCONT)
             assert wait_event("state restored", 5.0) is not None, ap.stderr()
             assert ap.popen.poll() is None
             assert ap.stop() == 0

@@ -17,9 +17,9 @@ from tests.procs import GroundStation, Ports, programs
 from tests.zenoh_watch import Seen, Watch, event_has, topic_is
 
 KILLS = 10
-STALE_S = 0.3  # autopilot: 3 periods of 0.1 s without state
-# The stale clock starts at the last state unit (up to 20 ms before the kill at 50 Hz), and the
-# report goes out at the loop's next wake-up: allow that wake-up and the Zenoh delivery.
+STALE_S = 0.3  # the bar; the autopilot's timeout is 3 periods of 0.1 s without state
+# A killed simulator's closed port answers the next command with ICMP "port unreachable", so the
+# autopilot normally knows within a period; the slack covers the Zenoh delivery of the report.
 STALE_SLACK_S = 0.03
 FAILSAFE_S = 0.5  # vehicle-sim --failsafe-timeout-s default
 TRUTH_PERIOD_S = 0.05  # the truth is published at 20 Hz, so the flag shows up to one period late

@@ -74,3 +74,24 @@ def test_client_sending_before_the_server_exists_does_not_fail() -> None:
             server.close()
     finally:
         client.close()
+
+
+def test_a_closed_destination_port_is_seen_and_a_pending_error_loses_no_datagram() -> None:
+    port = _free_port()
+    client = MavlinkLink(open_endpoint(f"udpout:127.0.0.1:{port}"), 1, 1)
+    try:
+        client.send(client.mav.heartbeat_encode(6, 8, 0, 0, 0))  # answered by ICMP port unreachable
+        ready, _, _ = select.select([client.fileno()], [], [], 2.0)
+        assert ready and client.poll() == [] and client.peer_gone == 1
+        client.send(client.mav.heartbeat_encode(6, 8, 0, 0, 0))  # a second error now pending, unread
+        server = MavlinkLink(open_endpoint(f"udpin:127.0.0.1:{port}"), 2, 1)
+        try:
+            select.select([client.fileno()], [], [], 2.0)
+            client.send(client.mav.statustext_encode(6, b"after"))  # clears the pending error, then goes
+            got = _wait_poll(server, 1)
+            assert [r.msg.get_type() for r in got] == ["STATUSTEXT"], got
+            assert client.peer_gone == 2
+        finally:
+            server.close()
+    finally:
+        client.close()
