@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: venv demo test bench figures clean
+.PHONY: venv demo lint test test-fast bench figures clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,9 +19,17 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m gcs_cli.demo
 
-# The whole test suite (what .ci/run calls).
-test: $(STAMP)
+# Lint: ruff over the tree.
+lint: $(STAMP)
+	$(BIN)/python -m ruff check .
+
+# The whole test suite, every tier, after the lint (what .ci/run calls).
+test: lint
 	$(BIN)/python -m pytest -q
+
+# The fast tier: unit tests and in-process loops, no processes started (under a minute).
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not process"
 
 # Benchmarks print their figures; each writes JSON when given --json PATH.
 bench: $(STAMP)

@@ -1,4 +1,5 @@
-from autopilot.cli import main
 import sys
+
+from autopilot.cli import main
 
 sys.exit(main())

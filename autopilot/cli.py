@@ -14,17 +14,18 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from autopilot import ports
-from autopilot.cli_util import HelpFormatter
-from autopilot.flight import FlightLoop, FlightOptions
-from autopilot.flight_log import FlightLog, TlogWriter
-from autopilot.frames import Home
+from autopilot.core.fault_injection import TEST_HOOKS_ENV, parse_fault_spec, require_test_hooks
+from autopilot.links.flight_log import FlightLog, TlogWriter
+from autopilot.links.telemetry import Telemetry, make_config
+from autopilot.links.transport import EndpointError
+from autopilot.loop.flight import FlightLoop, FlightOptions
 from autopilot.params import ControllerConfig, ParameterError, VehicleParams, load_toml
-from autopilot.report_view import print_report
-from autopilot.fault_injection import TEST_HOOKS_ENV, parse_fault_spec, require_test_hooks
-from autopilot.signing import load_key
-from autopilot.telemetry import Telemetry, default_endpoint, make_config
-from autopilot.transport import EndpointError
+from autopilot.ui.cli_edge import HelpFormatter
+from autopilot.ui.report_view import print_report
+from autopilot.wire import ports
+from autopilot.wire.frames import Home
+from autopilot.wire.signing import load_key
+from autopilot.wire.zenoh_keys import default_endpoint
 
 __all__ = ["main"]
 
@@ -53,7 +54,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="TOML file with [vehicle] (the model's belief) and [controller] tables")
     p.add_argument("--report", type=Path, default=None, help="write the timing report here as JSON on exit")
     p.add_argument("--flight-log", type=Path, default=None,
-                   help="record every cycle here as JSON lines (see autopilot.flight_log)")
+                   help="record every cycle here as JSON lines (see autopilot.links.flight_log)")
     p.add_argument("--tlog", type=Path, default=None,
                    help="record the ground-station links here as a MAVLink .tlog (mavlogdump.py reads it)")
     p.add_argument("--duration", type=float, default=None,
@@ -75,7 +76,7 @@ def _parser() -> argparse.ArgumentParser:
                         "so other processes cannot delay a release (default: the normal scheduler)")
     p.add_argument("--inject-solver-faults", default=None, metavar="SPEC",
                    help=f"test hook, refused unless {TEST_HOOKS_ENV}=1: fail the MPC solve in planned cycles, "
-                        "e.g. seed=3,count=100,max_streak=10 (see autopilot.fault_injection)")
+                        "e.g. seed=3,count=100,max_streak=10 (see autopilot.core.fault_injection)")
     return p
 
 

@@ -21,17 +21,22 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, TypeVar
+from typing import Any, TypeVar
 
 __all__ = [
+    "STATE_NAMES",
     "ControllerConfig",
     "ParameterError",
     "VehicleParams",
     "from_mapping",
     "load_toml",
 ]
+
+
+STATE_NAMES = ("x", "y", "psi", "theta", "vx", "vy", "psi_dot", "theta_dot")  # the state vector's order
 
 
 class ParameterError(ValueError):
@@ -71,7 +76,7 @@ class VehicleParams:
         """Thrust per thruster that holds the vehicle level and still (N)."""
         return self.total_mass_kg * self.gravity_m_s2 / 2.0
 
-    def with_changes(self, **changes: float) -> "VehicleParams":
+    def with_changes(self, **changes: float) -> VehicleParams:
         """A validated copy with some fields replaced (unknown names rejected)."""
         return from_mapping(VehicleParams, {**dataclasses.asdict(self), **changes})
 
@@ -118,7 +123,7 @@ class ControllerConfig:
         if len(self.r_diag) != 2 or not all(math.isfinite(v) and v > 0 for v in self.r_diag):
             raise ParameterError(f"r_diag = {self.r_diag!r} must be 2 finite values > 0")
 
-    def with_changes(self, **changes: Any) -> "ControllerConfig":
+    def with_changes(self, **changes: Any) -> ControllerConfig:
         """A validated copy with some fields replaced (unknown names rejected)."""
         return from_mapping(ControllerConfig, {**dataclasses.asdict(self), **changes})
 

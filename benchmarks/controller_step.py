@@ -24,7 +24,7 @@ from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from autopilot.controller import Controller  # noqa: E402
+from autopilot.core.controller import Controller  # noqa: E402
 from autopilot.params import ControllerConfig, VehicleParams  # noqa: E402
 from vehicle_sim.dynamics import simulate  # noqa: E402
 

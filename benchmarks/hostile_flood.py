@@ -5,7 +5,7 @@ Usage: ``python benchmarks/hostile_flood.py [--json PATH] [--only parse|flight] 
 
 (a) Parse. 2,000 hostile datagrams of each kind of ``tests.hostile_link`` (random bytes,
     truncated and oversized frames, valid-CRC junk, MAVLink 1, unknown ids, extreme values,
-    wrong targets) through :class:`autopilot.transport.MavlinkLink`, which cuts a datagram
+    wrong targets) through :class:`autopilot.links.transport.MavlinkLink`, which cuts a datagram
     into frames by their headers, against the baseline of the same link before that change:
     the whole datagram fed to pymavlink's stream parser, which resynchronises byte by byte.
     Figures: microseconds per datagram by kind, both ways, and the ratio; median of 5.
@@ -35,8 +35,8 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from autopilot.sim_protocol import new_mav  # noqa: E402
-from autopilot.transport import MavlinkLink  # noqa: E402
+from autopilot.links.transport import MavlinkLink  # noqa: E402
+from autopilot.wire.mavlink import new_mav  # noqa: E402
 from tests.hostile_flight import fly  # noqa: E402
 from tests.hostile_link import KINDS, hostile_frame  # noqa: E402
 

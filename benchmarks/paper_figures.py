@@ -32,9 +32,9 @@ import multiprocessing
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import cvxpy as cp
 import numpy as np
@@ -44,10 +44,10 @@ from matplotlib.figure import Figure
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from autopilot.controller import Controller  # noqa: E402
-from autopilot.model import constraint_set, discretise, linearise  # noqa: E402
+from autopilot.core.controller import Controller  # noqa: E402
+from autopilot.core.model import constraint_set, discretise, linearise  # noqa: E402
+from autopilot.core.terminal_set import terminal_set  # noqa: E402
 from autopilot.params import ControllerConfig, VehicleParams  # noqa: E402
-from autopilot.terminal_set import terminal_set  # noqa: E402
 from vehicle_sim.dynamics import simulate  # noqa: E402
 
 DT_S = 0.1
@@ -158,7 +158,7 @@ def fig4(out: Path, duration_s: float) -> dict:
         axes[0, 0].plot(traj.time_s, traj.state[:, 0], label=label)
         axes[1, 0].plot(traj.time_s, traj.state[:, 1], label=label)
         axes[2, 0].plot(traj.time_s, traj.state[:, 3], label=label)
-    for ax, ylabel in zip(axes[:, 0], ("x (m)", "y (m)", "theta (rad)")):
+    for ax, ylabel in zip(axes[:, 0], ("x (m)", "y (m)", "theta (rad)"), strict=False):
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best")
@@ -228,7 +228,8 @@ def fig5_explanation(r: dict) -> str:
         f"{-r['paper_target_vy_m_s']:.2f} m/s and balances it with a position error: "
         f"K (x - x_ref) = 0 predicts a hover {-p['y_m']:.3f} m below the reference, and the flight "
         f"on the nonlinear model ends {-o['nominal']['lqr_paper_target']['y_m']:.3f} m below it after "
-        f"{r['duration_s']:g} s (the paper reads \"around 0.5 m\" off its Fig. 5). The offset is an artefact of that target, not a lack of "
+        f"{r['duration_s']:g} s (the paper reads \"around 0.5 m\" off its Fig. 5). "
+        "The offset is an artefact of that target, not a lack of "
         "disturbance rejection: LQR about the exact hover target (ZOH of the affine model) ends "
         f"{o['nominal']['lqr_exact_target']['norm_m']:.1e} m from the reference. With a real "
         f"mismatch (load {r['mismatch']['load_mass_kg']} kg instead of 0.1 kg, "
@@ -262,7 +263,7 @@ def fig3(out: Path, duration_s: float, samples: int) -> dict:
                     "paper_pair_note": "with the paper's V_f = e'P e beside l with 0.5 the difference is "
                                        "-2 l, an offset that vanishes only as both go to 0",
                     "reference_m": reference}
-    for ax, (name, plant) in zip(axes[:, 0], plants.items()):
+    for ax, (name, plant) in zip(axes[:, 0], plants.items(), strict=False):
         ctl = Controller(params, config)
         ctl.set_reference(reference)
         traj = fly(mpc_policy(ctl), params, duration_s, plant=plant)
@@ -372,7 +373,7 @@ def fig2(out: Path, samples: int, baseline_samples: int) -> dict:
     fig, axes = _figure(1, 2, (12.0, 6.0))
     result: dict = {"target_m": (0.0, 0.0), "samples": samples, "pool_workers": POOL_WORKERS,
                     "cpu_count": os.cpu_count(), "horizons": {}}
-    for ax, horizon in zip(axes[0], (40, 20)):
+    for ax, horizon in zip(axes[0], (40, 20), strict=False):
         config = ControllerConfig(horizon=horizon)
         answers, wall_s = _pool_map(_init_ours, _ours, horizon, points)
         ok = np.array(answers)

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from autopilot.links.transport import MavlinkLink, open_endpoint
 from autopilot.params import VehicleParams
-from autopilot.sim_protocol import StateAssembler, encode_actuator
-from autopilot.transport import MavlinkLink, open_endpoint
+from autopilot.wire.sim_link import StateAssembler, encode_actuator
 from vehicle_sim.sim import DEFAULT_STEP_S, Simulator
 
 REPO = Path(__file__).resolve().parents[1]

@@ -33,16 +33,16 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-import numpy as np  # noqa: E402
-
-from autopilot.flight_log import read_flight_log  # noqa: E402
-from autopilot.sim_protocol import mavlink2 as M  # noqa: E402
-from autopilot.telemetry import key, make_config  # noqa: E402
-from autopilot.transport import MavlinkLink, open_endpoint  # noqa: E402
+from autopilot.links.flight_log import read_flight_log  # noqa: E402
+from autopilot.links.telemetry import make_config  # noqa: E402
+from autopilot.links.transport import MavlinkLink, open_endpoint  # noqa: E402
+from autopilot.wire.mavlink import mavlink2 as M  # noqa: E402
+from autopilot.wire.zenoh_keys import key  # noqa: E402
 
 TARGETS = ((0.0, (5.0, 5.0)), (20.0, (-5.0, 8.0)), (40.0, (0.0, 0.0)))
 POSITION_ONLY = 0b0000_1101_1111_1000
@@ -68,7 +68,7 @@ class _Procs:
         self.started.append(proc)
         return proc
 
-    def __enter__(self) -> "_Procs":
+    def __enter__(self) -> _Procs:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -146,7 +146,7 @@ def lockstep_flight(workdir: Path, duration_s: float) -> dict[str, Any]:
     _, log = read_flight_log(flight_log)
     ends = [t for t, _ in switched] + [float(log["time_s"][-1]) + 1.0]
     errors = []
-    for end_s, (_, target) in zip(ends, TARGETS):
+    for end_s, (_, target) in zip(ends, TARGETS, strict=False):
         last = np.flatnonzero(log["time_s"] < end_s)[-1]
         errors.append(float(np.hypot(*(log["state"][last, :2] - np.array(target)))))
     return {

@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import psutil
 
-from autopilot.sim_protocol import mavlink2 as M
-from autopilot.transport import MavlinkLink, open_endpoint
+from autopilot.links.transport import MavlinkLink, open_endpoint
+from autopilot.wire.mavlink import mavlink2 as M
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -132,7 +132,7 @@ def soak(minutes: float, seed: int, workdir: Path) -> dict:
             "compute_ms": report["compute"], "response_ms": report["response"],
             "rss_start_mb": rss_start_mb, "rss_end_mb": rss_end_mb, "rss_growth_mb": rss_end_mb - rss_start_mb,
             "fallbacks": report["fallbacks"], "cpu_hog_core": cores - 1,
-            "windows": [{"target_m": t, "final_error_m": e} for t, e in zip(targets, errors_m)]}
+            "windows": [{"target_m": t, "final_error_m": e} for t, e in zip(targets, errors_m, strict=False)]}
 
 
 def main(argv: list[str] | None = None) -> int:

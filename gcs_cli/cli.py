@@ -51,15 +51,15 @@ import math
 import signal
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from rich.console import Console
 
-from autopilot import ports
-from autopilot.signing import Signing, SigningError, load_key
-from autopilot.telemetry import default_endpoint
-from autopilot.transport import EndpointError
+from autopilot.links.transport import EndpointError
+from autopilot.wire import ports
+from autopilot.wire.signing import Signing, SigningError, load_key
+from autopilot.wire.zenoh_keys import default_endpoint
 from gcs_cli import animate, goto, hold, monitor, params, plot, status, timing
 from gcs_cli.exit_codes import ExitCode, GcsError, UsageError
 from gcs_cli.link import VehicleLink

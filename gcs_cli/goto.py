@@ -19,16 +19,16 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from rich.console import Console
 from rich.live import Live
 from rich.text import Text
 
-from autopilot import frames, modes
-from autopilot.modes import FlightMode
-from autopilot.sim_protocol import mavlink2
+from autopilot.wire import frames, modes
+from autopilot.wire.mavlink import mavlink2
+from autopilot.wire.modes import FlightMode
 from gcs_cli.exit_codes import ExitCode, GcsError, Interrupted
 from gcs_cli.link import PendingCommand, VehicleLink, text_of
 
@@ -207,7 +207,7 @@ class ProgressView:
             self.console.print(text, soft_wrap=True)
             self.console.file.flush()
 
-    def __enter__(self) -> "ProgressView":
+    def __enter__(self) -> ProgressView:
         if self._live is not None:
             self._live.start()
         return self

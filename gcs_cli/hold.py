@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from rich.console import Console
 
-from autopilot import modes
-from autopilot.sim_protocol import mavlink2
+from autopilot.wire import modes
+from autopilot.wire.mavlink import mavlink2
 from gcs_cli.exit_codes import Refused
 from gcs_cli.link import VehicleLink
 

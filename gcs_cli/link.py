@@ -5,7 +5,7 @@ endpoint as system 255, component ``MAV_COMP_ID_MISSIONPLANNER``. The server str
 to peers that send, so :class:`VehicleLink` sends a GCS HEARTBEAT every second while it
 waits. Every wait is bounded and returns within 0.1 s of the stop event being set
 (the SIGINT handler sets it), raising :class:`~gcs_cli.exit_codes.Interrupted`. With a
-:class:`~autopilot.signing.Signing` every frame is signed and unsigned replies are dropped.
+:class:`~autopilot.wire.signing.Signing` every frame is signed and unsigned replies are dropped.
 """
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ import math
 import select
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
-from autopilot.signing import Signing
-from autopilot.sim_protocol import mavlink2
-from autopilot.statustext import StatusTextAssembler
-from autopilot.transport import MavlinkLink, open_endpoint
+from autopilot.links.transport import MavlinkLink, open_endpoint
+from autopilot.wire.mavlink import mavlink2
+from autopilot.wire.signing import Signing
+from autopilot.wire.statustext import StatusTextAssembler
 from gcs_cli.exit_codes import Interrupted, NoVehicle, TimedOut
 
 __all__ = ["GCS_COMPONENT_ID", "GCS_SYSTEM_ID", "PendingCommand", "VehicleLink", "text_of"]
@@ -169,7 +169,7 @@ class VehicleLink:
     def close(self) -> None:
         self.link.close()
 
-    def __enter__(self) -> "VehicleLink":
+    def __enter__(self) -> VehicleLink:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -1,7 +1,7 @@
 """``gcs monitor``: a live view of one vehicle's Zenoh telemetry.
 
 Subscribes to ``tethered/<id>/**`` (state, target, d_hat, cycle, timing, events; see
-:mod:`autopilot.telemetry`) and to the liveliness tokens under ``tethered/<id>/alive/**``
+:mod:`autopilot.links.telemetry`) and to the liveliness tokens under ``tethered/<id>/alive/**``
 (who is alive). On a terminal the view is a rich table redrawn 4 times a second; otherwise
 one plain line a second. Runs until Ctrl-C or ``duration_s``.
 """
@@ -14,14 +14,16 @@ import queue
 import threading
 import time
 from collections import deque
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import zenoh
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from autopilot.telemetry import Telemetry, key
+from autopilot.links.telemetry import Telemetry
+from autopilot.wire.zenoh_keys import key
 
 __all__ = ["MonitorView", "monitor"]
 

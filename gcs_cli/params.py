@@ -14,7 +14,7 @@ import struct
 from rich.console import Console
 from rich.table import Table
 
-from autopilot.sim_protocol import mavlink2
+from autopilot.wire.mavlink import mavlink2
 from gcs_cli.exit_codes import Refused, TimedOut, UsageError
 from gcs_cli.link import VehicleLink, text_of
 

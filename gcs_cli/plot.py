@@ -17,17 +17,17 @@ pyplot state.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from autopilot.flight_log import FlightLogError, read_flight_log
-from autopilot.model import STATE_NAMES
-from autopilot.params import ControllerConfig, ParameterError, VehicleParams, from_mapping
+from autopilot.links.flight_log import FlightLogError, read_flight_log
+from autopilot.params import STATE_NAMES, ControllerConfig, ParameterError, VehicleParams, from_mapping
 from gcs_cli.exit_codes import UsageError
 
 __all__ = ["Flight", "load_flight", "load_position", "plot_flight"]
@@ -102,7 +102,7 @@ def _angles(f: Flight, fig: Figure, axes: Any) -> None:
     psi, theta = f.state[:, 2], f.state[:, 3]
     series = ((psi, "psi", f.config.psi_limit_rad), (theta, "theta", f.config.state_limit),
               (psi - theta, "psi - theta", f.config.relative_angle_limit_rad))
-    for ax, (values, name, limit) in zip(axes, series):
+    for ax, (values, name, limit) in zip(axes, series, strict=False):
         ax.plot(f.time_s, values, label=name)
         if limit < 1.0:  # theta's own limit is the +-10 rad box: far off this scale
             for sign in (1.0, -1.0):

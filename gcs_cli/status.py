@@ -14,8 +14,9 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from autopilot import frames, modes
-from autopilot.sim_protocol import LOAD_VECT_NAME, mavlink2
+from autopilot.wire import frames, modes
+from autopilot.wire.mavlink import mavlink2
+from autopilot.wire.sim_link import LOAD_VECT_NAME
 from gcs_cli.exit_codes import TimedOut
 from gcs_cli.link import VehicleLink, text_of
 

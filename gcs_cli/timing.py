@@ -1,8 +1,8 @@
 """``gcs timing``: the autopilot's deadline report, from Zenoh or from its ``--report`` file.
 
-The report is the JSON of :meth:`autopilot.deadline.TimingMonitor.report` (published on
+The report is the JSON of :meth:`autopilot.loop.deadline.TimingMonitor.report` (published on
 ``tethered/<id>/timing`` once a second, written by ``autopilot --report PATH`` on exit),
-printed with :mod:`autopilot.report_view` (tables and the response-time histogram).
+printed with :mod:`autopilot.ui.report_view` (tables and the response-time histogram).
 """
 
 from __future__ import annotations
@@ -11,13 +11,15 @@ import json
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from rich.console import Console
 
-from autopilot.report_view import print_report
-from autopilot.telemetry import Telemetry, key
+from autopilot.links.telemetry import Telemetry
+from autopilot.ui.report_view import print_report
+from autopilot.wire.zenoh_keys import key
 from gcs_cli.exit_codes import Interrupted, TimedOut, UsageError
 
 __all__ = ["REQUIRED_KEYS", "check_report", "load_report", "show_report", "wait_report"]

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
-from autopilot.telemetry import Telemetry, make_config
+from autopilot.links.telemetry import Telemetry, make_config
 from gcs_cli.exit_codes import UsageError
 
 __all__ = ["open_telemetry"]

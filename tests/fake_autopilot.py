@@ -1,6 +1,6 @@
 """A scripted autopilot for the gcs tests: the real ground link in front of a kinematic vehicle.
 
-:class:`autopilot.ground_link.GroundLink` (the real streams, commands, ACKs, STATUSTEXTs and
+:class:`autopilot.loop.ground_link.GroundLink` (the real streams, commands, ACKs, STATUSTEXTs and
 parameter protocol) serves a ``udpin`` loopback port; behind it :class:`FakeVehicle` follows
 the autopilot's offboard rules (OFFBOARD only with a setpoint in the last 0.5 s that is
 accepted; |x| or |y| > 10 m refused with a "target refused" STATUSTEXT; HOLD when the stream
@@ -18,12 +18,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from autopilot import frames, param_table
-from autopilot.ground_link import GroundLink
-from autopilot.modes import FlightMode
+from autopilot.links.transport import MavlinkLink, open_endpoint
+from autopilot.loop.ground_link import GroundLink
 from autopilot.params import ControllerConfig
-from autopilot.sim_protocol import mavlink2
-from autopilot.transport import MavlinkLink, open_endpoint
+from autopilot.wire import frames, param_table
+from autopilot.wire.mavlink import mavlink2
+from autopilot.wire.modes import FlightMode
 
 M = mavlink2
 OFFBOARD_TIMEOUT_S = 0.5
@@ -38,7 +38,7 @@ def free_udp_port() -> int:
 
 @dataclass
 class FakeVehicle:
-    """The flight loop's side of :class:`autopilot.ground_link.Vehicle`, kinematically."""
+    """The flight loop's side of :class:`autopilot.loop.ground_link.Vehicle`, kinematically."""
 
     system_id: int = 1
     component_id: int = 1
@@ -76,7 +76,7 @@ class FakeVehicle:
         return self.config
 
     def _check(self, ref: tuple[float, float]) -> str | None:
-        for name, value in zip("xy", ref):
+        for name, value in zip("xy", ref, strict=False):
             if abs(value) > LIMIT_M:
                 return f"{name} = {value:.1f} m is outside |{name}| <= {LIMIT_M:g} m"
         return None
@@ -179,7 +179,7 @@ class FakeAutopilot:
             self.setpoints_seen += 1
         self.ground.handle(self.link, rec)
 
-    def __enter__(self) -> "FakeAutopilot":
+    def __enter__(self) -> FakeAutopilot:
         self._thread.start()
         return self
 

@@ -26,8 +26,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from autopilot.flight_log import read_flight_log
-from autopilot.sim_protocol import mavlink2 as M
+from autopilot.links.flight_log import read_flight_log
+from autopilot.wire.mavlink import mavlink2 as M
 from tests.procs import GroundStation, Ports, Program, free_port, programs
 
 POSITION_ONLY = 0b0000_1101_1111_1000

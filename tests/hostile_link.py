@@ -33,7 +33,9 @@ import time
 
 import numpy as np
 
-from autopilot.sim_protocol import LOAD_VECT_NAME, mavlink2 as M, new_mav
+from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.mavlink import new_mav
+from autopilot.wire.sim_link import LOAD_VECT_NAME
 
 KINDS = ("random_bytes", "truncated", "oversized", "random_payload", "mavlink1", "unknown_id", "extreme",
          "wrong_target")

@@ -15,14 +15,14 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
 
-from autopilot.flight_log import read_flight_log
-from autopilot.signing import Signing
-from autopilot.sim_protocol import mavlink2 as M
-from autopilot.transport import MavlinkLink, Received, open_endpoint
+from autopilot.links.flight_log import read_flight_log
+from autopilot.links.transport import MavlinkLink, Received, open_endpoint
+from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.signing import Signing
 
 ROOT = Path(__file__).resolve().parent.parent
 POSITION_ONLY = 0b0000_1101_1111_1000  # SET_POSITION_TARGET_LOCAL_NED type_mask: x, y, z only

@@ -16,9 +16,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from autopilot.sim_protocol import mavlink2 as M
-from autopilot.statustext import StatusTextAssembler
-from autopilot.telemetry import key, make_config
+from autopilot.links.telemetry import make_config
+from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.statustext import StatusTextAssembler
+from autopilot.wire.zenoh_keys import key
 from tests.procs import GroundStation, Ports, lockstep_flight, programs
 
 SYSID = 1
@@ -84,7 +85,7 @@ def test_refused_targets_keep_the_previous_one(tmp_path: Path) -> None:
                 assert ack is not None and ack.msg.result == M.MAV_RESULT_DENIED, (x, y)
                 joined, texts = StatusTextAssembler(), []
 
-                def denial(rec) -> bool:  # noqa: ANN001 - the reason follows the ACK, perhaps in chunks
+                def denial(rec, joined=joined, texts=texts) -> bool:  # noqa: ANN001 - reason may come in chunks
                     if rec.msg.get_type() != "STATUSTEXT":
                         return False
                     text = joined.add(1, 1, rec.msg.text, rec.msg.id, rec.msg.chunk_seq)
@@ -109,12 +110,12 @@ def test_a_frozen_simulator_is_reported_stale_after_three_periods_and_control_re
     got = threading.Condition()
     session = zenoh.open(make_config(connect=[ports.zenoh_endpoint]))
 
-    def on_event(sample: "zenoh.Sample") -> None:
+    def on_event(sample: zenoh.Sample) -> None:
         with got:
             events.append((time.monotonic(), json.loads(sample.payload.to_bytes())["text"]))
             got.notify_all()
 
-    def on_state(sample: "zenoh.Sample") -> None:
+    def on_state(sample: zenoh.Sample) -> None:
         with got:
             events.append((time.monotonic(), "state sample"))
             got.notify_all()
@@ -159,13 +160,13 @@ def test_a_zenoh_subscriber_receives_every_documented_topic(tmp_path: Path) -> N
     got = threading.Condition()
     session = zenoh.open(make_config(connect=[ports.zenoh_endpoint]))
 
-    def on_sample(sample: "zenoh.Sample") -> None:
+    def on_sample(sample: zenoh.Sample) -> None:
         topic = str(sample.key_expr).split("/", 2)[2]
         with got:
             seen.setdefault(topic, json.loads(sample.payload.to_bytes()))
             got.notify_all()
 
-    def on_alive(sample: "zenoh.Sample") -> None:
+    def on_alive(sample: zenoh.Sample) -> None:
         with got:
             alive.add(str(sample.key_expr).rsplit("/", 1)[1])
             got.notify_all()

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from autopilot import param_table
-from autopilot.sim_protocol import mavlink2 as M
-from autopilot.statustext import StatusTextAssembler
+from autopilot.wire import param_table
+from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.statustext import StatusTextAssembler
 from tests.procs import ROOT, GroundStation, Ports, programs
 
 POS = 0b0000_1101_1111_1000  # position only
@@ -139,7 +139,7 @@ def test_bad_setpoints_commands_and_params_are_refused_and_change_nothing(tmp_pa
                 bad = _setpoint_msg(st.mav, frame, mask, pos, vel)
                 st.texts.clear()
                 result = st.command(M.MAV_CMD_DO_SET_MODE, (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0),
-                                    tick=lambda: st.gs.send(bad))
+                                    tick=lambda bad=bad: st.gs.send(bad))
                 text = st.text_with("offboard refused")
                 if result == M.MAV_RESULT_DENIED and text is not None and words in text:
                     refused += 1

@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from autopilot.controller import Controller, Source
-from autopilot.model import constraint_set, discretise, linearise
-from autopilot.mpc import MpcSolver
+from autopilot.core.controller import Controller, Source
+from autopilot.core.model import constraint_set, discretise, linearise
+from autopilot.core.mpc import MpcSolver
+from autopilot.core.targets import TargetSelector
+from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.targets import TargetSelector
-from autopilot.terminal_set import terminal_set
 from vehicle_sim.dynamics import rk4_step
 
 TRUTH = VehicleParams()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from autopilot.deadline import CycleRecord, TimingMonitor
+from autopilot.loop.deadline import CycleRecord, TimingMonitor
 
 
 def _rec(response_ms: float, fallback: str | None = None) -> CycleRecord:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from autopilot.delay import DelayCompensator
-from autopilot.model import linearise
+from autopilot.core.delay import DelayCompensator
+from autopilot.core.model import linearise
 from autopilot.params import VehicleParams
 
 P = VehicleParams()

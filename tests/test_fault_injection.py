@@ -7,9 +7,14 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from autopilot.controller import INJECTED_FAULT_STATUS, Controller, Source
-from autopilot.fault_injection import (TEST_HOOKS_ENV, FaultInjectionError, FaultPlan,
-                                       parse_fault_spec, require_test_hooks)
+from autopilot.core.controller import INJECTED_FAULT_STATUS, Controller, Source
+from autopilot.core.fault_injection import (
+    TEST_HOOKS_ENV,
+    FaultInjectionError,
+    FaultPlan,
+    parse_fault_spec,
+    require_test_hooks,
+)
 from autopilot.params import ControllerConfig, VehicleParams
 from vehicle_sim.dynamics import simulate
 
@@ -25,7 +30,7 @@ def test_spec_gives_a_deterministic_plan_of_streaks() -> None:
     lengths = [length for _, length in plan.streaks]
     assert sum(lengths) == 100 and all(1 <= n <= 10 for n in lengths)
     assert 1 in lengths and max(lengths) == 9  # seed 3: single faults and long streaks
-    gaps = [b[0] - (a[0] + a[1]) for a, b in zip(plan.streaks, plan.streaks[1:])]
+    gaps = [b[0] - (a[0] + a[1]) for a, b in zip(plan.streaks, plan.streaks[1:], strict=False)]
     assert all(5 <= g <= 20 for g in gaps)
     assert FaultPlan.from_cycles([4, 2, 3, 9]).streaks == ((2, 3), (9, 1))
 

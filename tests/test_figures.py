@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot.controller import Controller
-from autopilot.model import constraint_set, discretise, linearise
+from autopilot.core.controller import Controller
+from autopilot.core.model import constraint_set, discretise, linearise
+from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.terminal_set import terminal_set
 from benchmarks import paper_figures
 from tests.images import assert_real_png
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from autopilot.flight_log import FlightLog, FlightLogError, TlogWriter, read_flight_log
+from autopilot.links.flight_log import FlightLog, FlightLogError, TlogWriter, read_flight_log
 from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.sim_protocol import new_mav
+from autopilot.wire.mavlink import new_mav
 
 
 def test_flight_log_round_trips_columns_and_nulls(tmp_path: Path) -> None:
@@ -45,4 +45,4 @@ def test_tlog_is_read_by_pymavlink(tmp_path: Path) -> None:
     first, second = reader.recv_match(blocking=False), reader.recv_match(blocking=False)
     assert first.get_type() == "HEARTBEAT" and second.get_type() == "ATTITUDE"
     assert second.pitch == pytest.approx(0.25)
-    assert getattr(second, "_timestamp") == pytest.approx(1000.5)
+    assert second._timestamp == pytest.approx(1000.5)

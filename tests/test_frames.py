@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from autopilot import frames
-from autopilot.sim_protocol import (StateAssembler, decode_actuator, encode_actuator, encode_state,
-                                    mavlink2, new_mav)
+from autopilot.wire import frames
+from autopilot.wire.mavlink import mavlink2, new_mav
+from autopilot.wire.sim_link import StateAssembler, decode_actuator, encode_actuator, encode_state
 
 
 @pytest.mark.parametrize("psi", [-3.0, -math.pi / 6, 0.0, 0.3, 2.5])

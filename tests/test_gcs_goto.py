@@ -12,11 +12,11 @@ import time
 from pathlib import Path
 
 import pytest
-
-from autopilot import modes
-from autopilot.modes import FlightMode
-from autopilot.sim_protocol import mavlink2, new_mav
 from fake_autopilot import FakeAutopilot, FakeVehicle, free_udp_port
+
+from autopilot.wire import modes
+from autopilot.wire.mavlink import mavlink2, new_mav
+from autopilot.wire.modes import FlightMode
 from gcs_cli.cli import main
 from gcs_cli.exit_codes import ExitCode
 from gcs_cli.goto import GotoOptions, GotoTracker

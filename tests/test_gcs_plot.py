@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot.controller import Controller
-from autopilot.flight_log import FlightLog
+from autopilot.core.controller import Controller
+from autopilot.links.flight_log import FlightLog
 from autopilot.params import ControllerConfig, VehicleParams
 from gcs_cli.cli import main
 from gcs_cli.plot import Flight, load_flight, load_position
@@ -27,7 +27,7 @@ FIGURES = ("positions.png", "angles.png", "thrusts.png", "d_hat.png", "response.
 
 
 def write_flight_log(path: Path, seconds: float = 4.0, reference_m: tuple[float, float] = (2.0, 1.0)) -> Path:
-    """A flight log of ``seconds`` of closed loop from rest at (0, 0), fields as autopilot.flight writes them."""
+    """A flight log of ``seconds`` of closed loop from rest at (0, 0), fields as autopilot.loop.flight writes them."""
     params, config = VehicleParams(), ControllerConfig()
     ctl = Controller(params, config)
     ctl.set_reference(reference_m)

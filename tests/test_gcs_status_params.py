@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
-
-from autopilot.modes import FlightMode
-from autopilot.sim_protocol import mavlink2 as M
 from fake_autopilot import FakeAutopilot, FakeVehicle
+
+from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.modes import FlightMode
 from gcs_cli.cli import main
 from gcs_cli.exit_codes import ExitCode
 

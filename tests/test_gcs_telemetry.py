@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from autopilot.deadline import CycleRecord, TimingMonitor
-from autopilot.telemetry import Telemetry, make_config
+from autopilot.links.telemetry import Telemetry, make_config
+from autopilot.loop.deadline import CycleRecord, TimingMonitor
 from gcs_cli.cli import main
 from gcs_cli.exit_codes import ExitCode
 from gcs_cli.monitor import MonitorView

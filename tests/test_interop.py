@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink import mavutil
 
-from autopilot import modes
+from autopilot.wire import modes
 from tests.procs import ROOT, Ports, free_port, programs
 
 

@@ -1,6 +1,6 @@
 """A lossy, slow simulator link: 20 % loss and 50 ms added delay, each way; the vehicle still reaches (5, 5).
 
-The autopilot compensates the loop delay the simulator reports (autopilot.delay) and sends
+The autopilot compensates the loop delay the simulator reports (autopilot.core.delay) and sends
 each command twice, 5 ms apart. Measured by hand on this arrangement: 75 ms each way still
 converges; 100 ms each way (a loop delay of about 2.5 periods) does not.
 
@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot.flight_log import read_flight_log
-from autopilot.sim_protocol import mavlink2 as M
+from autopilot.links.flight_log import read_flight_log
+from autopilot.wire.mavlink import mavlink2 as M
 from tests.procs import GroundStation, Ports, programs
 
 FLIGHT_S = 16.0

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from autopilot.model import discretise, linearise
+from autopilot.core.model import discretise, linearise
 from autopilot.params import VehicleParams
 from vehicle_sim.dynamics import derivative
 
@@ -36,7 +36,7 @@ def test_zoh_equals_integrated_affine_ode(dt_s: float) -> None:
     for _ in range(3):
         x0 = rng.normal(size=8)
         u = rng.uniform(-20, 20, 2)
-        sol = solve_ivp(lambda _t, x: model.a @ x + model.b @ u + model.c, (0.0, dt_s), x0,
+        sol = solve_ivp(lambda _t, x, u=u: model.a @ x + model.b @ u + model.c, (0.0, dt_s), x0,
                         method="DOP853", rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(disc.ad @ x0 + disc.bd @ u + disc.cd, sol.y[:, -1],
                                    rtol=1e-9, atol=1e-9)

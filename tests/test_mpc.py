@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from autopilot.model import constraint_set, discretise, linearise
-from autopilot.mpc import TERMINAL_ABS_FLOOR, TERMINAL_REL_TOLERANCE, MpcSolver
-from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.targets import TargetSelector
-from autopilot.terminal_set import terminal_set
 from oracles import mpc_oracle, terminal_reach_oracle
+
+from autopilot.core.model import constraint_set, discretise, linearise
+from autopilot.core.mpc import TERMINAL_ABS_FLOOR, TERMINAL_REL_TOLERANCE, MpcSolver
+from autopilot.core.targets import TargetSelector
+from autopilot.core.terminal_set import terminal_set
+from autopilot.params import ControllerConfig, VehicleParams
 
 
 def _setup(horizon: int = 40):

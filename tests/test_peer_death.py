@@ -11,8 +11,8 @@ import statistics
 import time
 from pathlib import Path
 
-from autopilot.sim_protocol import mavlink2 as M
-from autopilot.telemetry import make_config
+from autopilot.links.telemetry import make_config
+from autopilot.wire.mavlink import mavlink2 as M
 from tests.procs import GroundStation, Ports, programs
 from tests.zenoh_watch import Seen, Watch, event_has, topic_is
 
@@ -60,7 +60,7 @@ def test_simulator_killed_ten_times_is_detected_and_control_resumes(tmp_path: Pa
             back = watch.wait(topic_is("alive/vehicle-sim"), 10.0, mark)  # declared before its first state unit
             restored = watch.wait(event_has("state restored"), 5.0, mark)
             assert back is not None and restored is not None, ap.stderr()
-            control = watch.wait(lambda s: _closed_loop(s) and s.t >= restored.t, 2.0, mark)
+            control = watch.wait(lambda s, t_restored=restored.t: _closed_loop(s) and s.t >= t_restored, 2.0, mark)
             assert control is not None, ap.stderr()
             from_token.append(control.t - back.t)
             from_spawn.append(control.t - spawned)

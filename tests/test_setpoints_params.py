@@ -6,10 +6,11 @@ import math
 
 import pytest
 
-from autopilot import param_table
 from autopilot.params import ControllerConfig
-from autopilot.setpoints import Refusal, SetpointRequest, decode_setpoint
-from autopilot.sim_protocol import mavlink2 as M, new_mav
+from autopilot.wire import param_table
+from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.mavlink import new_mav
+from autopilot.wire.setpoints import Refusal, SetpointRequest, decode_setpoint
 
 POSITION_ONLY = 0b0000_1101_1111_1000
 MAV = new_mav(255, 190)

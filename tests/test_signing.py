@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from autopilot.signing import STALE_WINDOW_S, Signing, SigningError, load_key
-from autopilot.sim_protocol import mavlink2 as M
-from autopilot.sim_protocol import new_mav
+from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.mavlink import new_mav
+from autopilot.wire.signing import STALE_WINDOW_S, Signing, SigningError, load_key
 from tests.procs import GroundStation, Ports, programs
 
 POSITION_ONLY = 0b0000_1101_1111_1000

@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from autopilot.links.transport import Received
 from autopilot.params import VehicleParams
-from autopilot.sim_protocol import StateAssembler, encode_actuator, new_mav
-from autopilot.transport import Received
+from autopilot.wire.mavlink import new_mav
+from autopilot.wire.sim_link import StateAssembler, encode_actuator
 from vehicle_sim.disturbances import GustProcess, StateNoise, Wind
 from vehicle_sim.dynamics import simulate
 from vehicle_sim.failsafe import CommandWatchdog, attitude_hold

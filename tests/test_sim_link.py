@@ -13,15 +13,15 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 import pytest
 
+from autopilot.links.transport import MavlinkLink, open_endpoint
 from autopilot.params import VehicleParams
-from autopilot.sim_protocol import StateAssembler, StateUnit, encode_actuator
-from autopilot.transport import MavlinkLink, open_endpoint
+from autopilot.wire.sim_link import StateAssembler, StateUnit, encode_actuator
 
 REPO = Path(__file__).resolve().parents[1]
 P = VehicleParams()
@@ -56,7 +56,7 @@ class SimProcess:
     def rows(self) -> list[dict[str, float]]:
         lines = self.log.read_text().splitlines()
         header = lines[0].split(",")
-        return [dict(zip(header, map(float, line.split(",")))) for line in lines[1:]]
+        return [dict(zip(header, map(float, line.split(",")), strict=False)) for line in lines[1:]]
 
 
 @pytest.fixture
@@ -257,7 +257,7 @@ def test_truth_is_published_on_zenoh(start_sim: Callable[..., SimProcess]) -> No
 
     import zenoh
 
-    from autopilot.telemetry import make_config
+    from autopilot.links.telemetry import make_config
 
     zport = _free_port(socket.SOCK_STREAM)
     got: queue.Queue[dict] = queue.Queue()

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot.fault_injection import TEST_HOOKS_ENV, parse_fault_spec
+from autopilot.core.fault_injection import TEST_HOOKS_ENV, parse_fault_spec
 from tests.procs import ROOT, lockstep_flight
 
 SPEC = "seed=0,count=100,max_streak=10"  # streaks of 1 to 10 cycles

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from autopilot.sim_protocol import new_mav
-from autopilot.statustext import StatusTextAssembler, split
+from autopilot.wire.mavlink import new_mav
+from autopilot.wire.statustext import StatusTextAssembler, split
 
 
 @pytest.mark.parametrize("text", ["short", "x" * 50, "y" * 100, "target refused: x = 12 m at the target is outside "

@@ -5,13 +5,13 @@ from __future__ import annotations
 import cvxpy as cp
 import numpy as np
 import pytest
-
-from autopilot.errors import ModelStructureError
-from autopilot.model import constraint_set, discretise, linearise
-from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.targets import TargetSelector
-from autopilot.terminal_set import terminal_set
 from oracles import ots_oracle
+
+from autopilot.core.model import constraint_set, discretise, linearise
+from autopilot.core.targets import TargetSelector
+from autopilot.core.terminal_set import terminal_set
+from autopilot.errors import ModelStructureError
+from autopilot.params import ControllerConfig, VehicleParams
 
 CFG = ControllerConfig()
 MODEL = discretise(linearise(VehicleParams()), CFG.dt_s)

@@ -7,7 +7,7 @@ import socket
 
 import pytest
 
-from autopilot.transport import EndpointError, MavlinkLink, open_endpoint, parse_endpoint
+from autopilot.links.transport import EndpointError, MavlinkLink, open_endpoint, parse_endpoint
 
 
 def _free_port() -> int:

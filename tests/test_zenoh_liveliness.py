@@ -12,7 +12,7 @@ from pathlib import Path
 
 import zenoh
 
-from autopilot.telemetry import make_config
+from autopilot.links.telemetry import make_config
 from tests.procs import Ports, free_port, programs
 from tests.zenoh_watch import Watch, topic_is
 

@@ -5,12 +5,13 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import zenoh
 
-from autopilot.telemetry import key
+from autopilot.wire.zenoh_keys import key
 
 
 @dataclass(frozen=True)
@@ -40,17 +41,17 @@ class Watch:
             self.session.liveliness().declare_subscriber(key(system_id, "alive/**"), self._on_alive, history=True),
         ]
 
-    def _record(self, sample: "zenoh.Sample", data: dict[str, Any]) -> None:
+    def _record(self, sample: zenoh.Sample, data: dict[str, Any]) -> None:
         seen = Seen(time.monotonic(), str(sample.key_expr)[self._prefix_len:], str(sample.kind).rsplit(".", 1)[-1],
                     data)
         with self._cond:
             self.samples.append(seen)
             self._cond.notify_all()
 
-    def _on_data(self, sample: "zenoh.Sample") -> None:
+    def _on_data(self, sample: zenoh.Sample) -> None:
         self._record(sample, json.loads(sample.payload.to_bytes()))
 
-    def _on_alive(self, sample: "zenoh.Sample") -> None:
+    def _on_alive(self, sample: zenoh.Sample) -> None:
         self._record(sample, {})
 
     def mark(self) -> int:
@@ -78,7 +79,7 @@ class Watch:
             sub.undeclare()
         self.session.close()
 
-    def __enter__(self) -> "Watch":
+    def __enter__(self) -> Watch:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -17,11 +17,12 @@ from typing import NoReturn
 
 import numpy as np
 
-from autopilot import ports
+from autopilot.links.telemetry import Telemetry, make_config
+from autopilot.links.transport import EndpointError, MavlinkLink, open_endpoint
 from autopilot.params import ParameterError, VehicleParams, load_toml
-from autopilot.signing import Signing, SigningError, load_key
-from autopilot.telemetry import Telemetry, default_endpoint, make_config
-from autopilot.transport import EndpointError, MavlinkLink, open_endpoint
+from autopilot.wire import ports
+from autopilot.wire.signing import Signing, SigningError, load_key
+from autopilot.wire.zenoh_keys import default_endpoint
 from vehicle_sim.disturbances import DisturbanceError, StateNoise, Wind
 from vehicle_sim.link_faults import FaultyChannel, LinkFaultError, LinkFaults
 from vehicle_sim.runner import COMPONENT_ID, Runner, RunnerConfig
@@ -75,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     link.add_argument("--failsafe-timeout-s", type=float, default=0.5,
                       help="failsafe after this long without a command (simulated time; wall time in lockstep)")
     model = p.add_argument_group("model")
-    model.add_argument("--params", metavar="FILE", help="TOML file whose [vehicle] table is the truth (default: paper values)")
+    model.add_argument("--params", metavar="FILE",
+                       help="TOML file whose [vehicle] table is the truth (default: paper values)")
     model.add_argument("--step-s", type=float, default=DEFAULT_STEP_S, help="RK4 integration step (s)")
     model.add_argument("--thruster-tau-s", type=float, default=0.0,
                        help="first-order thruster lag time constant (s); 0 = no lag")
@@ -100,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--delay-up-ms", type=float, default=0.0, help="added delay, autopilot -> simulator (ms)")
     dist.add_argument("--delay-down-ms", type=float, default=0.0, help="added delay, simulator -> autopilot (ms)")
     out = p.add_argument_group("output")
-    out.add_argument("--log", metavar="PATH", help="trajectory log: CSV, one row per emitted state unit (default: none)")
+    out.add_argument("--log", metavar="PATH",
+                     help="trajectory log: CSV, one row per emitted state unit (default: none)")
     out.add_argument("--no-zenoh", action="store_true", help="do not publish the truth on Zenoh (default: publish)")
     out.add_argument("--zenoh-connect", metavar="ENDPOINT", default=None,
                      help="Zenoh endpoint to connect to (default: tcp/127.0.0.1:7447+I)")
@@ -145,7 +148,8 @@ def _run(args: argparse.Namespace) -> int:
         failsafe_timeout_s=args.failsafe_timeout_s, resend_interval_s=args.resend_interval_s,
         truth_period_s=1.0 / args.truth_rate_hz, duration_s=args.duration,
     )
-    gust_rng, noise_rng, up_rng, down_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(args.seed).spawn(4))
+    gust_rng, noise_rng, up_rng, down_rng = (np.random.default_rng(s)
+                                             for s in np.random.SeedSequence(args.seed).spawn(4))
     sim = Simulator(truth, (args.start[0], args.start[1], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), gust_rng,
                     step_s=args.step_s, thruster_tau_s=args.thruster_tau_s,
                     wind=Wind(tuple(args.wind_n), args.gust_std_n, args.gust_tau_s))  # type: ignore[arg-type]

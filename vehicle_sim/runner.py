@@ -7,7 +7,7 @@ Link
     :data:`COMPONENT_ID` (200, ``MAV_COMP_ID_IMU``: the simulator stands in for the
     vehicle's sensors):
 
-    * state units (``autopilot.sim_protocol``: ODOMETRY + DEBUG_VECT ``LOAD`` with one
+    * state units (``autopilot.wire.sim_link``: ODOMETRY + DEBUG_VECT ``LOAD`` with one
       ``time_usec`` = simulated microseconds since this simulator started; strictly
       increasing, never reused; a resent unit repeats its ``time_usec``);
     * HEARTBEAT at start and at 1 Hz of wall time: ``MAV_TYPE_GENERIC``,
@@ -20,7 +20,7 @@ Link
     command answered to its taking effect; "none" before the first command and while the
     failsafe flies), so the autopilot can compensate the loop delay it cannot see (link
     latency both ways). With ``--signing-key`` the link signs every frame and drops any
-    not signed with the key (:mod:`autopilot.signing`).
+    not signed with the key (:mod:`autopilot.wire.signing`).
 
 Real-time mode (default)
     State unit k is released at wall time ``t0 + k / rate`` (absolute schedule, no drift)
@@ -76,13 +76,15 @@ from __future__ import annotations
 import math
 import select
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Callable, Mapping, Protocol
+from typing import Protocol
 
 import numpy as np
 
-from autopilot.sim_protocol import LOCKSTEP_FLAG, decode_actuator, encode_state, mavlink2
-from autopilot.transport import Received
+from autopilot.links.transport import Received
+from autopilot.wire.mavlink import mavlink2
+from autopilot.wire.sim_link import LOCKSTEP_FLAG, decode_actuator, encode_state
 from vehicle_sim.disturbances import StateNoise
 from vehicle_sim.failsafe import CommandWatchdog
 from vehicle_sim.link_faults import FaultyChannel, LinkFaults

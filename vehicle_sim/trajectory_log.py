@@ -39,7 +39,7 @@ class TrajectoryLog:
     def close(self) -> None:
         self._fh.close()
 
-    def __enter__(self) -> "TrajectoryLog":
+    def __enter__(self) -> TrajectoryLog:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -31,15 +31,12 @@ given and never raise on hostile content (they return ``None`` and a reason).
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
-
-from autopilot import frames  # noqa: E402
+from autopilot.wire import frames
+from autopilot.wire.mavlink import mavlink2
 
 __all__ = [
     "LOAD_VECT_NAME",
@@ -50,8 +47,6 @@ __all__ = [
     "decode_actuator",
     "encode_actuator",
     "encode_state",
-    "mavlink2",
-    "new_mav",
 ]
 
 LOAD_VECT_NAME = "LOAD"
@@ -66,13 +61,6 @@ PLAUSIBLE_POSITION_M = 1e3
 PLAUSIBLE_SPEED_M_S = 100.0
 PLAUSIBLE_RATE_RAD_S = 100.0
 PLAUSIBLE_LOAD_ANGLE_RAD = 1e3  # theta is not wrapped: the load may have swung round
-
-
-def new_mav(system_id: int, component_id: int) -> mavlink2.MAVLink:
-    """A MAVLink 2 encoder/parser with no file attached (the caller owns the socket)."""
-    mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-    mav.robust_parsing = True  # skip garbage instead of raising
-    return mav
 
 
 @dataclass(frozen=True)

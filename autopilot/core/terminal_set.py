@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from autopilot.model import ConstraintSet, DiscreteModel
+from autopilot.core.model import ConstraintSet, DiscreteModel
 from autopilot.params import ControllerConfig
 
 __all__ = ["TerminalSet", "terminal_set"]

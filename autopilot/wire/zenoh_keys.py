@@ -1,4 +1,4 @@
-"""Zenoh telemetry shared by the three programs: key expressions, session set-up, JSON puts.
+"""Zenoh key expressions and payload encoding shared by the three programs (no session here).
 
 Key expressions live under ``tethered/<system_id>/``:
 
@@ -29,21 +29,12 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
-import zenoh
 
-__all__ = [
-    "KEY_PREFIX",
-    "ZENOH_BASE_PORT",
-    "Telemetry",
-    "default_endpoint",
-    "key",
-    "make_config",
-    "to_json",
-]
+__all__ = ["KEY_PREFIX", "ZENOH_BASE_PORT", "default_endpoint", "key", "to_json"]
 
 KEY_PREFIX = "tethered"
 ZENOH_BASE_PORT = 7447
@@ -57,31 +48,6 @@ def key(system_id: int, topic: str) -> str:
 def default_endpoint(instance: int = 0) -> str:
     """The autopilot's loopback Zenoh endpoint for vehicle instance ``instance``."""
     return f"tcp/127.0.0.1:{ZENOH_BASE_PORT + instance}"
-
-
-def make_config(
-    *,
-    listen: Sequence[str] = ("tcp/127.0.0.1:0",),
-    connect: Sequence[str] = (),
-    config_file: str | Path | None = None,
-    mode: str = "peer",
-) -> zenoh.Config:
-    """A session config: from ``config_file`` when given, else loopback-only defaults.
-
-    ``mode`` is ``"router"`` for the autopilot's hub session, ``"peer"`` for the others.
-    """
-    if config_file is not None:
-        try:
-            return zenoh.Config.from_file(str(config_file))
-        except Exception as exc:  # zenoh raises its own ZError; re-raise as ValueError
-            reason = str(exc).split(" at /", 1)[0]  # drop the Rust source location
-            raise ValueError(f"cannot load Zenoh config {config_file}: {reason}") from exc
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
 
 
 def _clean(value: Any) -> Any:
@@ -104,41 +70,3 @@ def _clean(value: Any) -> Any:
 def to_json(payload: Mapping[str, Any]) -> str:
     """Strict JSON (no NaN) of a payload that may hold numpy arrays."""
     return json.dumps(_clean(payload), allow_nan=False, separators=(",", ":"))
-
-
-class Telemetry:
-    """One Zenoh session of one program: JSON publishers per topic plus a liveliness token.
-
-    Use as a context manager; :meth:`publish` never raises on a Zenoh fault (telemetry
-    must not stop a flight), it counts the failure in :attr:`errors` instead.
-    """
-
-    def __init__(self, config: zenoh.Config, system_id: int, program: str) -> None:
-        self.system_id = system_id
-        self.session = zenoh.open(config)
-        self._publishers: dict[str, Any] = {}
-        self._token = self.session.liveliness().declare_token(key(system_id, f"alive/{program}"))
-        self.errors = 0
-
-    def publish(self, topic: str, payload: Mapping[str, Any]) -> None:
-        try:
-            pub = self._publishers.get(topic)
-            if pub is None:
-                pub = self._publishers[topic] = self.session.declare_publisher(key(self.system_id, topic))
-            pub.put(to_json(payload))
-        except Exception:  # noqa: BLE001 - any Zenoh or encoding fault is counted, not raised
-            self.errors += 1
-
-    def close(self) -> None:
-        try:
-            self._token.undeclare()
-            for pub in self._publishers.values():
-                pub.undeclare()
-        finally:
-            self.session.close()
-
-    def __enter__(self) -> "Telemetry":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

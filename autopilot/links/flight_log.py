@@ -29,13 +29,14 @@ import dataclasses
 import json
 import struct
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any, Callable
+from typing import IO, Any
 
 import numpy as np
 
 from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.telemetry import to_json
+from autopilot.wire.zenoh_keys import to_json
 
 __all__ = ["FlightLog", "FlightLogError", "TlogWriter", "read_flight_log"]
 

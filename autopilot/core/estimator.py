@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from autopilot.model import N_STATES, DiscreteModel
+from autopilot.core.model import N_STATES, DiscreteModel
 
 __all__ = ["DisturbanceEstimator"]
 

@@ -11,7 +11,7 @@ Vocabulary (as ArduPilot's scheduler uses it):
   slip (``misses = overruns + periods_lost``).
 * **state age** is how old the state used by the cycle was at its release (since it
   arrived); **loop delay** is the whole measurement-to-actuation delay the cycle
-  compensated (see :mod:`autopilot.delay`).
+  compensated (see :mod:`autopilot.core.delay`).
 
 All times in the report are milliseconds; the monitor itself holds seconds. It is a pure
 accumulator: the loop measures, :meth:`TimingMonitor.record` files a cycle,
@@ -48,9 +48,9 @@ class CycleRecord:
     response_s: float
     iterations: int
     solver_status: str
-    source: str  # which path produced the input (see autopilot.controller)
+    source: str  # which path produced the input (see autopilot.core.controller)
     fallback: str | None  # None when the optimal solution was applied
-    loop_delay_s: float = 0.0  # measurement-to-actuation delay compensated (autopilot.delay)
+    loop_delay_s: float = 0.0  # measurement-to-actuation delay compensated (autopilot.core.delay)
 
 
 class TimingMonitor:

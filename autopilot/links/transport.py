@@ -21,8 +21,8 @@ socket is connected to the destination, so the kernel drops datagrams from any o
 address (and the link drops any that slip through, ``foreign_source``), and an ICMP "port
 unreachable" answering a send is seen: :attr:`MavlinkLink.peer_gone` counts such signs
 that the peer is gone (over TCP: a refused, reset or closed connection). With a
-:class:`~autopilot.signing.Signing` every frame sent is signed and every frame received
-must be (see :mod:`autopilot.signing`).
+:class:`~autopilot.wire.signing.Signing` every frame sent is signed and every frame received
+must be (see :mod:`autopilot.wire.signing`).
 
 Nothing received ever raises; what is dropped is counted in :attr:`MavlinkLink.rejected`
 by reason: ``foreign_source``, ``truncated``, ``parse_error``, ``bad_prefix`` (bytes
@@ -39,11 +39,13 @@ import errno
 import socket
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Protocol
 
-from autopilot.signing import Signing
-from autopilot.sim_protocol import mavlink2, new_mav
+from autopilot.wire.datagram import split_datagram
+from autopilot.wire.mavlink import mavlink2, new_mav
+from autopilot.wire.signing import Signing
 
 __all__ = ["Endpoint", "EndpointError", "MavlinkLink", "Received", "open_endpoint", "parse_endpoint"]
 
@@ -52,41 +54,6 @@ _MAX_DATAGRAM = 65535
 _MAX_PEERS = 64
 _BAD_DATA_REASONS = (("Bad prefix", "bad_prefix"), ("invalid MAVLink message length", "bad_length"),
                      ("invalid MAVLink CRC", "bad_crc"), ("invalid incompat_flags", "bad_flags"))
-_V1_MAGIC, _V2_MAGIC = 0xFE, 0xFD
-_V1_OVERHEAD = 8  # magic, len, seq, sysid, compid, msgid; CRC
-_V2_OVERHEAD = 12  # magic, len, incompat, compat, seq, sysid, compid, 3-byte msgid; CRC
-_V2_SIGNATURE = 13
-_V2_SIGNED = 0x01
-
-
-def split_datagram(data: bytes) -> tuple[list[bytes], str | None]:
-    """The whole MAVLink frames one datagram holds, by their headers (no CRC check here).
-
-    Returns the frames and why the rest was dropped: ``None`` when the frames fill the
-    datagram exactly, ``"bad_prefix"`` when a byte that should start a frame does not, and
-    ``"truncated"`` when the last frame runs past the end.
-    """
-    frames: list[bytes] = []
-    i, end = 0, len(data)
-    while i < end:
-        magic = data[i]
-        if magic == _V2_MAGIC:
-            if end - i < 3:
-                return frames, "truncated"
-            size = _V2_OVERHEAD + data[i + 1] + (_V2_SIGNATURE if data[i + 2] & _V2_SIGNED else 0)
-        elif magic == _V1_MAGIC:
-            if end - i < 2:
-                return frames, "truncated"
-            size = _V1_OVERHEAD + data[i + 1]
-        else:
-            return frames, "bad_prefix"
-        if i + size > end:
-            return frames, "truncated"
-        frames.append(data[i:i + size])
-        i += size
-    return frames, None
-
-
 class EndpointError(ValueError):
     """A connection string is malformed or its socket cannot be opened."""
 

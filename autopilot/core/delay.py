@@ -28,7 +28,7 @@ from collections import deque
 
 import numpy as np
 
-from autopilot.model import DiscreteModel, LinearModel, discretise
+from autopilot.core.model import DiscreteModel, LinearModel, discretise
 
 __all__ = ["DelayCompensator"]
 

@@ -20,7 +20,7 @@ def _ms(value: float | None) -> str:
 
 
 def render_report(rep: dict[str, Any]) -> Group:
-    """Tables for a report produced by :meth:`autopilot.deadline.TimingMonitor.report`."""
+    """Tables for a report produced by :meth:`autopilot.loop.deadline.TimingMonitor.report`."""
     head = Table(title=f"Timing report ({rep.get('mode', '?')}, vehicle {rep.get('system_id', '?')})",
                  show_header=False, box=None)
     head.add_column(style="bold")

@@ -22,8 +22,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from autopilot import frames
-from autopilot.sim_protocol import mavlink2
+from autopilot.wire import frames
+from autopilot.wire.mavlink import mavlink2
 
 __all__ = ["Refusal", "SetpointRequest", "decode_setpoint"]
 

@@ -21,13 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from autopilot.params import ControllerConfig, VehicleParams
+from autopilot.params import STATE_NAMES, ControllerConfig, VehicleParams
 
 __all__ = [
     "N_INPUTS",
     "N_OUTPUTS",
     "N_STATES",
-    "STATE_NAMES",
     "ConstraintSet",
     "DiscreteModel",
     "LinearModel",
@@ -39,7 +38,6 @@ __all__ = [
 N_STATES = 8
 N_INPUTS = 2
 N_OUTPUTS = 2
-STATE_NAMES = ("x", "y", "psi", "theta", "vx", "vy", "psi_dot", "theta_dot")
 _STATE_UNITS = ("m", "m", "rad", "rad", "m/s", "m/s", "rad/s", "rad/s")
 
 

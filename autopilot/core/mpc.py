@@ -108,18 +108,19 @@ collector changes nothing), which is nearer what a loop that shares its core see
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import clarabel
 import daqp
 import numpy as np
 import scipy.sparse as sp
 
-from autopilot.model import N_INPUTS, N_STATES, ConstraintSet, DiscreteModel
+from autopilot.core.model import N_INPUTS, N_STATES, ConstraintSet, DiscreteModel
+from autopilot.core.targets import Target
+from autopilot.core.terminal_set import TerminalSet
 from autopilot.params import ControllerConfig
-from autopilot.targets import Target
-from autopilot.terminal_set import TerminalSet
 
 __all__ = [
     "BOTH_RELAXED_STATUS",

@@ -12,7 +12,7 @@ Fallbacks, in order, when the MPC gives no verified solution: the next input of 
 previous plan (shifted one period per cycle), else the LQR law ``u_ref - K (x - x_ref)``
 saturated at the input limit; their published state plans are the linear model's
 prediction from the measured state under the input plan. The output is always finite and
-within the limits. A :class:`~autopilot.fault_injection.FaultPlan` (tests only, none by
+within the limits. A :class:`~autopilot.core.fault_injection.FaultPlan` (tests only, none by
 default) makes the MPC solve of its cycles fail with status ``"injected_fault"``.
 """
 
@@ -20,20 +20,20 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from enum import Enum
-from typing import Callable
+from enum import StrEnum
 
 import numpy as np
 
+from autopilot.core.estimator import DisturbanceEstimator
+from autopilot.core.fault_injection import FaultPlan
+from autopilot.core.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
+from autopilot.core.mpc import MpcSolution, MpcSolver
+from autopilot.core.targets import Target, TargetSelector
+from autopilot.core.terminal_set import TerminalSet, terminal_set
 from autopilot.errors import ControllerError
-from autopilot.estimator import DisturbanceEstimator
-from autopilot.fault_injection import FaultPlan
-from autopilot.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
-from autopilot.mpc import MpcSolution, MpcSolver
 from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.targets import Target, TargetSelector
-from autopilot.terminal_set import TerminalSet, terminal_set
 
 __all__ = ["INJECTED_FAULT_STATUS", "Controller", "ControllerError", "Source", "StepResult",
            "TargetDecision"]
@@ -41,7 +41,7 @@ __all__ = ["INJECTED_FAULT_STATUS", "Controller", "ControllerError", "Source", "
 INJECTED_FAULT_STATUS = "injected_fault"
 
 
-class Source(str, Enum):
+class Source(StrEnum):
     """Which path produced the applied input."""
 
     LQR_UNCONSTRAINED = "lqr_unconstrained"
@@ -240,7 +240,7 @@ class Controller:
         solution = self._checker.solve(x, self._target, self._gamma)
         return solution.usable and solution.relaxed is None
 
-    def reconfigure(self, config: ControllerConfig) -> "Controller":
+    def reconfigure(self, config: ControllerConfig) -> Controller:
         """A new controller with ``config``, keeping the reference, ``d_hat`` and plan where they fit.
 
         Raises :class:`ControllerError` when the active reference is not admissible under

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from autopilot.core.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel
 from autopilot.errors import ModelStructureError
-from autopilot.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel
 
 __all__ = ["Target", "TargetSelector", "TargetSolution"]
 

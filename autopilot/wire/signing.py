@@ -26,10 +26,10 @@ import hashlib
 import hmac
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
-from autopilot.sim_protocol import mavlink2
+from autopilot.wire.mavlink import mavlink2
 
 __all__ = ["KEY_BYTES", "STALE_WINDOW_S", "Signing", "SigningError", "load_key", "mavlink_timestamp"]
 

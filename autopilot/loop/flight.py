@@ -13,11 +13,11 @@ lockstep runs stay deterministic.
 Each cycle uses the newest state unit and hands the solver only the time left before the
 deadline. A cycle over the deadline is an overrun; a cycle that ends after the next
 release is a slip, and the lost releases are skipped, not run late (see
-:mod:`autopilot.deadline`).
+:mod:`autopilot.loop.deadline`).
 
 Loop delay. In real time the state handed to the controller is the measured one predicted
 to the instant its command will act, through the commands still in flight
-(:mod:`autopilot.delay`, from the actuation latency the simulator reports), and every
+(:mod:`autopilot.core.delay`, from the actuation latency the simulator reports), and every
 command is sent a second time ``_REPEAT_AFTER_S`` later, so a lost command acts a few
 milliseconds late rather than a period late. Lockstep has no loop delay.
 
@@ -47,25 +47,27 @@ import math
 import select
 import sys
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
 
-from autopilot import frames, param_table
-from autopilot.controller import Controller, StepResult
-from autopilot.deadline import CycleRecord, TimingMonitor
-from autopilot.delay import DelayCompensator
-from autopilot.fault_injection import FaultPlan
-from autopilot.flight_log import FlightLog
-from autopilot.ground_link import GroundLink
-from autopilot.model import linearise
-from autopilot.modes import FlightMode
+from autopilot.core.controller import Controller, StepResult
+from autopilot.core.delay import DelayCompensator
+from autopilot.core.fault_injection import FaultPlan
+from autopilot.core.model import linearise
+from autopilot.links.flight_log import FlightLog
+from autopilot.links.telemetry import Telemetry
+from autopilot.links.transport import MavlinkLink, open_endpoint
+from autopilot.loop.deadline import CycleRecord, TimingMonitor
+from autopilot.loop.ground_link import GroundLink
 from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.signing import Signing
-from autopilot.sim_protocol import StateAssembler, StateUnit, encode_actuator, mavlink2
-from autopilot.telemetry import Telemetry
-from autopilot.transport import MavlinkLink, open_endpoint
+from autopilot.wire import frames, param_table
+from autopilot.wire.mavlink import mavlink2
+from autopilot.wire.modes import FlightMode
+from autopilot.wire.signing import Signing
+from autopilot.wire.sim_link import StateAssembler, StateUnit, encode_actuator
 
 __all__ = ["FlightLoop", "FlightOptions"]
 
@@ -413,7 +415,8 @@ class FlightLoop:
             return
         if self.monitor.record(rec):  # an overrun
             self.event(M.MAV_SEVERITY_WARNING,
-                       f"deadline miss: response {rec.response_s * 1e3:.1f} ms > {self.monitor.deadline_s * 1e3:.0f} ms",
+                       f"deadline miss: response {rec.response_s * 1e3:.1f} ms > "
+                       f"{self.monitor.deadline_s * 1e3:.0f} ms",
                        key="deadline")
         self._load_fraction = rec.compute_s / self.period_s
         if self.telemetry is not None:
@@ -432,7 +435,8 @@ class FlightLoop:
             "estimator_ms": rec.estimator_s * 1e3, "ots_ms": rec.ots_s * 1e3, "mpc_ms": rec.mpc_s * 1e3,
             "compute_ms": rec.compute_s * 1e3, "response_ms": rec.response_s * 1e3,
             "loop_delay_ms": rec.loop_delay_s * 1e3, "deadline_ms": self.monitor.deadline_s * 1e3,
-            "source": rec.source, "fallback": rec.fallback, "status": rec.solver_status, "mode": self.mode.value, "stale": self._stale})
+            "source": rec.source, "fallback": rec.fallback, "status": rec.solver_status, "mode": self.mode.value,
+            "stale": self._stale})
 
     # ---- telemetry ----------------------------------------------------------------------
     def _publish_target(self) -> None:

@@ -7,26 +7,28 @@ home point), POSITION_TARGET_LOCAL_NED, DEBUG_VECT ``LOAD`` (theta, theta_dot) a
 NAMED_VALUE_FLOAT controller health (``SOLVE_MS``, ``MISSES``, ``FALLBACKS``, ``GAMMA``,
 ``DHAT_X``, ``DHAT_Y``) at 1 Hz; STATUSTEXT for events.
 
-Accepted: SET_POSITION_TARGET_LOCAL_NED (see :mod:`autopilot.setpoints`), COMMAND_LONG and
+Accepted: SET_POSITION_TARGET_LOCAL_NED (see :mod:`autopilot.wire.setpoints`), COMMAND_LONG and
 COMMAND_INT (a truthful COMMAND_ACK for each, DENIED for bad parameters, UNSUPPORTED for
 commands this autopilot lacks), PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET (see
-:mod:`autopilot.param_table`). Messages addressed to another system or component are ignored
+:mod:`autopilot.wire.param_table`). Messages addressed to another system or component are ignored
 and counted.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 
-from autopilot import frames, modes, param_table, statustext
-from autopilot.modes import FlightMode
-from autopilot.setpoints import Refusal, decode_setpoint
-from autopilot.sim_protocol import LOAD_VECT_NAME, mavlink2
-from autopilot.transport import Address, MavlinkLink, Received
+from autopilot.links.transport import Address, MavlinkLink, Received
+from autopilot.wire import frames, modes, param_table, statustext
+from autopilot.wire.mavlink import mavlink2
+from autopilot.wire.modes import FlightMode
+from autopilot.wire.setpoints import Refusal, decode_setpoint
+from autopilot.wire.sim_link import LOAD_VECT_NAME
 
 __all__ = ["GroundLink", "Vehicle"]
 
@@ -63,7 +65,7 @@ class Vehicle(Protocol):
     def reference_m(self) -> tuple[float, float] | None: ...
     def health(self) -> dict[str, float]: ...
     def load_fraction(self) -> float: ...
-    def params(self) -> "param_table.ControllerConfig": ...
+    def params(self) -> param_table.ControllerConfig: ...
     def request_mode(self, mode: FlightMode) -> str | None: ...
     def offer_setpoint(self, reference_m: tuple[float, float], now_s: float) -> None: ...
     def refuse_setpoint(self, reason: str, now_s: float) -> None: ...

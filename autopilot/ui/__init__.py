@@ -1,0 +1,2 @@
+"""The command-line edge shared by the three programs: help formatter, error printing, the report view.
+"""
