@@ -11,20 +11,22 @@ import json
 import os
 import signal
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from autopilot.core.fault_injection import TEST_HOOKS_ENV, parse_fault_spec, require_test_hooks
 from autopilot.links.flight_log import FlightLog, TlogWriter
 from autopilot.links.telemetry import Telemetry, make_config
-from autopilot.links.transport import EndpointError
+from autopilot.links.transport import EndpointError, MavlinkLink, open_endpoint
 from autopilot.loop.flight import FlightLoop, FlightOptions
 from autopilot.params import ControllerConfig, ParameterError, VehicleParams, load_toml
 from autopilot.ui.cli_edge import HelpFormatter
 from autopilot.ui.report_view import print_report
 from autopilot.wire import ports
 from autopilot.wire.frames import Home
-from autopilot.wire.signing import load_key
+from autopilot.wire.signing import Signing, load_key
 from autopilot.wire.zenoh_keys import default_endpoint
 
 __all__ = ["main"]
@@ -80,7 +82,17 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _options(args: argparse.Namespace) -> tuple[FlightOptions, VehicleParams, ControllerConfig]:
+@dataclass(frozen=True)
+class _Links:
+    """Where the loop's links go (pymavlink connection strings) and their signing keys."""
+
+    sim_endpoint: str
+    gcs_endpoints: tuple[str, ...]
+    gcs_signing_key: bytes | None  # MAVLink 2 signing on every ground-station link
+    sim_signing_key: bytes | None  # MAVLink 2 signing on the simulator link
+
+
+def _options(args: argparse.Namespace) -> tuple[FlightOptions, _Links, VehicleParams, ControllerConfig]:
     model, config = load_toml(args.params) if args.params else (VehicleParams(), ControllerConfig())
     if args.deadline_ms is not None:
         config = config.with_changes(deadline_s=args.deadline_ms * 1e-3)
@@ -98,13 +110,32 @@ def _options(args: argparse.Namespace) -> tuple[FlightOptions, VehicleParams, Co
     gcs = tuple(args.gcs) if args.gcs else (ports.gcs_server(args.instance), ports.qgc(args.instance),
                                             ports.offboard_api(args.instance))
     options = FlightOptions(
-        sim_endpoint=args.sim or ports.sim_autopilot_side(args.instance), gcs_endpoints=gcs,
         system_id=system_id, lockstep=args.lockstep, stale_periods=args.stale_periods,
         offboard_timeout_s=args.offboard_timeout_s, duration_s=args.duration,
-        home=Home(*args.home) if args.home else Home(),
-        gcs_signing_key=load_key(args.signing_key) if args.signing_key else None,
-        sim_signing_key=load_key(args.sim_signing_key) if args.sim_signing_key else None)
-    return options, model, config
+        home=Home(*args.home) if args.home else Home())
+    links = _Links(sim_endpoint=args.sim or ports.sim_autopilot_side(args.instance), gcs_endpoints=gcs,
+                   gcs_signing_key=load_key(args.signing_key) if args.signing_key else None,
+                   sim_signing_key=load_key(args.sim_signing_key) if args.sim_signing_key else None)
+    return options, links, model, config
+
+
+def _open_links(links: _Links, options: FlightOptions,
+                recorder: Callable[[bytes], None] | None) -> tuple[MavlinkLink, list[MavlinkLink]]:
+    """The simulator link and the ground-station links; every one opened, or none (EndpointError)."""
+    opened: list[MavlinkLink] = []
+    sim_key, gcs_key = links.sim_signing_key, links.gcs_signing_key
+    try:
+        opened.append(MavlinkLink(open_endpoint(links.sim_endpoint), options.system_id, options.component_id,
+                                  signing=Signing(sim_key) if sim_key is not None else None))
+        for i, endpoint in enumerate(links.gcs_endpoints):
+            opened.append(MavlinkLink(open_endpoint(endpoint), options.system_id, options.component_id,
+                                      recorder=recorder,
+                                      signing=Signing(gcs_key, link_id=i + 1) if gcs_key is not None else None))
+    except BaseException:
+        for link in opened:
+            link.close()
+        raise
+    return opened[0], opened[1:]
 
 
 def _realtime_priority(priority: int) -> None:
@@ -141,7 +172,7 @@ def _main(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
     telemetry = flight_log = tlog = None
     try:
-        options, model, config = _options(args)
+        options, links, model, config = _options(args)
         if args.rt_priority is not None:
             _realtime_priority(args.rt_priority)
         fault_plan = None
@@ -151,8 +182,9 @@ def _main(argv: list[str] | None) -> int:
         flight_log = FlightLog(args.flight_log, model, config) if args.flight_log else None
         tlog = TlogWriter(args.tlog) if args.tlog else None
         telemetry = _telemetry(args, options.system_id)
-        loop = FlightLoop(options, model, config, telemetry=telemetry, flight_log=flight_log, gcs_recorder=tlog,
-                          fault_plan=fault_plan)
+        sim_link, gcs_links = _open_links(links, options, tlog)
+        loop = FlightLoop(options, model, config, sim_link=sim_link, gcs_links=gcs_links, telemetry=telemetry,
+                          flight_log=flight_log, fault_plan=fault_plan)
     except (ParameterError, EndpointError, ValueError, OSError) as exc:
         for resource in (telemetry, flight_log, tlog):
             if resource is not None:
@@ -168,9 +200,9 @@ def _main(argv: list[str] | None) -> int:
     signal.signal(signal.SIGINT, _request_stop)
     signal.signal(signal.SIGTERM, _request_stop)
     sims = "lockstep" if options.lockstep else "real time"
-    print(f"autopilot[{options.system_id}]: {sims}, sim {options.sim_endpoint}, "
-          f"gcs {', '.join(options.gcs_endpoints)}; signing: gcs {'on' if options.gcs_signing_key else 'off'}, "
-          f"sim {'on' if options.sim_signing_key else 'off'}", file=sys.stderr, flush=True)
+    print(f"autopilot[{options.system_id}]: {sims}, sim {links.sim_endpoint}, "
+          f"gcs {', '.join(links.gcs_endpoints)}; signing: gcs {'on' if links.gcs_signing_key else 'off'}, "
+          f"sim {'on' if links.sim_signing_key else 'off'}", file=sys.stderr, flush=True)
     try:
         report = loop.run(lambda: stop["requested"])
     finally:

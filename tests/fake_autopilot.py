@@ -1,15 +1,14 @@
-"""A scripted autopilot for the gcs tests: the real ground link in front of a kinematic vehicle.
+"""A scripted autopilot for the gcs tests: the real ground link and mode machine, a kinematic vehicle.
 
 :class:`autopilot.loop.ground_link.GroundLink` (the real streams, commands, ACKs, STATUSTEXTs and
-parameter protocol) serves a ``udpin`` loopback port; behind it :class:`FakeVehicle` follows
-the autopilot's offboard rules (OFFBOARD only with a setpoint in the last 0.5 s that is
-accepted; |x| or |y| > 10 m refused with a "target refused" STATUSTEXT; HOLD when the stream
-stops) and moves toward its reference at most ``speed_m_s``, in wall time, in a thread.
+parameter protocol) serves a ``udpin`` loopback port; behind it :class:`FakeVehicle` runs the
+autopilot's own OFFBOARD/HOLD rules (:class:`autopilot.loop.mode_machine.ModeMachine`), refuses
+targets with |x| or |y| > 10 m (a "target refused" STATUSTEXT) in place of the controller, and
+moves toward its reference at most ``speed_m_s``, in wall time, in a thread.
 """
 
 from __future__ import annotations
 
-import math
 import select
 import socket
 import threading
@@ -20,6 +19,7 @@ import numpy as np
 
 from autopilot.links.transport import MavlinkLink, open_endpoint
 from autopilot.loop.ground_link import GroundLink
+from autopilot.loop.mode_machine import ModeMachine
 from autopilot.params import ControllerConfig
 from autopilot.wire import frames, param_table
 from autopilot.wire.mavlink import mavlink2
@@ -44,7 +44,6 @@ class FakeVehicle:
     component_id: int = 1
     speed_m_s: float = 5.0
     gain_per_s: float = 4.0
-    mode: FlightMode = FlightMode.HOLD
     boot_s: float = field(default_factory=time.monotonic)
     position_m: list[float] = field(default_factory=lambda: [0.0, 0.0])
     velocity_m_s: list[float] = field(default_factory=lambda: [0.0, 0.0])
@@ -55,8 +54,14 @@ class FakeVehicle:
     mode_changes: list[FlightMode] = field(default_factory=list)
     entered: dict[FlightMode, threading.Event] = field(
         default_factory=lambda: {mode: threading.Event() for mode in FlightMode})  # set on entering a mode
-    _setpoint: tuple[float, float] | None = None
-    _setpoint_s: float = -math.inf
+    modes: ModeMachine = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.modes = ModeMachine(OFFBOARD_TIMEOUT_S, self._apply, self.event)
+
+    @property
+    def mode(self) -> FlightMode:
+        return self.modes.mode
 
     def state(self) -> np.ndarray:
         x, y = self.position_m
@@ -75,44 +80,33 @@ class FakeVehicle:
     def params(self) -> ControllerConfig:
         return self.config
 
-    def _check(self, ref: tuple[float, float]) -> str | None:
-        for name, value in zip("xy", ref, strict=False):
+    def _apply(self, ref: tuple[float, float]) -> str | None:
+        """The controller's part: |x|, |y| <= 10 m, else refused with a reason."""
+        for name, value in zip("xy", ref, strict=True):
             if abs(value) > LIMIT_M:
-                return f"{name} = {value:.1f} m is outside |{name}| <= {LIMIT_M:g} m"
+                reason = f"{name} = {value:.1f} m is outside |{name}| <= {LIMIT_M:g} m"
+                self.event(M.MAV_SEVERITY_WARNING, f"target refused: {reason}")
+                return reason
+        self.reference = ref
         return None
 
-    def _set_mode(self, mode: FlightMode) -> None:
-        if mode is not self.mode:
-            self.mode = mode
-            self.mode_changes.append(mode)
-            self.entered[mode].set()
+    def _note_mode(self, before: FlightMode) -> None:
+        if self.mode is not before:
+            self.mode_changes.append(self.mode)
+            self.entered[self.mode].set()
 
     def request_mode(self, mode: FlightMode) -> str | None:
-        if mode is FlightMode.HOLD:
-            self.reference = (self.position_m[0], self.position_m[1])
-            self._set_mode(FlightMode.HOLD)
-            return None
-        if self._setpoint is None or time.monotonic() - self._setpoint_s > OFFBOARD_TIMEOUT_S:
-            return "offboard refused: stream setpoints first"
-        reason = self._check(self._setpoint)
-        if reason is not None:
-            self.event(M.MAV_SEVERITY_WARNING, f"target refused: {reason}")
-            return f"offboard refused: {reason}"
-        self.reference = self._setpoint
-        self._set_mode(FlightMode.OFFBOARD)
-        return None
+        before = self.mode
+        reason = self.modes.request(mode, time.monotonic(), (self.position_m[0], self.position_m[1]))
+        self._note_mode(before)
+        return reason
 
     def offer_setpoint(self, reference_m: tuple[float, float], now_s: float) -> None:
-        self._setpoint, self._setpoint_s = reference_m, now_s
-        if self.mode is FlightMode.OFFBOARD:
-            reason = self._check(reference_m)
-            if reason is None:
-                self.reference = reference_m
-            else:
-                self.event(M.MAV_SEVERITY_WARNING, f"target refused: {reason}")
+        self.modes.offer_setpoint(reference_m, now_s)
 
     def refuse_setpoint(self, reason: str, now_s: float) -> None:
-        self.event(M.MAV_SEVERITY_WARNING, f"setpoint refused: {reason}")
+        del now_s
+        self.modes.refuse_setpoint(reason)
 
     def set_param(self, name: str, value: float) -> str | None:
         try:
@@ -127,9 +121,10 @@ class FakeVehicle:
             self.ground.statustext(severity, text)
 
     def advance(self, dt_s: float, now_s: float) -> None:
-        """Move toward the reference for ``dt_s``; drop to HOLD when the setpoint stream stops."""
-        if self.mode is FlightMode.OFFBOARD and now_s - self._setpoint_s > OFFBOARD_TIMEOUT_S:
-            self._set_mode(FlightMode.HOLD)
+        """Move toward the reference for ``dt_s``; the mode machine drops to HOLD when the stream stops."""
+        before = self.mode
+        self.modes.tick(now_s)
+        self._note_mode(before)
         for i in range(2):
             error = self.reference[i] - self.position_m[i]
             v = max(-self.speed_m_s, min(self.speed_m_s, self.gain_per_s * error))

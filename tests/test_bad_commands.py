@@ -129,6 +129,7 @@ def test_bad_setpoints_commands_and_params_are_refused_and_change_nothing(tmp_pa
         ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh")
         st = Station(ports.gcs)
         try:
+            assert st.gs.heartbeat() is not None, ap.stderr()  # the autopilot is up (bounded wait)
             good = _setpoint_msg(st.mav, M.MAV_FRAME_LOCAL_NED, POS, (1.0, 0.0, -2.0), (0, 0, 0))
             assert st.command(M.MAV_CMD_DO_SET_MODE, (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0),
                               tick=lambda: st.gs.send(good)) == M.MAV_RESULT_ACCEPTED, ap.stderr()

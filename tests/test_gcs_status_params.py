@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import pytest
 from fake_autopilot import FakeAutopilot, FakeVehicle
@@ -38,7 +39,9 @@ def test_status_table_and_a_second_instance(capsys: pytest.CaptureFixture[str]) 
 
 
 def test_hold_is_acknowledged() -> None:
-    vehicle = FakeVehicle(mode=FlightMode.OFFBOARD)
+    vehicle = FakeVehicle()
+    vehicle.offer_setpoint((1.0, 1.0), time.monotonic())
+    assert vehicle.request_mode(FlightMode.OFFBOARD) is None
     with FakeAutopilot(vehicle) as fa:
         assert main(["hold", "--link", fa.endpoint]) == ExitCode.OK
         assert fa.commands_seen == [(M.MAV_CMD_DO_SET_MODE, 0)] and vehicle.mode is FlightMode.HOLD

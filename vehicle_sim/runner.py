@@ -219,30 +219,48 @@ class Runner:
     def _elapsed_usec(self, now_s: float) -> int:
         return round((now_s - self._t0) * 1e6)
 
-    def _done(self) -> bool:
-        return self._duration_usec is not None and self.sim.time_usec >= self._duration_usec
-
     # -- the loop ---------------------------------------------------------------------------
 
     def run(self) -> RunStats:
         """Serve the link until stopped or the duration has passed; returns the counters."""
+        self.start()
+        while not self._stopped and not self.done:
+            self._wait(min(max(0.0, self.next_wake_s() - self._clock()), _MAX_WAIT_S))
+            self.wake()
+        return self.finish()
+
+    # The step form, for a caller that drives the loop itself (an in-process closed loop on a
+    # virtual clock): start(), then wake() at next_wake_s() or whenever the link has input.
+
+    def start(self) -> None:
+        """Anchor simulated time at the clock's now and emit the first unit."""
         self._t0 = now = self._clock()
         self._heartbeat(now)
         self._emit(now)
-        while not self._stopped and not self._done():
-            self._wait(min(max(0.0, self._next_wake_s() - self._clock()), _MAX_WAIT_S))
-            now = self._clock()
-            self._pump(now)
-            if self.config.lockstep:
-                self._lockstep_tick(now)
-            else:
-                self._realtime_tick(now)
+
+    @property
+    def done(self) -> bool:
+        """True once the configured duration of simulated time has passed."""
+        return self._duration_usec is not None and self.sim.time_usec >= self._duration_usec
+
+    def wake(self) -> None:
+        """Read the link, then do what is due at the clock's now (emit, apply, re-send, failsafe)."""
+        now = self._clock()
+        self._pump(now)
+        if self.config.lockstep:
+            self._lockstep_tick(now)
+        else:
+            self._realtime_tick(now)
+
+    def finish(self) -> RunStats:
+        """The counters of the run so far."""
         self.stats.sim_time_s = self.sim.time_s
         self.stats.wall_time_s = self._clock() - self._t0
         self.stats.failsafe_engagements = self._watchdog.engagements
         return self.stats
 
-    def _next_wake_s(self) -> float:
+    def next_wake_s(self) -> float:
+        """When the loop next has something due on its clock (input wakes it earlier)."""
         wakes = [self._next_heartbeat_s]
         for channel in (self._up, self._down):
             release = channel.next_release_s()

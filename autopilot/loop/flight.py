@@ -1,19 +1,29 @@
-"""The autopilot process loop: receive, step the controller core, send, measure, publish.
+"""The flight loop: receive, step the controller core, send, then measure, publish and serve.
 
-Schedule. In real time, release k is due at ``t0 + k T`` on the monotonic clock (no drift);
-between releases the loop waits in ``select`` on its sockets, so messages are handled as
+The loop owns no socket and no clock: its links (the simulator link and the ground-station
+links, anything shaped like :class:`autopilot.links.transport.MavlinkLink`), its clock and its
+wait are passed in, as :class:`vehicle_sim.runner.Runner` takes them. The ``autopilot``
+program gives it UDP/TCP links, ``time.monotonic`` and a ``select`` wait; a test or a
+campaign gives it in-memory links (:mod:`autopilot.links.memory`) and a virtual clock, and
+drives it with the step form: :meth:`FlightLoop.start`, then :meth:`FlightLoop.wake` at
+:meth:`FlightLoop.next_wake_s` (or whenever input arrived). :meth:`FlightLoop.run` is that
+same step form around the injected wait.
+
+Schedule (:mod:`autopilot.loop.schedule`). In real time, release k is due at ``t0 + k T`` on
+the loop's clock; between releases the loop waits on its links, so messages are handled as
 they come, at most ``_POLL_LIMIT`` datagrams per link per wake-up (a flood delays a release
-by one such batch, not by the whole backlog). In lockstep (``lockstep=True``) the schedule
-follows *simulated* time: release k happens when a state unit stamped at or after
-``t0 + k T`` arrives, and the command goes
-back at once; compute is still measured in wall time. A state unit received twice (the
-simulator re-sends when its answer was lost) is answered with the same command again, so
-lockstep runs stay deterministic.
+by one such batch, not by the whole backlog). A cycle that ends after the next release is a
+slip: the lost releases are skipped and counted, not run late. In lockstep the schedule
+follows *simulated* time: a cycle is released by the arrival of a state unit stamped at or
+after ``t0 + k T``, and the command goes back at once; compute is still measured by the
+controller's timer. A unit received twice (the simulator re-sends when its answer was lost)
+is answered with the same command again, so lockstep runs stay deterministic.
 
-Each cycle uses the newest state unit and hands the solver only the time left before the
-deadline. A cycle over the deadline is an overrun; a cycle that ends after the next
-release is a slip, and the lost releases are skipped, not run late (see
-:mod:`autopilot.loop.deadline`).
+Command first. Within a cycle nothing stands between the state unit and the actuator command
+but the delay compensation, the estimator, target selection and the MPC (the solver gets
+only the time left before the deadline). Everything else (records, events, telemetry, the
+flight log, ground-station streams, housekeeping) runs after the command has gone, and no
+housekeeping starts within ``_CHORE_GUARD_S`` of a release.
 
 Loop delay. In real time the state handed to the controller is the measured one predicted
 to the instant its command will act, through the commands still in flight
@@ -21,23 +31,17 @@ to the instant its command will act, through the commands still in flight
 command is sent a second time ``_REPEAT_AFTER_S`` later, so a lost command acts a few
 milliseconds late rather than a period late. Lockstep has no loop delay.
 
-Garbage collection. Start-up objects are frozen out of the collector, and automatic
-collection is paused inside a cycle, so a collection triggered by message parsing (a flood
-allocates a lot) runs between cycles, never within the measured compute.
+Garbage collection. :meth:`FlightLoop.start` freezes start-up objects out of the collector,
+and automatic collection is paused inside a cycle, so a collection triggered by message
+parsing runs between cycles, never within the measured compute.
 
-Stale state. No state unit for ``stale_periods`` periods (wall time in real time; in
-lockstep, simulated time cannot pass without the simulator, so a stall of
-``lockstep_stall_s`` wall seconds counts), or a sign since the latest unit that the
-simulator is gone (its port answered a command with ICMP "port unreachable": the process
-died; over TCP, the connection closed) -> "state stale" is reported (STATUSTEXT,
-Zenoh ``events``, stderr) and every cycle sends the core's coast command: the next input
-of the last plan while it lasts, then the target's trim thrust. Closed-loop control
-resumes by itself with the first fresh state; the estimator skips the gap. A simulator
-that restarts (its clock goes back) is reported and re-anchors the lockstep schedule.
+Stale state (:mod:`autopilot.loop.stale`) -> "state stale" is reported (STATUSTEXT, Zenoh
+``events``, stderr) and every cycle sends the core's coast command: the next input of the
+last plan while it lasts, then the target's trim thrust. Closed-loop control resumes by
+itself with the first fresh state; the estimator skips the gap. A simulator that restarts
+(its clock goes back) is reported and re-anchors the lockstep schedule.
 
-Offboard. Streamed setpoints are applied in OFFBOARD mode; the mode is entered only with a
-setpoint received within ``offboard_timeout_s`` that the controller accepts, and when the
-stream stops for that long the vehicle switches to HOLD and keeps the last accepted target.
+Modes (:mod:`autopilot.loop.mode_machine`): OFFBOARD for streamed setpoints, HOLD otherwise.
 """
 
 from __future__ import annotations
@@ -47,9 +51,9 @@ import math
 import select
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -57,107 +61,150 @@ from autopilot.core.controller import Controller, StepResult
 from autopilot.core.delay import DelayCompensator
 from autopilot.core.fault_injection import FaultPlan
 from autopilot.core.model import linearise
-from autopilot.links.flight_log import FlightLog
-from autopilot.links.telemetry import Telemetry
-from autopilot.links.transport import MavlinkLink, open_endpoint
+from autopilot.links.transport import Address, Received
+from autopilot.loop import payloads
 from autopilot.loop.deadline import CycleRecord, TimingMonitor
+from autopilot.loop.events import EventLimiter
 from autopilot.loop.ground_link import GroundLink
+from autopilot.loop.mode_machine import ModeMachine
+from autopilot.loop.schedule import LockstepSchedule, ReleaseSchedule
+from autopilot.loop.stale import StaleDetector
 from autopilot.params import ControllerConfig, VehicleParams
 from autopilot.wire import frames, param_table
 from autopilot.wire.mavlink import mavlink2
 from autopilot.wire.modes import FlightMode
-from autopilot.wire.signing import Signing
 from autopilot.wire.sim_link import StateAssembler, StateUnit, encode_actuator
 
-__all__ = ["FlightLoop", "FlightOptions"]
+__all__ = ["FlightLoop", "FlightOptions", "Link", "Publisher", "RowSink"]
 
 M = mavlink2
 _SEND_MARGIN_S = 0.5e-3  # kept back from the solver's time limit for the send itself
 _EVENT_REPEAT_S = 2.0  # the same event (by key) is not repeated more often than this
-_PLAN_INTERVAL_S = 0.05  # wall time between plan messages: 10 Hz in real time, capped in lockstep
+_PLAN_INTERVAL_S = 0.05  # loop-clock time between plan messages: every cycle at 10 Hz
 _REPEAT_AFTER_S = 0.005  # real time: each command is sent a second time this much later
 _CHORE_GUARD_S = 3e-3  # no housekeeping this close before a release, so it cannot delay the cycle
 _POLL_LIMIT = 16  # datagrams read per link per wake-up, so a flood cannot delay a release
+_LOCKSTEP_IDLE_S = 0.05  # lockstep: longest wait for a state unit before housekeeping runs
+
+
+class Link(Protocol):
+    """What the loop needs of a MAVLink link (:class:`autopilot.links.transport.MavlinkLink`)."""
+
+    mav: mavlink2.MAVLink
+    rejected: dict[str, int]
+
+    @property
+    def peer_gone(self) -> int: ...
+    def fileno(self) -> int: ...
+    def poll(self, limit: int | None = None) -> list[Received]: ...
+    def send(self, msg: mavlink2.MAVLink_message) -> None: ...
+    def send_to(self, msg: mavlink2.MAVLink_message, addr: Address) -> None: ...
+    def close(self) -> None: ...
+
+
+class Publisher(Protocol):
+    """Telemetry out (:class:`autopilot.links.telemetry.Telemetry`)."""
+
+    def publish(self, topic: str, payload: Mapping[str, Any]) -> None: ...
+
+
+class RowSink(Protocol):
+    """Flight-log rows out (:class:`autopilot.links.flight_log.FlightLog`)."""
+
+    def write(self, row: Mapping[str, Any]) -> None: ...
 
 
 @dataclass(frozen=True)
 class FlightOptions:
-    """How the loop is wired and timed (endpoints in pymavlink's connection-string format)."""
+    """How the loop behaves; times in seconds of the loop's clock."""
 
-    sim_endpoint: str
-    gcs_endpoints: tuple[str, ...]
     system_id: int = 1
     component_id: int = 1
     lockstep: bool = False
     stale_periods: int = 3
     lockstep_stall_s: float = 1.0
     offboard_timeout_s: float = 0.5
-    duration_s: float | None = None
+    duration_s: float | None = None  # real time: on the loop's clock; lockstep: simulated
     home: frames.Home = field(default_factory=frames.Home)
     publish_plan: bool = True
-    gcs_signing_key: bytes | None = None  # MAVLink 2 signing on every ground-station link
-    sim_signing_key: bytes | None = None  # MAVLink 2 signing on the simulator link
+
+
+class _CommandRepeat:
+    """The last command, its repeat time (real time) and the unit it answered (lockstep re-sends)."""
+
+    def __init__(self) -> None:
+        self.unit_usec = -1
+        self.msg: mavlink2.MAVLink_message | None = None
+        self.repeat_s = math.inf
+
+    def sent(self, unit_usec: int, msg: mavlink2.MAVLink_message, repeat_s: float) -> None:
+        self.unit_usec, self.msg, self.repeat_s = unit_usec, msg, repeat_s
+
+    def due(self, now_s: float) -> mavlink2.MAVLink_message | None:
+        if now_s < self.repeat_s:
+            return None
+        self.repeat_s = math.inf
+        return self.msg
 
 
 class FlightLoop:
-    """One vehicle's flight software; :meth:`run` flies until asked to stop."""
+    """One vehicle's flight software; see the module docstring."""
 
-    def __init__(self, options: FlightOptions, model: VehicleParams, config: ControllerConfig,
-                 telemetry: Telemetry | None = None, flight_log: FlightLog | None = None,
-                 gcs_recorder: Callable[[bytes], None] | None = None, fault_plan: FaultPlan | None = None,
-                 clock: Callable[[], float] = time.monotonic, log: Callable[[str], None] | None = None) -> None:
+    def __init__(self, options: FlightOptions, model: VehicleParams, config: ControllerConfig, *,
+                 sim_link: Link, gcs_links: Sequence[Link] = (), clock: Callable[[], float] = time.monotonic,
+                 wait: Callable[[float], None] | None = None, telemetry: Publisher | None = None,
+                 flight_log: RowSink | None = None, fault_plan: FaultPlan | None = None,
+                 log: Callable[[str], None] | None = None, timer: Callable[[], float] = time.perf_counter) -> None:
         self.options = options
         self.model = model
         self.config = config
         self.period_s = config.dt_s
+        self.sim = sim_link
+        self.gcs_links = list(gcs_links)
+        self.clock = clock
+        self._wait = wait or self._select_wait
         self.telemetry = telemetry
         self.flight_log = flight_log
-        self.clock = clock
         self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.system_id = options.system_id
         self.component_id = options.component_id
-        self.controller = Controller(model, config, fault_plan=fault_plan)
+        self.controller = Controller(model, config, timer=timer, fault_plan=fault_plan)
         self.delay = DelayCompensator(linearise(model), np.full(2, model.hover_thrust_n),
                                       max_delay_s=2.0 * self.period_s)
         self.monitor = TimingMonitor(self.period_s, config.deadline_s)
-        sim_key, gcs_key = options.sim_signing_key, options.gcs_signing_key
-        self.sim = MavlinkLink(open_endpoint(options.sim_endpoint), options.system_id, options.component_id,
-                               signing=Signing(sim_key) if sim_key is not None else None)
-        self.gcs_links = [MavlinkLink(open_endpoint(e), options.system_id, options.component_id,
-                                      recorder=gcs_recorder,
-                                      signing=Signing(gcs_key, link_id=i + 1) if gcs_key is not None else None)
-                          for i, e in enumerate(options.gcs_endpoints)]
-        self.ground = GroundLink(self.gcs_links, self, options.home, clock)
         self.assembler = StateAssembler()
-        self.mode = FlightMode.HOLD
+        self.stale = StaleDetector(options.lockstep_stall_s if options.lockstep
+                                   else options.stale_periods * self.period_s)
+        self.modes = ModeMachine(options.offboard_timeout_s, self._apply_reference, self.event)
+        self._events = EventLimiter(_EVENT_REPEAT_S)
+        self.ground = GroundLink(self.gcs_links, self, options.home, clock) if self.gcs_links else None
         self.boot_s = clock()
         self.latest: StateUnit | None = None
-        self._latest_arrival_s = -math.inf
-        self._gone_at_latest = 0  # the sim link's peer_gone count when the latest unit arrived
-        self._stale = False
         self._has_reference = False
-        self._setpoint: tuple[float, float] | None = None
-        self._setpoint_s = -math.inf
         self._refused: tuple[tuple[float, float], str] | None = None  # the controller refused it
-        self._setpoint_refusal: str | None = None  # the latest setpoint could not be decoded
         self._last_result: StepResult | None = None
-        self._last_command: tuple[int, mavlink2.MAVLink_message] | None = None
+        self._command = _CommandRepeat()
         self._pending_config: ControllerConfig | None = None
-        self._events_last: dict[str, float] = {}
-        self._next_sim_heartbeat_s = 0.0
-        self._repeat_command_s = math.inf
-        self._next_report_s = 0.0
+        self._realtime: ReleaseSchedule | None = None
+        self._lockstep = LockstepSchedule(self.period_s)
+        self._new_units: list[StateUnit] = []
+        self._next_sim_heartbeat_s = -math.inf
+        self._next_report_s = -math.inf
         self._plan_published_s = -math.inf
         self._load_fraction = 0.0
         self.state_units = 0
         self.targets_accepted = 0
         self.sim_restarts = 0
-        self.stale_episodes = 0
         self.delay_capped_cycles = 0  # real time: cycles whose loop delay exceeded what is compensated
         self.sim_time_start_usec: int | None = None
-        self.wall_start_s = clock()
+        self.wall_start_s = self.boot_s
+        self.done = False
 
-    # ---- Vehicle protocol (used by GroundLink) ----------------------------------------
+    # ---- what the ground link and the mode machine see ------------------------------
+    @property
+    def mode(self) -> FlightMode:
+        return self.modes.mode
+
     def state(self) -> np.ndarray | None:
         return None if self.latest is None else self.latest.state
 
@@ -181,52 +228,35 @@ class FlightLoop:
             "GAMMA": float(result.gamma) if result is not None else math.nan,
             "DHAT_X": float(d_hat[4]),
             "DHAT_Y": float(d_hat[5]),
-            "stale": float(self._stale),
+            "stale": float(self.stale.stale),
         }
 
     def event(self, severity: int, text: str, key: str | None = None) -> None:
         """Report an event on stderr, STATUSTEXT and Zenoh; repeats by ``key`` are rate-limited."""
         now = self.clock()
-        if key is not None:
-            if now - self._events_last.get(key, -math.inf) < _EVENT_REPEAT_S:
-                return
-            self._events_last[key] = now
+        if not self._events.allow(key, now):
+            return
         self._log(f"autopilot[{self.system_id}]: {text}")
-        self.ground.statustext(severity, text)
+        if self.ground is not None:
+            self.ground.statustext(severity, text)
         if self.telemetry is not None:
             self.telemetry.publish("events", {"time_s": now - self.boot_s, "severity": severity, "text": text})
 
     def request_mode(self, mode: FlightMode) -> str | None:
-        if mode is FlightMode.HOLD:
-            state = self.state()
-            if state is not None:
-                self._apply_reference((float(state[0]), float(state[1])), announce=True)
-            self._set_mode(FlightMode.HOLD, "hold requested")
-            return None
-        if self._setpoint_refusal is not None:
-            return f"offboard refused: {self._setpoint_refusal}"
-        if self._setpoint is None or self.clock() - self._setpoint_s > self.options.offboard_timeout_s:
-            return "offboard refused: stream setpoints first (none in the last " \
-                   f"{self.options.offboard_timeout_s:g} s)"
-        if self._refused is not None and self._refused[0] == self._setpoint:
-            return f"offboard refused: {self._refused[1]}"
-        reason = self._apply_reference(self._setpoint, announce=True)
-        if reason is not None:
-            return f"offboard refused: {reason}"
-        self._set_mode(FlightMode.OFFBOARD, "offboard")
-        return None
+        state = self.state()
+        position = None if state is None else (float(state[0]), float(state[1]))
+        return self.modes.request(mode, self.clock(), position)
+
+    def reposition(self, reference_m: tuple[float, float]) -> str | None:
+        """HOLD at ``reference_m`` (what MAV_CMD_DO_REPOSITION asks); the reason when it is refused."""
+        return self.modes.reposition(reference_m)
 
     def offer_setpoint(self, reference_m: tuple[float, float], now_s: float) -> None:
-        self._setpoint, self._setpoint_s = reference_m, now_s
-        self._setpoint_refusal = None
-        if self.mode is FlightMode.OFFBOARD:
-            self._apply_reference(reference_m, announce=True)
+        self.modes.offer_setpoint(reference_m, now_s)
 
     def refuse_setpoint(self, reason: str, now_s: float) -> None:
-        """A setpoint that could not be decoded: say why; the active target stays."""
         del now_s
-        self._setpoint_refusal = reason
-        self.event(M.MAV_SEVERITY_WARNING, f"setpoint refused: {reason}", key="setpoint")
+        self.modes.refuse_setpoint(reason)
 
     def set_param(self, name: str, value: float) -> str | None:
         try:
@@ -239,14 +269,8 @@ class FlightLoop:
         self.event(M.MAV_SEVERITY_INFO, f"param {name} = {value:g}")
         return None
 
-    # ---- internals --------------------------------------------------------------------
-    def _set_mode(self, mode: FlightMode, why: str) -> None:
-        if mode is not self.mode:
-            self.mode = mode
-            self.event(M.MAV_SEVERITY_INFO, f"mode {mode.value} ({why})")
-
-    def _apply_reference(self, reference_m: tuple[float, float], announce: bool) -> str | None:
-        """Ask the controller for a new reference; None if accepted, else the reason."""
+    def _apply_reference(self, reference_m: tuple[float, float]) -> str | None:
+        """Ask the controller for a new reference; None if accepted (or already active), else the reason."""
         if self._has_reference and tuple(self.controller.reference_m) == tuple(reference_m):
             return None
         if self._refused is not None and self._refused[0] == reference_m:
@@ -259,13 +283,13 @@ class FlightLoop:
         self._refused = None
         self._has_reference = True
         self.targets_accepted += 1
-        if announce:
-            self.event(M.MAV_SEVERITY_INFO, f"target accepted: x {reference_m[0]:.2f} m, y {reference_m[1]:.2f} m")
+        self.event(M.MAV_SEVERITY_INFO, f"target accepted: x {reference_m[0]:.2f} m, y {reference_m[1]:.2f} m")
         self._publish_target()
         return None
 
-    def _on_state(self, unit: StateUnit, now_s: float) -> bool:
-        """File a state unit; True if it is new (not a re-send of the latest)."""
+    # ---- input ------------------------------------------------------------------------
+    def on_state(self, unit: StateUnit, now_s: float) -> bool:
+        """File a decoded state unit arriving at ``now_s``; True if it is new (not a re-send of the latest)."""
         if self.latest is not None and unit.time_usec == self.latest.time_usec:
             return False
         if self.latest is not None and unit.time_usec < self.latest.time_usec:
@@ -276,80 +300,101 @@ class FlightLoop:
         if self.sim_time_start_usec is None:
             self.sim_time_start_usec = unit.time_usec
         self.latest = unit
-        self._latest_arrival_s = now_s
-        self._gone_at_latest = self.sim.peer_gone
         self.state_units += 1
         self.delay.observe_unit(unit.actuation_latency_s)
         if not self._has_reference:  # start in HOLD where the vehicle is
-            self._apply_reference((round(float(unit.state[0]), 2), round(float(unit.state[1]), 2)),
-                                  announce=True)
-        if self._stale:
-            self._stale = False
+            self._apply_reference((round(float(unit.state[0]), 2), round(float(unit.state[1]), 2)))
+        if self.stale.on_state(now_s, self.sim.peer_gone):
             self.event(M.MAV_SEVERITY_NOTICE, "state restored: closed-loop control resumed")
         return True
 
-    def _service(self, timeout_s: float) -> list[StateUnit]:
-        """Wait up to ``timeout_s`` for input and handle it; returns the new state units."""
-        fds = [self.sim.fileno(), *(link.fileno() for link in self.gcs_links)]
-        units: list[StateUnit] = []
-        try:
-            ready, _, _ = select.select(fds, [], [], max(0.0, timeout_s))
-        except InterruptedError:
-            return units
-        if not ready:
-            return units
-        now = self.clock()
-        if self.sim.fileno() in ready:
-            for rec in self.sim.poll(_POLL_LIMIT):
-                unit = self.assembler.add(rec.msg)
-                if unit is not None:
-                    if self._on_state(unit, now):
-                        units.append(unit)
-                    elif self._last_command is not None and self._last_command[0] == unit.time_usec:
-                        self.sim.send(self._last_command[1])  # lost answer: send it again
-        for link in self.gcs_links:
-            if link.fileno() in ready:
+    def _read_links(self, now_s: float) -> None:
+        """Handle what the links hold (at most ``_POLL_LIMIT`` datagrams each); new units go to ``_new_units``."""
+        for rec in self.sim.poll(_POLL_LIMIT):
+            unit = self.assembler.add(rec.msg)
+            if unit is None:
+                continue
+            if self.on_state(unit, now_s):
+                self._new_units.append(unit)
+            elif self._command.msg is not None and self._command.unit_usec == unit.time_usec:
+                self.sim.send(self._command.msg)  # the answer was lost: send it again
+        if self.ground is not None:
+            for link in self.gcs_links:
                 for rec in link.poll(_POLL_LIMIT):
                     self.ground.handle(link, rec)
-        return units
 
+    def _select_wait(self, timeout_s: float) -> None:
+        """The process's wait: until a link has input or ``timeout_s`` passes."""
+        fds = [self.sim.fileno(), *(link.fileno() for link in self.gcs_links)]
+        try:
+            select.select(fds, [], [], max(0.0, timeout_s))
+        except InterruptedError:
+            pass
+
+    # ---- the step form ------------------------------------------------------------------
+    def start(self) -> None:
+        """Anchor the schedule at the clock's now; call once before :meth:`wake`."""
+        self.wall_start_s = now = self.clock()
+        gc.freeze()  # start-up objects leave the collector's generations: collections stay short
+        if not self.options.lockstep:
+            self._realtime = ReleaseSchedule(self.period_s, now)
+
+    def next_wake_s(self) -> float:
+        """When the loop next has something due on its clock (input wakes it earlier)."""
+        chore = self._next_chore_s()
+        if self._realtime is None:  # lockstep: released by input; housekeeping between units
+            return min(chore, self.clock() + _LOCKSTEP_IDLE_S)
+        release = self._realtime.next_release_s
+        return chore if chore < release - _CHORE_GUARD_S else release
+
+    def wake(self) -> None:
+        """One iteration: read the links, then run what is due at the clock's now."""
+        now = self.clock()
+        self._read_links(now)
+        if self._realtime is None:
+            self._wake_lockstep()
+            return
+        schedule = self._realtime
+        if schedule.due(now):
+            if self.options.duration_s is not None and now - schedule.t0_s >= self.options.duration_s:
+                self.done = True
+                return
+            self._new_units.clear()
+            self._check_stale(now)
+            state_age_s = now - self.stale.latest_arrival_s if self.latest is not None else 0.0
+            rec = self._cycle(schedule.next_release_s, state_age_s, now)
+            self._finish_cycle(rec)
+            self._chores(self.clock())
+            self.monitor.record_slip(schedule.after_cycle(self.clock()))
+        elif schedule.next_release_s - now > _CHORE_GUARD_S:  # housekeeping waits until after the command
+            self._new_units.clear()
+            self._chores(now)
+
+    def _wake_lockstep(self) -> None:
+        units, self._new_units = self._new_units, []
+        if units:
+            unit = units[-1]
+            if self._lockstep.release(unit.time_usec):
+                if self.options.duration_s is not None and self.sim_elapsed_s() >= self.options.duration_s:
+                    self.done = True
+                    return
+                # Released by the unit's arrival; its age is zero in simulated time.
+                self._finish_cycle(self._cycle(self.stale.latest_arrival_s, 0.0, self.clock()))
+        self._chores(self.clock())
+
+    def run(self, should_stop: Callable[[], bool]) -> dict[str, Any]:
+        """Fly until ``should_stop()`` or the configured duration; returns the report."""
+        self.start()
+        while not should_stop() and not self.done:
+            self._wait(max(0.0, self.next_wake_s() - self.clock()))
+            self.wake()
+        return self.report()
+
+    # ---- the cycle ----------------------------------------------------------------------
     def _check_stale(self, now_s: float) -> None:
-        limit = (self.options.lockstep_stall_s if self.options.lockstep
-                 else self.options.stale_periods * self.period_s)
-        if self.latest is None or self._stale:
-            return
-        if now_s - self._latest_arrival_s > limit:
-            why = f"none for {limit:.2f} s"
-        elif self.sim.peer_gone > self._gone_at_latest:
-            why = "the simulator is gone (its port is closed)"
-        else:
-            return
-        self._stale = True
-        self.stale_episodes += 1
-        self.event(M.MAV_SEVERITY_WARNING, f"state stale: {why}; coasting on the last plan")
-
-    def _chores(self, now_s: float) -> None:
-        """Wall-clock housekeeping: heartbeats, streams, stale and offboard timeouts, reports.
-
-        Run after a cycle's command has gone out, never between a release and its command.
-        """
-        if now_s >= self._next_sim_heartbeat_s:
-            self._next_sim_heartbeat_s = now_s + 1.0
-            self.sim.send(self.sim.mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0,
-                                                        M.MAV_STATE_ACTIVE))
-        if now_s >= self._repeat_command_s and self._last_command is not None:
-            self._repeat_command_s = math.inf
-            self.sim.send(self._last_command[1])  # once more: a lost command then acts 5 ms late, not a period
-        self.ground.tick(now_s)
-        self._check_stale(now_s)
-        if (self.mode is FlightMode.OFFBOARD
-                and now_s - self._setpoint_s > self.options.offboard_timeout_s):
-            self._set_mode(FlightMode.HOLD, "offboard setpoints lost; holding the last accepted target")
-        if self.telemetry is not None and now_s >= self._next_report_s:
-            self._next_report_s = now_s + 1.0
-            self.telemetry.publish("timing", self.report())
-            if self._has_reference:
-                self._publish_target()  # also on every change; once a second for late joiners
+        why = self.stale.check(now_s, self.sim.peer_gone)
+        if why is not None:
+            self.event(M.MAV_SEVERITY_WARNING, f"state stale: {why}; coasting on the last plan")
 
     def _cycle(self, release_s: float, state_age_s: float, start_s: float) -> CycleRecord | None:
         """One control cycle, with the garbage collector paused (it runs between cycles instead)."""
@@ -360,14 +405,14 @@ class FlightLoop:
             gc.enable()
 
     def _cycle_body(self, release_s: float, state_age_s: float, start_s: float) -> CycleRecord | None:
-        """One control cycle; returns its timing record (None when there is nothing to fly)."""
+        """State to command, nothing else before the send; returns the cycle's record (None: nothing to fly)."""
         if self._pending_config is not None:
             self._reconfigure()
         unit = self.latest
         if unit is None or not self._has_reference:
             return None
         loop_delay = 0.0
-        if self._stale:
+        if self.stale.stale:
             result = self.controller.coast()
         else:
             state = unit.state
@@ -380,15 +425,15 @@ class FlightLoop:
                                   lockstep=self.options.lockstep)
         self.sim.send(command)
         sent_s = self.clock()
-        self._last_command = (unit.time_usec, command)
-        if not self.options.lockstep:  # in lockstep a lost answer is re-requested by the simulator
-            self._repeat_command_s = sent_s + _REPEAT_AFTER_S
+        # ---- the command is out; the rest is bookkeeping ----
+        # In lockstep a lost answer is re-requested by the simulator, so there is no repeat.
+        self._command.sent(unit.time_usec, command, math.inf if self.options.lockstep else sent_s + _REPEAT_AFTER_S)
         self._last_result = result
         self.delay.record_command(unit.time_usec, result.u_n, state_age_s, sent_s - release_s)
         if result.fallback is not None:
             self.event(M.MAV_SEVERITY_WARNING, f"fallback {result.fallback}: {result.status}",
                        key=f"fallback:{result.fallback}")
-        if loop_delay >= self.delay.max_delay_s:  # capped: said after the command went out
+        if loop_delay >= self.delay.max_delay_s:
             self.delay_capped_cycles += 1
             self.event(M.MAV_SEVERITY_WARNING,
                        f"loop delay {self.delay.measured_delay_s(state_age_s) * 1e3:.0f} ms exceeds the "
@@ -402,8 +447,7 @@ class FlightLoop:
             loop_delay_s=loop_delay)
 
     def _reconfigure(self) -> None:
-        new = self._pending_config
-        self._pending_config = None
+        new, self._pending_config = self._pending_config, None
         if new is None:
             return
         self.controller = self.controller.reconfigure(new)
@@ -411,81 +455,77 @@ class FlightLoop:
         self.monitor.deadline_s = new.deadline_s
 
     def _finish_cycle(self, rec: CycleRecord | None) -> None:
-        if rec is None:
+        unit, result = self.latest, self._last_result
+        if rec is None or unit is None or result is None:
             return
         if self.monitor.record(rec):  # an overrun
-            self.event(M.MAV_SEVERITY_WARNING,
-                       f"deadline miss: response {rec.response_s * 1e3:.1f} ms > "
-                       f"{self.monitor.deadline_s * 1e3:.0f} ms",
-                       key="deadline")
+            self.event(M.MAV_SEVERITY_WARNING, f"deadline miss: response {rec.response_s * 1e3:.1f} ms > "
+                       f"{self.monitor.deadline_s * 1e3:.0f} ms", key="deadline")
         self._load_fraction = rec.compute_s / self.period_s
+        mode, stale = self.mode.value, self.stale.stale
         if self.telemetry is not None:
-            self._publish_cycle(rec)
+            tel = self.telemetry
+            tel.publish("state", payloads.state_payload(unit, result, mode, stale))
+            tel.publish("d_hat", payloads.d_hat_payload(unit, result))
+            now = self.clock()
+            if self.options.publish_plan and now - self._plan_published_s >= _PLAN_INTERVAL_S:
+                self._plan_published_s = now
+                tel.publish("plan", payloads.plan_payload(unit, result, self.period_s))
+            tel.publish("cycle", payloads.cycle_payload(unit, rec, result))
         if self.flight_log is not None:
-            self._log_cycle(rec)
+            self.flight_log.write(payloads.log_row(unit, rec, result, self.controller.reference_m,
+                                                   self.monitor.deadline_s, mode, stale))
 
-    def _log_cycle(self, rec: CycleRecord) -> None:
-        unit, result = self.latest, self._last_result
-        if self.flight_log is None or unit is None or result is None:
-            return
-        self.flight_log.write({
-            "time_s": unit.time_s, "state": unit.state, "reference_m": self.controller.reference_m,
-            "x_ref": result.x_ref, "u_ref_n": result.u_ref, "d_hat": result.d_hat, "u_n": result.u_n,
-            "cost": result.cost, "gamma": result.gamma, "terminal_active": result.terminal_active,
-            "estimator_ms": rec.estimator_s * 1e3, "ots_ms": rec.ots_s * 1e3, "mpc_ms": rec.mpc_s * 1e3,
-            "compute_ms": rec.compute_s * 1e3, "response_ms": rec.response_s * 1e3,
-            "loop_delay_ms": rec.loop_delay_s * 1e3, "deadline_ms": self.monitor.deadline_s * 1e3,
-            "source": rec.source, "fallback": rec.fallback, "status": rec.solver_status, "mode": self.mode.value,
-            "stale": self._stale})
-
-    # ---- telemetry ----------------------------------------------------------------------
     def _publish_target(self) -> None:
-        if self.telemetry is None:
-            return
-        x_ref, u_ref = self.controller.target
-        self.telemetry.publish("target", {
-            "reference_x_m": self.controller.reference_m[0], "reference_y_m": self.controller.reference_m[1],
-            "x_ref": x_ref, "u_ref_n": u_ref, "gamma": self.controller.gamma, "mode": self.mode.value})
+        if self.telemetry is not None:
+            self.telemetry.publish("target", payloads.target_payload(
+                self.controller.reference_m, self.controller.target, self.controller.gamma, self.mode.value))
 
-    def _publish_cycle(self, rec: CycleRecord) -> None:
-        tel, unit, result = self.telemetry, self.latest, self._last_result
-        if tel is None or unit is None or result is None:
-            return
-        s = unit.state
-        tel.publish("state", {
-            "time_s": unit.time_s, "x_m": s[0], "y_m": s[1], "psi_rad": s[2], "theta_rad": s[3],
-            "vx_m_s": s[4], "vy_m_s": s[5], "psi_dot_rad_s": s[6], "theta_dot_rad_s": s[7],
-            "u_n": result.u_n, "mode": self.mode.value, "stale": self._stale})
-        tel.publish("d_hat", {"time_s": unit.time_s, "d_hat": result.d_hat})
-        now = self.clock()
-        if self.options.publish_plan and now - self._plan_published_s >= _PLAN_INTERVAL_S:
-            self._plan_published_s = now
-            tel.publish("plan", {"time_s": unit.time_s, "dt_s": self.period_s, "x_plan": result.x_plan,
-                                 "u_plan_n": result.u_plan, "cost": result.cost})
-        tel.publish("cycle", {
-            "time_s": unit.time_s, "release_jitter_ms": rec.release_jitter_s * 1e3,
-            "state_age_ms": rec.state_age_s * 1e3, "loop_delay_ms": rec.loop_delay_s * 1e3,
-            "estimator_ms": rec.estimator_s * 1e3,
-            "ots_ms": rec.ots_s * 1e3, "mpc_ms": rec.mpc_s * 1e3, "compute_ms": rec.compute_s * 1e3,
-            "response_ms": rec.response_s * 1e3, "iterations": rec.iterations, "status": rec.solver_status,
-            "source": rec.source, "fallback": rec.fallback,
-            "terminal_active": result.terminal_active, "gamma": result.gamma,
-            "target_status": result.target_status})
+    # ---- housekeeping -------------------------------------------------------------------
+    def _chores(self, now_s: float) -> None:
+        """Heartbeat to the simulator, the command repeat, streams, timeouts and reports; after the command."""
+        if now_s >= self._next_sim_heartbeat_s:
+            self._next_sim_heartbeat_s = now_s + 1.0
+            self.sim.send(self.sim.mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0,
+                                                        M.MAV_STATE_ACTIVE))
+        repeat = self._command.due(now_s)
+        if repeat is not None:
+            self.sim.send(repeat)  # once more: a lost command then acts 5 ms late, not a period
+        if self.ground is not None:
+            self.ground.tick(now_s)
+        self._check_stale(now_s)
+        self.modes.tick(now_s)
+        if self.telemetry is not None and now_s >= self._next_report_s:
+            self._next_report_s = now_s + 1.0
+            self.telemetry.publish("timing", self.report())
+            if self._has_reference:
+                self._publish_target()  # also on every change; once a second for late joiners
 
-    # ---- the loops ----------------------------------------------------------------------
+    def _next_chore_s(self) -> float:
+        """When the next housekeeping item is due on the loop's clock."""
+        due = [self._next_sim_heartbeat_s, self._command.repeat_s, self.stale.next_check_s(),
+               self.modes.next_timeout_s()]
+        if self.ground is not None:
+            due.extend(s.next_s for s in self.ground.streams.values())
+        if self.telemetry is not None:
+            due.append(self._next_report_s)
+        return min(due)
+
+    # ---- the report ---------------------------------------------------------------------
     def report(self) -> dict[str, Any]:
         extra: dict[str, Any] = {
             "system_id": self.system_id,
             "mode": "lockstep" if self.options.lockstep else "realtime",
             "state_units": self.state_units,
-            "stale_episodes": self.stale_episodes,
+            "stale_episodes": self.stale.episodes,
             "delay_capped_cycles": self.delay_capped_cycles,
             "sim_restarts": self.sim_restarts,
             "wall_s": self.clock() - self.wall_start_s,
             "rejected_frames": {"sim": dict(self.sim.rejected),
                                 "gcs": _sum_counts(link.rejected for link in self.gcs_links),
-                                "state": dict(self.assembler.rejected), "ground": dict(self.ground.ignored)},
-            "setpoint_refusals": self.ground.setpoint_refusals,
+                                "state": dict(self.assembler.rejected),
+                                "ground": dict(self.ground.ignored) if self.ground is not None else {}},
+            "setpoint_refusals": self.ground.setpoint_refusals if self.ground is not None else 0,
             "targets_accepted": self.targets_accepted,
         }
         if self.options.lockstep:
@@ -498,68 +538,6 @@ class FlightLoop:
         if self.latest is None or self.sim_time_start_usec is None:
             return 0.0
         return (self.latest.time_usec - self.sim_time_start_usec) * 1e-6
-
-    def run(self, should_stop: Callable[[], bool]) -> dict[str, Any]:
-        """Fly until ``should_stop()`` or the configured duration; returns the report."""
-        self.wall_start_s = self.clock()
-        gc.freeze()  # start-up objects leave the collector's generations: collections stay short
-        if self.options.lockstep:
-            self._run_lockstep(should_stop)
-        else:
-            self._run_realtime(should_stop)
-        return self.report()
-
-    def _run_realtime(self, should_stop: Callable[[], bool]) -> None:
-        t0 = self.clock()
-        k = 0
-        duration = self.options.duration_s
-        while not should_stop():
-            release = t0 + k * self.period_s
-            while (now := self.clock()) < release:
-                if release - now <= _CHORE_GUARD_S:  # housekeeping waits until after the command
-                    self._service(release - now)
-                    continue
-                self._service(min(release - now, self._time_to_next_chore(now)))
-                self._chores(self.clock())
-            if duration is not None and now - t0 >= duration:
-                break
-            self._check_stale(now)
-            rec = self._cycle(release, now - self._latest_arrival_s, now)
-            self._finish_cycle(rec)
-            self._chores(self.clock())
-            end = self.clock()
-            next_k = max(k + 1, int((end - t0) / self.period_s) + 1)
-            self.monitor.record_slip(next_k - k - 1)
-            k = next_k
-
-    def _time_to_next_chore(self, now_s: float) -> float:
-        """Seconds until the next housekeeping item is due (0 if one is overdue)."""
-        due = [self._next_sim_heartbeat_s, self._repeat_command_s, *(s.next_s for s in self.ground.streams.values())]
-        if self.latest is not None and not self._stale:
-            due.append(self._latest_arrival_s + self.options.stale_periods * self.period_s + 1e-4)
-        return max(0.0, min(due) - now_s)
-
-    def _run_lockstep(self, should_stop: Callable[[], bool]) -> None:
-        period_usec = int(round(self.period_s * 1e6))
-        anchor_usec = next_release_usec = -1  # no state unit yet
-        duration = self.options.duration_s
-        while not should_stop():
-            units = self._service(min(0.05, self._time_to_next_chore(self.clock())))
-            self._chores(self.clock())
-            if not units:
-                continue
-            unit = units[-1]
-            if anchor_usec < 0 or unit.time_usec < next_release_usec - period_usec:
-                anchor_usec = next_release_usec = unit.time_usec  # first unit, or the simulator restarted
-            if unit.time_usec < next_release_usec:
-                continue
-            if duration is not None and self.sim_elapsed_s() >= duration:
-                break
-            # Released by the unit's arrival; state age is zero in simulated time.
-            rec = self._cycle(self._latest_arrival_s, 0.0, self.clock())
-            k_now = (unit.time_usec - anchor_usec) // period_usec
-            next_release_usec = anchor_usec + (k_now + 1) * period_usec
-            self._finish_cycle(rec)
 
     def close(self) -> None:
         self.sim.close()

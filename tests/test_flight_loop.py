@@ -1,0 +1,333 @@
+"""The flight loop in-process on a virtual clock: schedule, slips, stale state, offboard, repeats, delay.
+
+The loop under test is the one the ``autopilot`` program runs; only its links (in-memory
+MAVLink, :mod:`autopilot.links.memory`), its clock and its wait are the test's. The far end of
+the simulator link is scripted here, or is the real simulator loop
+(:class:`vehicle_sim.runner.Runner`) for the closed-loop flights.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from autopilot.links.memory import MemoryEndpoint, memory_pair
+from autopilot.links.transport import MavlinkLink
+from autopilot.loop.flight import FlightLoop, FlightOptions
+from autopilot.loop.mode_machine import ModeMachine
+from autopilot.loop.schedule import LockstepSchedule, ReleaseSchedule
+from autopilot.loop.stale import StaleDetector
+from autopilot.loop.virtual import VirtualClock, run_virtual
+from autopilot.params import ControllerConfig, VehicleParams
+from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.modes import FlightMode, custom_mode
+from autopilot.wire.sim_link import encode_state
+from vehicle_sim.link_faults import FaultyChannel, LinkFaults
+from vehicle_sim.runner import Runner, RunnerConfig
+from vehicle_sim.sim import Simulator
+
+P = VehicleParams()
+C = ControllerConfig()
+HOVER = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+
+# ---- the pure policies --------------------------------------------------------------------
+
+def test_release_schedule_is_absolute_and_counts_slips() -> None:
+    s = ReleaseSchedule(0.1, 5.0)
+    assert s.next_release_s == 5.0 and s.due(5.0) and not s.due(4.999)
+    assert s.after_cycle(5.001) == 0 and s.next_release_s == pytest.approx(5.1)
+    assert s.after_cycle(5.35) == 2 and s.next_release_s == pytest.approx(5.4)  # 5.2 and 5.3 were lost
+    with pytest.raises(ValueError, match="period"):
+        ReleaseSchedule(math.nan, 0.0)
+
+
+def test_lockstep_schedule_follows_unit_stamps_and_reanchors_on_restart() -> None:
+    s = LockstepSchedule(0.1)
+    assert s.release(20_000)  # the first unit anchors
+    assert not s.release(60_000) and s.release(120_000) and not s.release(200_000) and s.release(220_000)
+    assert s.release(0)  # the simulator restarted: its clock went back
+    assert not s.release(40_000) and s.release(100_000)
+
+
+def test_stale_after_the_limit_or_at_once_when_the_peer_is_gone() -> None:
+    d = StaleDetector(0.3)
+    assert d.check(100.0, 0) is None  # nothing seen yet: nothing to be stale
+    d.on_state(1.0, peer_gone=0)
+    assert d.check(1.29, 0) is None and d.next_check_s() == pytest.approx(1.3001)
+    assert d.check(1.31, 0) == "none for 0.30 s" and d.stale and d.episodes == 1
+    assert d.check(2.0, 0) is None and d.next_check_s() == math.inf  # one report per episode
+    assert d.on_state(2.0, peer_gone=0) and not d.stale
+    assert d.check(2.05, 1) == "the simulator is gone (its port is closed)" and d.episodes == 2
+    d.on_state(2.1, peer_gone=1)
+    assert d.check(2.15, 1) is None  # the old sign does not count against a fresh unit
+
+
+def test_mode_machine_rules_with_a_refusing_controller() -> None:
+    said: list[str] = []
+    active: list[tuple[float, float]] = []
+
+    def apply(ref: tuple[float, float]) -> str | None:
+        if abs(ref[0]) > 10.0:
+            return f"x = {ref[0]:g} m is outside |x| <= 10 m"
+        active.append(ref)
+        return None
+
+    m = ModeMachine(0.5, apply, lambda severity, text, key: said.append(text))
+    first = m.request(FlightMode.OFFBOARD, 0.0, None)
+    assert first == "offboard refused: stream setpoints first (none in the last 0.5 s)"
+    m.offer_setpoint((12.0, 0.0), 1.0)
+    assert m.request(FlightMode.OFFBOARD, 1.1, None) == "offboard refused: x = 12 m is outside |x| <= 10 m"
+    m.refuse_setpoint("NaN in the position")
+    assert m.request(FlightMode.OFFBOARD, 1.1, None) == "offboard refused: NaN in the position"
+    m.offer_setpoint((3.0, 4.0), 1.2)
+    assert m.request(FlightMode.OFFBOARD, 1.3, None) is None and m.mode is FlightMode.OFFBOARD
+    m.offer_setpoint((12.0, 0.0), 1.4)  # refused in OFFBOARD: the last accepted target stays
+    assert active[-1] == (3.0, 4.0) and m.mode is FlightMode.OFFBOARD
+    m.tick(1.9) or m.tick(1.91)
+    assert m.mode is FlightMode.HOLD and "offboard setpoints lost" in said[-1]
+    assert m.reposition((20.0, 0.0)) is not None and m.mode is FlightMode.HOLD
+    assert m.reposition((1.0, 2.0)) is None and active[-1] == (1.0, 2.0)
+
+
+# ---- the loop against a scripted simulator ----------------------------------------------
+
+class ScriptedSim:
+    """The simulator's end of the link: sends the units the test asks for, collects the commands."""
+
+    def __init__(self, endpoint: MemoryEndpoint) -> None:
+        self.endpoint = endpoint
+        self.link = MavlinkLink(endpoint, 1, 200)
+        self.commands: list[tuple[float, int, np.ndarray]] = []  # (arrival, time_usec, thrust N)
+
+    def send_unit(self, time_usec: int, state: np.ndarray = HOVER, latency_s: float | None = 0.0) -> None:
+        for msg in encode_state(self.link.mav, time_usec, state, latency_s):
+            self.link.send(msg)
+
+    def collect(self, now_s: float) -> None:
+        for rec in self.link.poll():
+            if rec.msg.get_type() == "HIL_ACTUATOR_CONTROLS":
+                u = np.array(rec.msg.controls[:2], dtype=float) * P.thrust_limit_n
+                self.commands.append((now_s, int(rec.msg.time_usec), u))
+
+
+def _loop(clock: VirtualClock, *, lockstep: bool = False, gcs: list[MavlinkLink] | None = None,
+          config: ControllerConfig = C, send_hook: Callable[[], None] | None = None,
+          log: list[str] | None = None) -> tuple[FlightLoop, ScriptedSim, MemoryEndpoint]:
+    ours, theirs = memory_pair()
+    link = MavlinkLink(ours, 1, 1)
+    if send_hook is not None:
+        plain = link.send
+
+        def send(msg: M.MAVLink_message) -> None:
+            plain(msg)
+            if msg.get_type() == "HIL_ACTUATOR_CONTROLS":
+                send_hook()
+        link.send = send  # type: ignore[method-assign]
+    lines = log if log is not None else []
+    loop = FlightLoop(FlightOptions(lockstep=lockstep), P, config, sim_link=link, gcs_links=gcs or [],
+                      clock=clock, wait=lambda _s: None, log=lines.append)
+    return loop, ScriptedSim(theirs), ours
+
+
+def _fly_scripted(clock: VirtualClock, loop: FlightLoop, sim: ScriptedSim, until_s: float,
+                  unit_every_s: float | None = 0.02, stop_units_at_s: float = math.inf,
+                  resume_at_s: float = math.inf) -> None:
+    """Advance the loop to ``until_s``, the scripted simulator sending a unit every ``unit_every_s``."""
+    next_unit = clock.now_s
+    while clock.now_s < until_s:
+        due = [loop.next_wake_s(), until_s]
+        if unit_every_s is not None:
+            due.append(next_unit)
+        clock.advance_to(min(due))
+        sending = clock.now_s < stop_units_at_s or clock.now_s >= resume_at_s
+        if unit_every_s is not None and clock.now_s >= next_unit:
+            if sending:
+                sim.send_unit(round(clock.now_s * 1e6))
+            next_unit += unit_every_s
+        loop.wake()
+        sim.collect(clock.now_s)
+
+
+def test_one_command_per_release_on_the_absolute_schedule_each_sent_twice() -> None:
+    clock = VirtualClock(100.0)
+    loop, sim, _ = _loop(clock)
+    loop.start()
+    _fly_scripted(clock, loop, sim, 100.95)
+    firsts = [c for i, c in enumerate(sim.commands) if i == 0 or c[1] != sim.commands[i - 1][1]]
+    assert [round(t - 100.0, 6) for t, _, _ in firsts] == [round(0.1 * k, 6) for k in range(10)]
+    pairs = zip(sim.commands[1:], sim.commands, strict=False)
+    repeats = [t for (t, usec, _), (_, usec0, _) in pairs if usec == usec0]
+    assert len(repeats) == 10
+    assert all(t - t0 == pytest.approx(0.005) for t, (t0, _, _) in zip(repeats, firsts, strict=True))
+    rep = loop.report()
+    assert rep["cycles"] == 10 and rep["slips"] == 0 and rep["misses"] == 0
+    assert all(np.isfinite(u).all() for _, _, u in sim.commands)
+
+
+def test_a_cycle_that_overruns_two_periods_counts_two_slips_and_the_schedule_holds() -> None:
+    clock = VirtualClock()
+    slow = {"done": False}
+
+    def slow_send() -> None:  # the command of the release at 0.5 s leaves 0.25 s late
+        if not slow["done"] and clock.now_s >= 0.5:
+            slow["done"] = True
+            clock.advance_to(clock.now_s + 0.25)
+
+    loop, sim, _ = _loop(clock, send_hook=slow_send)
+    loop.start()
+    _fly_scripted(clock, loop, sim, 1.05)
+    rep = loop.report()
+    assert rep["slips"] == 1 and rep["periods_lost"] == 2 and rep["overruns"] == 1 and rep["cycles"] == 9
+    first_sent: dict[int, float] = {}
+    for t, usec, _ in sim.commands:
+        first_sent.setdefault(usec, round(t, 3))
+    assert sorted(first_sent.values()) == [0.0, 0.1, 0.2, 0.3, 0.4, 0.75, 0.8, 0.9, 1.0]  # 0.6, 0.7 lost
+
+
+def test_stale_state_is_said_coasts_and_recovers(capsys: pytest.CaptureFixture[str]) -> None:
+    clock = VirtualClock()
+    said: list[str] = []
+    loop, sim, _ = _loop(clock, log=said)
+    loop.start()
+    _fly_scripted(clock, loop, sim, 2.5, stop_units_at_s=1.0, resume_at_s=2.0)
+    stale = [s for s in said if "state stale" in s]
+    assert len(stale) == 1 and "none for 0.30 s" in stale[0]
+    assert loop.stale.episodes == 1 and not loop.stale.stale
+    assert any("state restored" in s for s in said)
+    coasting = [c for c in sim.commands if 1.35 <= c[0] < 2.0]
+    assert len(coasting) >= 6 and all(np.isfinite(u).all() for _, _, u in coasting)  # a command every cycle
+    assert {c[1] for c in coasting} == {round(0.98 * 1e6)}  # answering the last unit it has
+
+
+def test_lockstep_answers_each_release_once_and_a_resent_unit_again() -> None:
+    clock = VirtualClock()
+    loop, sim, ours = _loop(clock, lockstep=True)
+    loop.start()
+    for k in range(5):
+        sim.send_unit(k * 100_000)
+        loop.wake()
+        sim.collect(clock.now_s)
+    sim.send_unit(400_000)  # the simulator did not hear the answer: the same unit again
+    loop.wake()
+    sim.collect(clock.now_s)
+    stamps = [usec for _, usec, _ in sim.commands]
+    assert stamps == [0, 100_000, 200_000, 300_000, 400_000, 400_000]
+    assert np.array_equal(sim.commands[-1][2], sim.commands[-2][2])
+    assert loop.report()["cycles"] == 5 and not ours.pending()
+
+
+def test_a_parameter_change_applies_between_cycles() -> None:
+    clock = VirtualClock()
+    loop, sim, _ = _loop(clock)
+    loop.start()
+    _fly_scripted(clock, loop, sim, 0.35)
+    assert loop.set_param("MPC_DEADLINE_MS", 30.0) is None
+    assert loop.config.deadline_s == C.deadline_s and loop.params().deadline_s == pytest.approx(0.030)
+    _fly_scripted(clock, loop, sim, 0.45)
+    assert loop.config.deadline_s == pytest.approx(0.030) and loop.monitor.deadline_s == pytest.approx(0.030)
+    assert loop.set_param("MPC_DEADLINE_MS", math.nan) is not None and loop.params().deadline_s == pytest.approx(0.03)
+
+
+def test_delay_compensation_predicts_over_the_reported_latency() -> None:
+    clock = VirtualClock()
+    loop, sim, _ = _loop(clock)
+    loop.start()
+    t = 0.0
+    while t < 1.0:  # units arrive 30 ms old; commands act 60 ms after their measurement
+        clock.advance_to(t)
+        sim.send_unit(round((t - 0.03) * 1e6) if t >= 0.03 else 0, latency_s=0.06 if t > 0.2 else None)
+        loop.wake()
+        while loop.next_wake_s() < t + 0.01:
+            clock.advance_to(loop.next_wake_s())
+            loop.wake()
+        sim.collect(clock.now_s)
+        t = round(t + 0.01, 6)
+    rep = loop.report()
+    assert rep["loop_delay"]["p50"] == pytest.approx(60.0, abs=15.0)  # ms: what the simulator reported
+    assert rep["delay_capped_cycles"] == 0
+
+
+# ---- the loop against the real simulator loop ----------------------------------------------
+
+def _closed_loop(*, lockstep: bool, wind_n: tuple[float, float] = (0.0, 0.0), seed: int = 3,
+                 delay_s: float = 0.0, loss: float = 0.0) -> tuple[FlightLoop, Runner, VirtualClock,
+                                                                  list[MemoryEndpoint]]:
+    from vehicle_sim.disturbances import Wind
+
+    clock = VirtualClock()
+    ours, theirs = memory_pair()
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3)]
+    sim = Simulator(P, (0.0,) * 8, rngs[0], wind=Wind(wind_n))
+    faults = LinkFaults(drop_probability=loss, delay_s=delay_s)
+    runner = Runner(sim, MavlinkLink(theirs, 1, 200), RunnerConfig(lockstep=lockstep), clock=clock,
+                    wait=lambda _s: None, up=FaultyChannel(faults, rngs[1]), down=FaultyChannel(faults, rngs[2]))
+    loop = FlightLoop(FlightOptions(lockstep=lockstep), P, C, sim_link=MavlinkLink(ours, 1, 1), clock=clock,
+                      wait=lambda _s: None, log=lambda _line: None)
+    return loop, runner, clock, [ours, theirs]
+
+
+@pytest.mark.parametrize("lockstep", [False, True])
+def test_closed_loop_in_process_flies_to_five_five(lockstep: bool) -> None:
+    loop, runner, clock, endpoints = _closed_loop(lockstep=lockstep, wind_n=(1.0, 0.0))
+    runner.start()
+    loop.start()
+    run_virtual(clock, [runner, loop], endpoints, until=lambda: runner.sim.time_s >= 0.5, max_s=5.0)
+    assert loop.reposition((5.0, 5.0)) is None and loop.mode is FlightMode.HOLD
+    run_virtual(clock, [runner, loop], endpoints, until=lambda: runner.sim.time_s >= 10.0, max_s=60.0)
+    x, y = runner.sim.state[:2]
+    assert math.hypot(x - 5.0, y - 5.0) < 0.05, (x, y)
+    rep = loop.report()
+    assert rep["cycles"] >= 95 and rep["fallbacks"] == {} and rep["stale_episodes"] == 0
+    assert runner.stats.failsafe_engagements == 0 and runner.stats.commands >= 95
+    assert loop.reposition((50.0, 0.0)) is not None and loop.controller.reference_m == (5.0, 5.0)
+
+
+def test_closed_loop_in_process_is_bit_identical_for_the_same_seed() -> None:
+    finals = []
+    for _ in range(2):
+        loop, runner, clock, endpoints = _closed_loop(lockstep=False, wind_n=(0.5, 0.0), delay_s=0.03, loss=0.1)
+        runner.start()
+        loop.start()
+        loop.reposition((2.0, 3.0))
+        run_virtual(clock, [runner, loop], endpoints, until=lambda r=runner: r.sim.time_s >= 6.0, max_s=60.0)
+        finals.append((runner.sim.state.copy(), loop.report()["cycles"]))
+    assert np.array_equal(finals[0][0], finals[1][0]) and finals[0][1] == finals[1][1]
+
+
+def test_offboard_over_an_in_memory_ground_link_times_out_to_hold() -> None:
+    clock = VirtualClock()
+    ours, theirs = memory_pair(("memory", 10), ("memory", 11))
+    gcs = MavlinkLink(ours, 1, 1)
+    station = MavlinkLink(theirs, 255, 190)
+    loop, sim, _ = _loop(clock, gcs=[gcs])
+    loop.start()
+
+    def stream(now_s: float) -> None:
+        station.send(station.mav.set_position_target_local_ned_encode(
+            int(now_s * 1e3), 1, 1, M.MAV_FRAME_LOCAL_NED, 0b0000_1101_1111_1000, 2.0, 0.0, -3.0,
+            0, 0, 0, 0, 0, 0, 0, 0))
+
+    t = 0.0
+    while t < 1.0:  # stream at 20 Hz, then ask for OFFBOARD
+        _fly_scripted(clock, loop, sim, t + 0.05)
+        stream(clock.now_s)
+        t += 0.05
+    station.send(station.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                                 M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0))
+    _fly_scripted(clock, loop, sim, 1.06)
+    acks = [r.msg for r in station.poll() if r.msg.get_type() == "COMMAND_ACK"]
+    assert acks and acks[-1].result == M.MAV_RESULT_ACCEPTED and loop.mode is FlightMode.OFFBOARD
+    assert loop.controller.reference_m == (2.0, 3.0)
+    last_setpoint_s = loop.modes.setpoint_s  # the stream stopped here
+    _fly_scripted(clock, loop, sim, last_setpoint_s + 0.45)
+    assert loop.mode is FlightMode.OFFBOARD
+    _fly_scripted(clock, loop, sim, last_setpoint_s + 0.55)
+    assert loop.mode is FlightMode.HOLD and loop.controller.reference_m == (2.0, 3.0)
+    _fly_scripted(clock, loop, sim, 2.1)  # the next 1 Hz heartbeat shows it
+    beats = [r.msg for r in station.poll() if r.msg.get_type() == "HEARTBEAT"]
+    assert beats and beats[-1].custom_mode == custom_mode(FlightMode.HOLD)
+    assert loop.report()["cycles"] >= 15
