@@ -18,25 +18,26 @@ from typing import Any
 
 from autopilot.core.fault_injection import TEST_HOOKS_ENV, parse_fault_spec, require_test_hooks
 from autopilot.links.flight_log import FlightLog, TlogWriter
-from autopilot.links.telemetry import Telemetry, make_config
-from autopilot.links.transport import EndpointError, MavlinkLink, open_endpoint
+from autopilot.links.telemetry import Telemetry, TelemetryError, make_config
+from autopilot.links.transport import MavlinkLink, open_endpoint
 from autopilot.loop.flight import FlightLoop, FlightOptions
 from autopilot.params import ControllerConfig, ParameterError, VehicleParams, load_toml
-from autopilot.ui.cli_edge import HelpFormatter
+from autopilot.ui.cli_edge import ArgumentParser, run
 from autopilot.ui.report_view import print_report
 from autopilot.wire import ports
 from autopilot.wire.frames import Home
 from autopilot.wire.signing import Signing, load_key
 from autopilot.wire.zenoh_keys import default_endpoint
 
-__all__ = ["main"]
+__all__ = ["DEFAULT_RT_PRIORITY", "main"]
+
+DEFAULT_RT_PRIORITY = 20  # SCHED_FIFO priority asked for by default, as PX4 asks on Linux
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="autopilot",
-        description="Tethered-load drone autopilot: offset-free MPC at 10 Hz over MAVLink, telemetry on Zenoh.",
-        formatter_class=HelpFormatter)
+        description="Tethered-load drone autopilot: offset-free MPC at 10 Hz over MAVLink, telemetry on Zenoh.")
     p.add_argument("--instance", type=int, default=0,
                    help="vehicle instance i: system id 1+i and every default port offset by i")
     p.add_argument("--system-id", type=int, default=None, help="MAVLink system id (default: 1 + instance)")
@@ -73,9 +74,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="Zenoh JSON5 config file; replaces the loopback defaults (routers, TLS, access control)")
     p.add_argument("--no-zenoh", action="store_true", help="publish no telemetry")
     p.add_argument("--quiet", action="store_true", help="do not print the report on exit")
-    p.add_argument("--rt-priority", type=int, default=None, metavar="PRIO",
-                   help="run the loop under SCHED_FIFO at this priority (1..99; needs root or CAP_SYS_NICE), "
-                        "so other processes cannot delay a release (default: the normal scheduler)")
+    p.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY, metavar="PRIO",
+                   help="run the loop under SCHED_FIFO at this priority (1..99) when permitted (root or "
+                        "CAP_SYS_NICE), so other processes cannot delay a release; 0 for the normal scheduler. "
+                        "Refused by the system: one warning line and the normal scheduler")
     p.add_argument("--inject-solver-faults", default=None, metavar="SPEC",
                    help=f"test hook, refused unless {TEST_HOOKS_ENV}=1: fail the MPC solve in planned cycles, "
                         "e.g. seed=3,count=100,max_streak=10 (see autopilot.core.fault_injection)")
@@ -138,15 +140,19 @@ def _open_links(links: _Links, options: FlightOptions,
     return opened[0], opened[1:]
 
 
-def _realtime_priority(priority: int) -> None:
-    """Put this process under SCHED_FIFO at ``priority``; ParameterError if refused."""
-    if not 1 <= priority <= 99:
-        raise ParameterError(f"--rt-priority {priority} is outside 1..99")
+def _realtime_priority(priority: int) -> str:
+    """Ask for SCHED_FIFO at ``priority`` (0: do not); returns what the banner says of the scheduler."""
+    if not 0 <= priority <= 99:
+        raise ParameterError(f"--rt-priority {priority} is outside 0..99 (0: the normal scheduler)")
+    if priority == 0:
+        return "normal scheduler"
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError) as exc:
-        raise ParameterError(f"--rt-priority {priority}: SCHED_FIFO refused ({exc}); run as root or grant "
-                             "CAP_SYS_NICE") from exc
+        print(f"autopilot: warning: SCHED_FIFO {priority} refused ({exc}); running under the normal scheduler "
+              "(run as root or grant CAP_SYS_NICE for real-time scheduling)", file=sys.stderr, flush=True)
+        return "normal scheduler (SCHED_FIFO refused)"
+    return f"SCHED_FIFO {priority}"
 
 
 def _telemetry(args: argparse.Namespace, system_id: int) -> Telemetry | None:
@@ -157,15 +163,11 @@ def _telemetry(args: argparse.Namespace, system_id: int) -> Telemetry | None:
     try:
         return Telemetry(conf, system_id, "autopilot")
     except Exception as exc:  # noqa: BLE001 - zenoh.ZError, e.g. the port is taken
-        raise ValueError(f"cannot open Zenoh session listening on {listen[0]}: {exc}") from exc
+        raise TelemetryError(f"cannot open Zenoh session listening on {listen[0]}: {exc}") from exc
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        return _main(argv)
-    except KeyboardInterrupt:  # SIGINT before the loop's own handler was installed
-        print("autopilot: interrupted while starting", file=sys.stderr)
-        return 130
+    return run("autopilot", lambda: _main(argv))
 
 
 def _main(argv: list[str] | None) -> int:
@@ -173,8 +175,7 @@ def _main(argv: list[str] | None) -> int:
     telemetry = flight_log = tlog = None
     try:
         options, links, model, config = _options(args)
-        if args.rt_priority is not None:
-            _realtime_priority(args.rt_priority)
+        scheduler = _realtime_priority(args.rt_priority)
         fault_plan = None
         if args.inject_solver_faults is not None:
             require_test_hooks(os.environ)
@@ -185,12 +186,11 @@ def _main(argv: list[str] | None) -> int:
         sim_link, gcs_links = _open_links(links, options, tlog)
         loop = FlightLoop(options, model, config, sim_link=sim_link, gcs_links=gcs_links, telemetry=telemetry,
                           flight_log=flight_log, fault_plan=fault_plan)
-    except (ParameterError, EndpointError, ValueError, OSError) as exc:
+    except BaseException:
         for resource in (telemetry, flight_log, tlog):
             if resource is not None:
                 resource.close()
-        print(f"autopilot: {exc}", file=sys.stderr)
-        return 2
+        raise
     stop = {"requested": False}
 
     def _request_stop(signum: int, frame: Any) -> None:
@@ -202,7 +202,7 @@ def _main(argv: list[str] | None) -> int:
     sims = "lockstep" if options.lockstep else "real time"
     print(f"autopilot[{options.system_id}]: {sims}, sim {links.sim_endpoint}, "
           f"gcs {', '.join(links.gcs_endpoints)}; signing: gcs {'on' if links.gcs_signing_key else 'off'}, "
-          f"sim {'on' if links.sim_signing_key else 'off'}", file=sys.stderr, flush=True)
+          f"sim {'on' if links.sim_signing_key else 'off'}; {scheduler}", file=sys.stderr, flush=True)
     try:
         report = loop.run(lambda: stop["requested"])
     finally:

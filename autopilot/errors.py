@@ -1,11 +1,23 @@
-"""Exceptions of the controller core, built on the builtins so callers may catch either."""
+"""The project's own errors: one base, built on the builtins so callers may catch either.
+
+Every error a user can cause (a bad flag, file, key, endpoint, parameter or input) is a
+:class:`TetheredError` whose message names the problem and the limit. The programs catch it at
+one place, their command-line edge (:func:`autopilot.ui.cli_edge.run`), print one line and exit
+with :attr:`TetheredError.exit_code`; anything else is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
-__all__ = ["ControllerError", "ModelStructureError"]
+__all__ = ["ControllerError", "ModelStructureError", "TetheredError"]
 
 
-class ControllerError(ValueError):
+class TetheredError(Exception):
+    """Base of the project's errors; ``exit_code`` is what a program exits with (2: bad input)."""
+
+    exit_code: int = 2
+
+
+class ControllerError(TetheredError, ValueError):
     """An input to the controller core is malformed (wrong shape, unknown option)."""
 
 

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+from autopilot.errors import TetheredError
+
 __all__ = [
     "STATE_NAMES",
     "ControllerConfig",
@@ -39,7 +41,7 @@ __all__ = [
 STATE_NAMES = ("x", "y", "psi", "theta", "vx", "vy", "psi_dot", "theta_dot")  # the state vector's order
 
 
-class ParameterError(ValueError):
+class ParameterError(TetheredError, ValueError):
     """A parameter is unknown, of the wrong type, or outside its valid range."""
 
 

@@ -56,12 +56,12 @@ from pathlib import Path
 
 from rich.console import Console
 
-from autopilot.links.transport import EndpointError
+from autopilot.ui.cli_edge import ArgumentParser, run
 from autopilot.wire import ports
-from autopilot.wire.signing import Signing, SigningError, load_key
+from autopilot.wire.signing import Signing, load_key
 from autopilot.wire.zenoh_keys import default_endpoint
 from gcs_cli import animate, goto, hold, monitor, params, plot, status, timing
-from gcs_cli.exit_codes import ExitCode, GcsError, UsageError
+from gcs_cli.exit_codes import ExitCode, UsageError
 from gcs_cli.link import VehicleLink
 from gcs_cli.zenoh_link import open_telemetry
 
@@ -121,7 +121,7 @@ def _zenoh_flags() -> argparse.ArgumentParser:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="gcs", description="Ground station for the tethered-load drone.",
+    parser = ArgumentParser(prog="gcs", description="Ground station for the tethered-load drone.",
                                      epilog="Exit codes: 0 ok, 2 usage, 3 refused, 4 timed out, 5 no vehicle, "
                                             "6 vehicle lost, 130 interrupted.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -239,23 +239,18 @@ def _sigint_sets(stop: threading.Event) -> Iterator[None]:
 
 def main(argv: list[str] | None = None, *, stop: threading.Event | None = None) -> int:
     """Run one gcs command; returns its exit code. ``stop``, when set, interrupts it as SIGINT does."""
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:  # argparse: --help (0) or a usage error (2), already printed
-        return int(exc.code or 0)
-    stop = stop or threading.Event()
+    return run("gcs", lambda: _command(build_parser().parse_args(argv), stop or threading.Event()))
+
+
+def _command(args: argparse.Namespace, stop: threading.Event) -> int:
     name = "param " + args.param_command if args.command == "param" else args.command
     console = Console(highlight=False)
-    try:
+
+    def body() -> int:
         with _sigint_sets(stop):
             _run(args, console, stop)
-    except GcsError as exc:
-        print(f"gcs {name}: {exc}", file=sys.stderr, flush=True)
-        return int(exc.code)
-    except (EndpointError, SigningError) as exc:
-        print(f"gcs {name}: {exc}", file=sys.stderr, flush=True)
-        return int(ExitCode.USAGE)
-    return int(ExitCode.OK)
+        return int(ExitCode.OK)
+    return run(f"gcs {name}", body)
 
 
 if __name__ == "__main__":

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import enum
 
+from autopilot.errors import TetheredError
+
 __all__ = ["ExitCode", "GcsError", "Interrupted", "NoVehicle", "Refused", "TimedOut", "UsageError", "VehicleLost"]
 
 
@@ -17,7 +19,7 @@ class ExitCode(enum.IntEnum):
     INTERRUPTED = 130  # SIGINT (128 + 2, the shell's convention)
 
 
-class GcsError(Exception):
+class GcsError(TetheredError):
     """A command's failure: a one-line message and the exit code it maps to."""
 
     code: ExitCode = ExitCode.USAGE
@@ -26,6 +28,10 @@ class GcsError(Exception):
         super().__init__(message)
         if code is not None:
             self.code = code
+
+    @property  # type: ignore[override]
+    def exit_code(self) -> int:
+        return int(self.code)
 
 
 class UsageError(GcsError):

@@ -12,7 +12,8 @@ from tests.procs import ROOT
 
 
 @pytest.mark.parametrize("args,words", [
-    (["--rt-priority", "0"], "--rt-priority 0 is outside 1..99"),
+    (["--rt-priority", "100"], "--rt-priority 100 is outside 0..99"),
+    (["--bogus"], "unrecognized arguments: --bogus"),
     (["--instance", "-1"], "--instance -1 is outside 0..100"),
     (["--deadline-ms", "150"], "must be below the period"),
     (["--params", "/nonexistent/params.toml"], "cannot read parameter file"),

@@ -13,18 +13,18 @@ import json
 import signal
 import sys
 from contextlib import ExitStack
-from typing import NoReturn
 
 import numpy as np
 
 from autopilot.links.telemetry import Telemetry, make_config
-from autopilot.links.transport import EndpointError, MavlinkLink, open_endpoint
-from autopilot.params import ParameterError, VehicleParams, load_toml
+from autopilot.links.transport import MavlinkLink, open_endpoint
+from autopilot.params import VehicleParams, load_toml
+from autopilot.ui.cli_edge import ArgumentParser, run
 from autopilot.wire import ports
-from autopilot.wire.signing import Signing, SigningError, load_key
+from autopilot.wire.signing import Signing, load_key
 from autopilot.wire.zenoh_keys import default_endpoint
-from vehicle_sim.disturbances import DisturbanceError, StateNoise, Wind
-from vehicle_sim.link_faults import FaultyChannel, LinkFaultError, LinkFaults
+from vehicle_sim.disturbances import StateNoise, Wind
+from vehicle_sim.link_faults import FaultyChannel, LinkFaults
 from vehicle_sim.runner import COMPONENT_ID, Runner, RunnerConfig
 from vehicle_sim.sim import DEFAULT_STEP_S, Simulator, SimulatorError
 from vehicle_sim.trajectory_log import TrajectoryLog
@@ -34,27 +34,9 @@ __all__ = ["build_parser", "main"]
 PROG = "vehicle-sim"
 
 
-class _UsageError(Exception):
-    """A bad command line; becomes exit code 2."""
-
-
-class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows every default, except where the help text already states a computed one."""
-
-    def _get_help_string(self, action: argparse.Action) -> str | None:
-        if action.default is None or action.default is False:
-            return action.help
-        return super()._get_help_string(action)
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        raise _UsageError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Simulate the tethered-load drone and serve it to the autopilot over MAVLink.",
-                formatter_class=_HelpFormatter)
+    p = ArgumentParser(prog=PROG,
+                       description="Simulate the tethered-load drone and serve it to the autopilot over MAVLink.")
     link = p.add_argument_group("link")
     link.add_argument("--instance", type=int, default=0, metavar="I",
                       help="vehicle instance: offsets the default port (4560+I), system id (1+I) and Zenoh endpoint")
@@ -119,19 +101,7 @@ def _stderr(line: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        args = build_parser().parse_args(argv)
-    except _UsageError as exc:
-        _stderr(f"error: {exc} (see --help)")
-        return 2
-    try:
-        return _run(args)
-    except (ParameterError, EndpointError, SimulatorError, DisturbanceError, LinkFaultError, SigningError) as exc:
-        _stderr(f"error: {exc}")
-        return 2
-    except KeyboardInterrupt:  # SIGINT before the loop's own handler was installed
-        _stderr("interrupted while starting")
-        return 130
+    return run(PROG, lambda: _run(build_parser().parse_args(argv)))
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -20,10 +20,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from autopilot.errors import TetheredError
+
 __all__ = ["DisturbanceError", "GustProcess", "StateNoise", "Wind"]
 
 
-class DisturbanceError(ValueError):
+class DisturbanceError(TetheredError, ValueError):
     """A disturbance setting is out of range."""
 
 

@@ -17,12 +17,14 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
+from autopilot.errors import TetheredError
+
 __all__ = ["FaultyChannel", "LinkFaults", "LinkFaultError"]
 
 T = TypeVar("T")
 
 
-class LinkFaultError(ValueError):
+class LinkFaultError(TetheredError, ValueError):
     """A link fault setting is out of range."""
 
 

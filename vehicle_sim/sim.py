@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from autopilot.errors import TetheredError
 from autopilot.params import VehicleParams
 from vehicle_sim.disturbances import GustProcess, Wind
 from vehicle_sim.dynamics import State, integrate
@@ -30,7 +31,7 @@ __all__ = ["DEFAULT_STEP_S", "SimulatorError", "Simulator", "TruthSample", "whol
 DEFAULT_STEP_S = 1e-3
 
 
-class SimulatorError(ValueError):
+class SimulatorError(TetheredError, ValueError):
     """A simulator setting is inconsistent (for example a period that is not a whole number of steps)."""
 
 

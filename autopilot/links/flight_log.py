@@ -35,6 +35,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from autopilot.errors import TetheredError
 from autopilot.params import ControllerConfig, VehicleParams
 from autopilot.wire.zenoh_keys import to_json
 
@@ -44,7 +45,7 @@ FORMAT = "tethered-sitl-flight-log"
 VERSION = 1
 
 
-class FlightLogError(ValueError):
+class FlightLogError(TetheredError, ValueError):
     """A flight log cannot be read: wrong format, version or a malformed line."""
 
 
@@ -54,7 +55,7 @@ class FlightLog:
     def __init__(self, path: str | Path, model: VehicleParams, config: ControllerConfig,
                  flush_every: int = 10) -> None:
         self.path = Path(path)
-        self._fh: IO[str] = self.path.open("w", encoding="utf-8")
+        self._fh: IO[str] = _open_for_writing(self.path, "w", "flight log")
         self._flush_every = flush_every
         self._pending = 0
         self.lines = 0
@@ -107,7 +108,7 @@ class TlogWriter:
 
     def __init__(self, path: str | Path, clock: Callable[[], float] = time.time) -> None:
         self.path = Path(path)
-        self._fh = self.path.open("wb")
+        self._fh = _open_for_writing(self.path, "wb", "tlog")
         self._clock = clock
         self.frames = 0
 
@@ -117,3 +118,11 @@ class TlogWriter:
 
     def close(self) -> None:
         self._fh.close()
+
+
+def _open_for_writing(path: Path, mode: str, what: str) -> Any:
+    """``path`` opened with ``mode``; FlightLogError naming the file when the system refuses."""
+    try:
+        return path.open(mode, encoding="utf-8") if "b" not in mode else path.open(mode)
+    except OSError as exc:
+        raise FlightLogError(f"cannot write {what} {path}: {exc.strerror}") from exc

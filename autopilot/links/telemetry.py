@@ -20,9 +20,14 @@ from typing import Any
 
 import zenoh
 
+from autopilot.errors import TetheredError
 from autopilot.wire.zenoh_keys import key, to_json
 
-__all__ = ["Telemetry", "make_config"]
+__all__ = ["Telemetry", "TelemetryError", "make_config"]
+
+
+class TelemetryError(TetheredError, ValueError):
+    """A Zenoh config cannot be loaded or a session cannot be opened."""
 
 
 def make_config(
@@ -39,9 +44,9 @@ def make_config(
     if config_file is not None:
         try:
             return zenoh.Config.from_file(str(config_file))
-        except Exception as exc:  # zenoh raises its own ZError; re-raise as ValueError
+        except Exception as exc:  # noqa: BLE001 - zenoh raises its own ZError; re-raised as ours
             reason = str(exc).split(" at /", 1)[0]  # drop the Rust source location
-            raise ValueError(f"cannot load Zenoh config {config_file}: {reason}") from exc
+            raise TelemetryError(f"cannot load Zenoh config {config_file}: {reason}") from exc
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))

@@ -43,6 +43,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
+from autopilot.errors import TetheredError
 from autopilot.wire.datagram import split_datagram
 from autopilot.wire.mavlink import mavlink2, new_mav
 from autopilot.wire.signing import Signing
@@ -54,7 +55,7 @@ _MAX_DATAGRAM = 65535
 _MAX_PEERS = 64
 _BAD_DATA_REASONS = (("Bad prefix", "bad_prefix"), ("invalid MAVLink message length", "bad_length"),
                      ("invalid MAVLink CRC", "bad_crc"), ("invalid incompat_flags", "bad_flags"))
-class EndpointError(ValueError):
+class EndpointError(TetheredError, ValueError):
     """A connection string is malformed or its socket cannot be opened."""
 
 

@@ -12,12 +12,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from autopilot.errors import TetheredError
 from autopilot.params import ControllerConfig, ParameterError
 
 __all__ = ["PARAMS", "ParamRefused", "ParamSpec", "apply", "read", "spec"]
 
 
-class ParamRefused(ValueError):
+class ParamRefused(TetheredError, ValueError):
     """A parameter name is unknown or its value is outside the declared range."""
 
 

@@ -29,6 +29,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 
+from autopilot.errors import TetheredError
 from autopilot.wire.mavlink import mavlink2
 
 __all__ = ["KEY_BYTES", "STALE_WINDOW_S", "Signing", "SigningError", "load_key", "mavlink_timestamp"]
@@ -41,7 +42,7 @@ _SIGNATURE_BLOCK = 13  # link id (1), timestamp (6), signature (6)
 _MAX_STREAMS = 256
 
 
-class SigningError(ValueError):
+class SigningError(TetheredError, ValueError):
     """A signing key file is missing or malformed."""
 
 
