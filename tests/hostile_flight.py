@@ -79,7 +79,7 @@ def fly(workdir: Path, *, flood: bool, flight_s: float, count: int, rate_hz: flo
                       "--gcs", str(ports.gcs), "--count", str(count), "--pool", str(pool or count),
                       "--rate", str(rate_hz), "--json", str(out["relay"]))
         _pin(relay, 1)
-        assert _wait_text(relay, "ready", 60.0), relay.stderr()  # it draws the frames first
+        assert _wait_text(relay, "ready", 180.0), relay.stderr()  # it draws the frames first (CPU-bound)
         sim = start("vehicle-sim", "vehicle_sim", "--link", f"udpin:127.0.0.1:{ports.sim}", "--no-zenoh",
                     "--log", str(out["log"]))
         _pin(sim, 1)
