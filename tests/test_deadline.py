@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from autopilot.core.controller import Source
 from autopilot.loop.deadline import CycleRecord, TimingMonitor
 
 
@@ -12,7 +13,7 @@ def _rec(response_ms: float, fallback: str | None = None) -> CycleRecord:
     s = response_ms * 1e-3
     return CycleRecord(release_jitter_s=1e-4, state_age_s=5e-3, estimator_s=1e-5, ots_s=1e-5, mpc_s=s / 2,
                        compute_s=s / 2, response_s=s, iterations=3, solver_status="solved",
-                       source="qp" if fallback is None else fallback, fallback=fallback)
+                       source=Source.QP if fallback is None else Source.LQR_FALLBACK, fallback=fallback)
 
 
 def test_overruns_slips_and_runs_of_misses_are_counted_apart() -> None:

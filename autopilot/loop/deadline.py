@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from autopilot.core.controller import Source
+
 __all__ = ["CycleRecord", "HISTOGRAM_EDGES_MS", "TimingMonitor"]
 
 # Response-time histogram bins (ms); the last bin is open-ended.
@@ -48,7 +50,7 @@ class CycleRecord:
     response_s: float
     iterations: int
     solver_status: str
-    source: str  # which path produced the input (see autopilot.core.controller)
+    source: Source  # which path produced the input
     fallback: str | None  # None when the optimal solution was applied
     loop_delay_s: float = 0.0  # measurement-to-actuation delay compensated (autopilot.core.delay)
 
@@ -69,7 +71,7 @@ class TimingMonitor:
         self.consecutive_misses = 0
         self.max_consecutive_misses = 0
         self.fallbacks: Counter[str] = Counter()
-        self.sources: Counter[str] = Counter()
+        self.sources: Counter[Source] = Counter()
         self.solver_status: Counter[str] = Counter()
         self.iterations_max = 0
 

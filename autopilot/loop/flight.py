@@ -443,7 +443,7 @@ class FlightLoop:
             release_jitter_s=start_s - release_s, state_age_s=state_age_s,
             estimator_s=result.estimator_s, ots_s=result.ots_s, mpc_s=result.mpc_s,
             compute_s=result.total_s, response_s=sent_s - release_s, iterations=result.iterations,
-            solver_status=result.status, source=result.source.value, fallback=result.fallback,
+            solver_status=result.status, source=result.source, fallback=result.fallback,
             loop_delay_s=loop_delay)
 
     def _reconfigure(self) -> None:
