@@ -31,12 +31,14 @@ test: lint
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not process"
 
-# Benchmarks print their figures; each writes JSON when given --json PATH.
+# Benchmarks print their figures and write docs/data/*.json; docs/benchmarks.md is rendered from them.
 bench: $(STAMP)
-	$(BIN)/python benchmarks/controller_step.py
-	$(BIN)/python benchmarks/sim_speed.py
-	$(BIN)/python benchmarks/sitl_flight.py
-	$(BIN)/python benchmarks/hostile_flood.py
+	mkdir -p docs/data
+	$(BIN)/python benchmarks/controller_step.py --json docs/data/controller_step.json
+	$(BIN)/python benchmarks/sim_speed.py --json docs/data/sim_speed.json
+	$(BIN)/python benchmarks/sitl_flight.py --json docs/data/sitl_flight.json
+	$(BIN)/python benchmarks/hostile_flood.py --json docs/data/hostile_flood.json
+	$(BIN)/python benchmarks/render_docs.py
 
 # The paper's experiments (Figs. 2-5): PNGs and paper_figures.json in out/figures.
 figures: $(STAMP)
