@@ -15,8 +15,8 @@ every MAVLink sender puts whole frames in a datagram, so a datagram is cut into 
 their headers before pymavlink sees them: bytes where a frame should start end the
 datagram (``bad_prefix``, counted once per datagram), and a frame that runs past its end
 is dropped (``truncated``) rather than joined to the next datagram. Junk thus costs a
-header check, not a byte-by-byte resynchronisation (``benchmarks/hostile_flood.py``: x14
-for oversized frames, x48 for random bytes). A ``udpout`` link is point to point: its
+header check, not a byte-by-byte resynchronisation (``benchmarks/hostile_flood.py`` measures
+it). A ``udpout`` link is point to point: its
 socket is connected to the destination, so the kernel drops datagrams from any other
 address (and the link drops any that slip through, ``foreign_source``), and an ICMP "port
 unreachable" answering a send is seen: :attr:`MavlinkLink.peer_gone` counts such signs
