@@ -24,6 +24,7 @@ nothing back, so their stage values are never formed). It agrees with repeated
 from __future__ import annotations
 
 import math
+from typing import MutableSequence
 
 import numpy as np
 
@@ -84,10 +85,15 @@ def integrate(
     step_s: float,
     steps: int,
     force_n: tuple[float, float] = _NO_FORCE,
+    trace: MutableSequence[float] | None = None,
+    forces_n: list[tuple[float, float]] | None = None,
 ) -> State:
     """``steps`` RK4 steps of ``step_s`` from ``state`` with thrusts and force held; floats in, floats out.
 
-    No saturation here: the caller passes the thrusts that act.
+    No saturation here: the caller passes the thrusts that act. ``forces_n``, when given,
+    is the external force of each step (``steps`` of them, a gust), replacing ``force_n``;
+    the result is the same as one call per step. With ``trace``, the eight numbers of the
+    state after every step are appended to it (what a campaign checks its limits against).
     """
     x, y, psi, th, vx, vy, pd, td = state
     f1, f2 = thrust_n
@@ -99,13 +105,17 @@ def integrate(
     # ay = gy + a cos(psi) + b sin(th) sin(psi + th) - k cos(th) th_dot^2
     # th_ddot = c sin(psi - th);  psi_ddot = ap (constant while the thrusts are held)
     a, b, k, c = ft / m, ft * ml / (md * m), lr * ml / m, ft / (lr * md)
-    gx, gy = fx / m, fy / m - params.gravity_m_s2
+    g = params.gravity_m_s2
+    gx, gy = fx / m, fy / m - g
     ap = (f2 - f1) * params.arm_length_m / params.inertia_kg_m2
     h = step_s
     h2, h6 = 0.5 * h, h / 6.0
     hh6, h2ap, hap, hh2ap = h * h6, h2 * ap, h * ap, h * h2 * ap
     sin, cos = math.sin, math.cos
-    for _ in range(steps):
+    for i in range(steps):
+        if forces_n is not None:
+            fx, fy = forces_n[i]
+            gx, gy = fx / m, fy / m - g
         sp, cp, st, ct = sin(psi), cos(psi), sin(th), cos(th)
         u, v, q = sp * ct, cp * st, td * td
         tdd1 = c * (u - v)
@@ -139,6 +149,8 @@ def integrate(
         td += h6 * (tdd1 + 2.0 * (tdd2 + tdd3) + tdd4)
         psi += h * pd + hh2ap
         pd += hap
+        if trace is not None:
+            trace.extend((x, y, psi, th, vx, vy, pd, td))
     return (x, y, psi, th, vx, vy, pd, td)
 
 

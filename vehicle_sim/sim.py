@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import MutableSequence
 
 import numpy as np
 
@@ -136,14 +137,18 @@ class Simulator:
         """Integrate ``duration_s`` (a whole number of steps) with the held command or the failsafe law."""
         self.advance_steps(whole_steps(duration_s, self.step_s, "advance duration"))
 
-    def advance_steps(self, steps: int) -> None:
-        """Integrate ``steps`` integration steps; see the module docstring for what acts in each."""
+    def advance_steps(self, steps: int, trace: MutableSequence[float] | None = None) -> None:
+        """Integrate ``steps`` integration steps; see the module docstring for what acts in each.
+
+        With ``trace``, the eight numbers of the truth after every step are appended to it.
+        """
         if steps <= 0:
             return
         p, h = self.params, self.step_s
-        if not self.failsafe and self._lag == 0.0 and self._gust is None:
+        if not self.failsafe and self._lag == 0.0:
             self._thrust = self._command
-            self._state = integrate(self._state, self._command, p, h, steps, self._wind.constant_n)
+            forces = self._gust.forces_n(steps) if self._gust is not None else None
+            self._state = integrate(self._state, self._command, p, h, steps, self._wind.constant_n, trace, forces)
         else:
             forces = self._gust.forces_n(steps) if self._gust is not None else [self._wind.constant_n] * steps
             lag = self._lag
@@ -152,7 +157,7 @@ class Simulator:
                 command = attitude_hold(state[2], state[6], p) if self.failsafe else self._command
                 if lag == 0.0:
                     thrust = command
-                state = integrate(state, thrust, p, h, 1, force)
+                state = integrate(state, thrust, p, h, 1, force, trace)
                 if lag > 0.0:
                     thrust = (command[0] + (thrust[0] - command[0]) * lag,
                               command[1] + (thrust[1] - command[1]) * lag)

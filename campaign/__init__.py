@@ -1,0 +1,1 @@
+"""Flight-envelope campaigns: thousands of seeded in-process closed-loop flights, on Dask."""

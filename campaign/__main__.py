@@ -1,0 +1,7 @@
+"""``python -m campaign``: the campaign CLI."""
+
+import sys
+
+from campaign.cli import main
+
+sys.exit(main())

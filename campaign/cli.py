@@ -1,0 +1,173 @@
+"""``campaign``: fly thousands of seeded closed-loop flights, replay one, compare two result sets.
+
+Exit codes: 0 done; 1 a replay differs from its row; 2 usage (bad flags, scenario file,
+results); 130 interrupted (the finished flights are kept and a partial summary written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from autopilot.cli_util import HelpFormatter
+from campaign.results import TIMING_COLUMNS, ResultsError, load_meta, read_rows
+from campaign.spec import SpecError, load_spec
+
+__all__ = ["build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="campaign", formatter_class=HelpFormatter, description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", formatter_class=HelpFormatter, help="fly a scenario's flights",
+                         description="Fly flights 0 .. N-1 of a scenario file on Dask and write the results.")
+    run.add_argument("spec", type=Path, help="scenario file (TOML), e.g. campaigns/envelope.toml")
+    run.add_argument("--flights", type=int, help="number of flights (default: the file's campaign.flights)")
+    run.add_argument("--seed", type=int, help="campaign seed (default: the file's campaign.seed)")
+    run.add_argument("--workers", type=int, help="local worker processes (default: one per core)")
+    run.add_argument("--scheduler", help="an existing Dask scheduler, tcp://HOST:PORT, instead of a local cluster")
+    run.add_argument("--out", type=Path, default=Path("campaign-out"), help="results directory")
+    run.add_argument("--json", type=Path, help="also write the summary JSON here")
+    run.add_argument("--resume", action="store_true", help="skip flights already in the results directory")
+    run.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    run.add_argument("--checkpoint-s", type=float, default=10.0, help="write the rows gathered so far this often")
+    replay = sub.add_parser("replay", formatter_class=HelpFormatter, help="re-fly one flight, write its flight log",
+                            description="Re-fly one flight of a results directory, write the flight log that "
+                                        "`gcs plot` and `gcs animate` read, and check the outcome is its row.")
+    replay.add_argument("results", type=Path, help="results directory of `campaign run`")
+    replay.add_argument("flight", type=int, help="flight index (the `flight` column)")
+    replay.add_argument("--log", type=Path, help="flight log to write (default: RESULTS/flight-ID.jsonl)")
+    compare = sub.add_parser("compare", formatter_class=HelpFormatter, help="two result sets side by side",
+                             description="Verdict counts and metrics of two results directories side by side, "
+                                         "and the flights whose verdict differs.")
+    compare.add_argument("a", type=Path)
+    compare.add_argument("b", type=Path)
+    return parser
+
+
+def _positive(name: str, value: int | None) -> None:
+    if value is not None and value <= 0:
+        raise SpecError(f"{name} {value} must be >= 1")
+
+
+def _run(args: argparse.Namespace) -> int:
+    from campaign.engine import run_campaign
+
+    spec = load_spec(args.spec)
+    if args.seed is not None:
+        spec = spec.with_seed(args.seed)
+    _positive("--flights", args.flights)
+    _positive("--workers", args.workers)
+    if not (math.isfinite(args.checkpoint_s) and args.checkpoint_s > 0):
+        raise SpecError(f"--checkpoint-s {args.checkpoint_s} must be > 0")
+    if args.resume and (args.out / "campaign.json").exists():
+        previous = load_meta(args.out)
+        if previous.source != spec.source or previous.seed != spec.seed:
+            raise SpecError(f"--resume: {args.out} holds another campaign (scenario or seed differs)")
+    flights = args.flights if args.flights is not None else spec.flights
+    tty = sys.stdout.isatty()
+
+    def on_row(row: dict[str, Any]) -> None:
+        if not tty:
+            print(f"flight {row['flight']} {row['verdict']}", flush=True)
+
+    outcome = run_campaign(spec, flights, args.out, workers=args.workers, scheduler=args.scheduler,
+                           resume=args.resume, json_path=args.json, progress=tty,
+                           checkpoint_s=args.checkpoint_s, on_row=on_row)
+    s = outcome.summary
+    if not args.no_figures and s["flights"]:
+        from campaign.figures import write_figures
+
+        write_figures(read_rows(args.out), args.out / "figures", spec.name)
+    print(f"{s['flights']} of {s['requested']} flights: arrived {s['arrived']}, refused {s['refused']}, "
+          f"timed out {s['timed_out']}, limit violations {s['limit_violations']}, left box {s['left_box']}, "
+          f"lost {s['lost']}; deadline overruns {s['deadline_overruns']}; {s['flights_per_s']:.2f} flights/s "
+          f"on {s['workers']} workers; results in {args.out}", flush=True)
+    if outcome.interrupted:
+        print("interrupted: the finished flights are kept; `--resume` flies the rest", file=sys.stderr)
+        return 130
+    return 0
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return a == b
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from campaign.closed_loop import fly
+
+    spec = load_meta(args.results)
+    rows = {int(r["flight"]): r for r in read_rows(args.results)}
+    if args.flight not in rows:
+        raise ResultsError(f"flight {args.flight} is not in {args.results} ({len(rows)} flights)")
+    log = args.log or args.results / f"flight-{args.flight}.jsonl"
+    row = fly(spec.flight(args.flight), flight_log=log)
+    stored = rows[args.flight]
+    differ = [k for k in stored if k not in TIMING_COLUMNS and not _same(stored[k], row.get(k))]
+    print(f"flight {args.flight}: {row['verdict']}, final ({row['final_x_m']:.3f}, {row['final_y_m']:.3f}) m; "
+          f"flight log {log}")
+    if differ:
+        for k in differ:
+            print(f"  differs from its row: {k} = {row.get(k)!r}, row has {stored[k]!r}")
+        return 1
+    print("identical to its row (compute timings are measured anew)")
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from campaign.closed_loop import VERDICTS
+
+    a, b = ({int(r["flight"]): r for r in read_rows(p)} for p in (args.a, args.b))
+    table = Table(title="campaign compare")
+    table.add_column("")
+    table.add_column(str(args.a), justify="right")
+    table.add_column(str(args.b), justify="right")
+    table.add_row("flights", str(len(a)), str(len(b)))
+    for verdict in VERDICTS:
+        table.add_row(verdict, *(str(sum(1 for r in rows.values() if r["verdict"] == verdict)) for rows in (a, b)))
+
+    def median(rows: dict[int, dict[str, Any]], key: str) -> str:
+        import numpy as np
+
+        values = [r[key] for r in rows.values() if r["verdict"] == "arrived" and math.isfinite(r[key])]
+        return f"{np.median(values):.2f}" if values else "-"
+
+    for key in ("settle_s", "overshoot_m", "max_psi_deg", "max_psi_minus_theta_deg"):
+        table.add_row(f"{key} median (arrived)", median(a, key), median(b, key))
+    for key in ("deadline_overruns", "fallbacks"):
+        table.add_row(f"{key} total", *(str(int(sum(r[key] for r in rows.values()))) for rows in (a, b)))
+    console = Console(highlight=False)
+    console.print(table)
+    changed = [i for i in sorted(set(a) & set(b)) if a[i]["verdict"] != b[i]["verdict"]]
+    console.print(f"{len(changed)} of {len(set(a) & set(b))} shared flights changed verdict"
+                  + (": " + ", ".join(f"{i} {a[i]['verdict']}->{b[i]['verdict']}" for i in changed[:20])
+                     if changed else ""))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one campaign command; returns its exit code."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2), already printed
+        return int(exc.code or 0)
+    try:
+        return {"run": _run, "replay": _replay, "compare": _compare}[args.command](args)
+    except (SpecError, ResultsError) as exc:
+        print(f"campaign {args.command}: {exc}", file=sys.stderr, flush=True)
+        return 2
+    except KeyboardInterrupt:
+        print(f"campaign {args.command}: interrupted", file=sys.stderr, flush=True)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""Runs a campaign's flights on Dask: an embedded LocalCluster by default, or an existing scheduler.
+
+Flights go out in small batches (one task flies several, so the scheduler's per-task cost
+stays small beside a flight) and come back in any order; each row depends only on the
+campaign seed and the flight's index, so the results are the same whatever the engine and
+the number of workers. The rows gathered so far are written every ``checkpoint_s`` and on
+the way out, so Ctrl-C (``KeyboardInterrupt``) keeps every finished flight; with
+``resume`` the flights already in the results file are not flown again.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from campaign.closed_loop import VERDICTS, fly
+from campaign.results import RESULTS_FILE, read_rows, summarise, write_meta, write_rows, write_summary
+from campaign.spec import CampaignSpec
+
+__all__ = ["RunOutcome", "fly_batch", "run_campaign"]
+
+_TASKS_PER_WORKER = 8  # batches in flight per worker: enough to balance, few enough to keep latency low
+
+
+def fly_batch(spec: CampaignSpec, indices: list[int]) -> list[dict[str, Any]]:
+    """Fly flights ``indices`` of ``spec`` one after another (what one Dask task does)."""
+    return [fly(spec.flight(i)) for i in indices]
+
+
+@dataclass
+class RunOutcome:
+    """What :func:`run_campaign` did: the summary written, and whether it was cut short."""
+
+    summary: dict[str, Any]
+    interrupted: bool
+
+
+def _batches(indices: list[int], workers: int) -> list[list[int]]:
+    size = max(1, min(16, math.ceil(len(indices) / max(1, workers * _TASKS_PER_WORKER))))
+    return [indices[i:i + size] for i in range(0, len(indices), size)]
+
+
+def _client(scheduler: str | None, workers: int) -> tuple[Any, Any]:
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        return Client(scheduler, timeout="10s"), None
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                           host="127.0.0.1", silence_logs=40)
+    return Client(cluster), cluster
+
+
+def run_campaign(spec: CampaignSpec, flights: int, out_dir: Path, *, workers: int | None = None,
+                 scheduler: str | None = None, resume: bool = False, json_path: Path | None = None,
+                 progress: bool = True, checkpoint_s: float = 10.0,
+                 on_row: Callable[[dict[str, Any]], None] | None = None) -> RunOutcome:
+    """Fly flights ``0 .. flights-1`` of ``spec`` and write results, summary and metadata to ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows: dict[int, dict[str, Any]] = {}
+    if resume and (out_dir / RESULTS_FILE).exists():
+        rows = {int(r["flight"]): r for r in read_rows(out_dir) if int(r["flight"]) < flights}
+    write_meta(out_dir, spec)
+    todo = [i for i in range(flights) if i not in rows]
+    client, cluster = _client(scheduler, workers or os.cpu_count() or 1) if todo else (None, None)
+    n_workers = len(client.scheduler_info()["workers"]) if client is not None else 0
+    counts = Counter(r["verdict"] for r in rows.values())
+    interrupted = False
+    started = time.perf_counter()
+    flown = 0
+    futures: list[Any] = []
+    try:
+        if todo:
+            from dask.distributed import as_completed
+
+            futures = [client.submit(fly_batch, spec, batch, pure=False) for batch in _batches(todo, n_workers)]
+            with _progress(progress, len(todo), counts) as advance:
+                last_write = time.perf_counter()
+                for future in as_completed(futures):
+                    batch_rows = future.result()
+                    for row in batch_rows:
+                        rows[int(row["flight"])] = row
+                        counts[row["verdict"]] += 1
+                        if on_row is not None:
+                            on_row(row)
+                    flown += len(batch_rows)
+                    advance(len(batch_rows), counts)
+                    if time.perf_counter() - last_write >= checkpoint_s:
+                        write_rows(rows.values(), out_dir)
+                        last_write = time.perf_counter()
+    except KeyboardInterrupt:
+        interrupted = True
+        for future in futures:
+            future.cancel()
+    finally:
+        wall_s = time.perf_counter() - started
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    if rows:
+        write_rows(rows.values(), out_dir)
+    summary = summarise(list(rows.values()), spec, flights_per_s=flown / wall_s if flown and wall_s > 0 else 0.0,
+                        wall_s=wall_s, workers=n_workers, engine=scheduler or "local",
+                        partial=len(rows) < flights, requested=flights)
+    write_summary(summary, out_dir, json_path)
+    return RunOutcome(summary, interrupted)
+
+
+class _progress:
+    """A rich progress bar with the verdict counts (or nothing, when off)."""
+
+    def __init__(self, enabled: bool, total: int, counts: Counter[str]) -> None:
+        self._enabled, self._total, self._counts = enabled, total, counts
+        self._bar: Any = None
+        self._task: Any = None
+
+    @staticmethod
+    def _text(counts: Counter[str]) -> str:
+        return "  ".join(f"{v} {counts.get(v, 0)}" for v in VERDICTS)
+
+    def __enter__(self) -> Callable[[int, Counter[str]], None]:
+        if self._enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self._bar = Progress(TextColumn("flights"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                                 TextColumn("{task.fields[verdicts]}"), transient=False)
+            self._bar.__enter__()
+            self._task = self._bar.add_task("flights", total=self._total, verdicts=self._text(self._counts))
+
+        def advance(n: int, counts: Counter[str]) -> None:
+            if self._bar is not None:
+                self._bar.update(self._task, advance=n, verdicts=self._text(counts))
+
+        return advance
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.__exit__(None, None, None)

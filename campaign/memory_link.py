@@ -1,0 +1,105 @@
+"""An in-memory simulator link for in-process flights: message objects, quantised as the wire does.
+
+:meth:`MemoryLink.pair` gives the two ends. ``send`` hands the other end the message with
+every ``float`` field rounded to float32 (what packing a MAVLink 2 frame does: the state's
+positions, quaternion, velocities and rates, the command's normalised controls), without
+building the bytes, so nothing but the quantisation of the wire is modelled here; delay
+and loss are the simulator's own seeded :class:`~vehicle_sim.link_faults.FaultyChannel` s.
+``tests/test_campaign_loop.py`` checks the rounding against pack and parse of the real
+frames. Packing and parsing the real bytes costs about 155 us per state unit, three
+times the rest of a cycle at 50 units/s (measured: see the campaign section of the README).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections import deque
+from typing import Any
+
+from autopilot.sim_protocol import mavlink2, new_mav
+from autopilot.transport import Received
+
+__all__ = ["MemoryLink"]
+
+_ADDRESS = ("memory", 0)
+_FLOAT_FIELDS: dict[str, tuple[tuple[str, int], ...]] = {}  # message type -> (field, array length or 0)
+_PACKERS: dict[int, struct.Struct] = {}
+
+
+def _float_fields(msg: mavlink2.MAVLink_message) -> tuple[tuple[str, int], ...]:
+    kind = msg.get_type()
+    fields = _FLOAT_FIELDS.get(kind)
+    if fields is None:
+        fields = _FLOAT_FIELDS[kind] = tuple(
+            (name, len(value) if isinstance(value, list) else 0)
+            for name, ftype in zip(msg.fieldnames, msg.fieldtypes) if ftype == "float"
+            for value in (getattr(msg, name),))
+    return fields
+
+
+def quantised(msg: mavlink2.MAVLink_message) -> mavlink2.MAVLink_message:
+    """``msg`` with every float field (and float array element) rounded to float32, in place."""
+    fields = _float_fields(msg)
+    flat: list[float] = []
+    for name, length in fields:
+        value: Any = getattr(msg, name)
+        if length:
+            flat.extend(value)
+        else:
+            flat.append(value)
+    packer = _PACKERS.get(len(flat))
+    if packer is None:
+        packer = _PACKERS[len(flat)] = struct.Struct(f"<{len(flat)}f")
+    rounded = packer.unpack(packer.pack(*flat))
+    i = 0
+    for name, length in fields:
+        if length:
+            setattr(msg, name, list(rounded[i:i + length]))
+            i += length
+        else:
+            setattr(msg, name, rounded[i])
+            i += 1
+    return msg
+
+
+class MemoryLink:
+    """One end of an in-memory link; satisfies the loop's and the runner's ``Link`` protocols."""
+
+    def __init__(self, system_id: int, component_id: int) -> None:
+        self.mav = new_mav(system_id, component_id)
+        self.peer: MemoryLink | None = None
+        self.inbox: deque[Received] = deque()
+        self.rejected: dict[str, int] = {}
+        self.peer_gone = 0
+
+    @classmethod
+    def pair(cls, ids_a: tuple[int, int], ids_b: tuple[int, int]) -> tuple["MemoryLink", "MemoryLink"]:
+        a, b = cls(*ids_a), cls(*ids_b)
+        a.peer, b.peer = b, a
+        return a, b
+
+    @property
+    def pending(self) -> bool:
+        return bool(self.inbox)
+
+    def poll(self, limit: int | None = None) -> list[Received]:
+        """Every message sent by the other end since the last call (``limit`` is ignored: no flood here)."""
+        del limit
+        out = list(self.inbox)
+        self.inbox.clear()
+        return out
+
+    def send(self, msg: mavlink2.MAVLink_message) -> None:
+        if self.peer is None:
+            raise RuntimeError("a MemoryLink is made in pairs (MemoryLink.pair)")
+        self.peer.inbox.append(Received(quantised(msg), _ADDRESS))
+
+    def send_to(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
+        del addr
+        self.send(msg)
+
+    def fileno(self) -> int:
+        raise OSError("an in-memory link has no file descriptor: inject a wait")
+
+    def close(self) -> None:
+        self.inbox.clear()
