@@ -56,17 +56,26 @@ def _client(scheduler: str | None, workers: int) -> tuple[Any, Any]:
 
 
 def run_campaign(spec: CampaignSpec, flights: int, out_dir: Path, *, workers: int | None = None,
-                 scheduler: str | None = None, resume: bool = False, json_path: Path | None = None,
-                 progress: bool = True, checkpoint_s: float = 10.0,
+                 scheduler: str | None = None, client: Any = None, resume: bool = False,
+                 json_path: Path | None = None, progress: bool = True, checkpoint_s: float = 10.0,
                  on_row: Callable[[dict[str, Any]], None] | None = None) -> RunOutcome:
-    """Fly flights ``0 .. flights-1`` of ``spec`` and write results, summary and metadata to ``out_dir``."""
+    """Fly flights ``0 .. flights-1`` of ``spec`` and write results, summary and metadata to ``out_dir``.
+
+    The flights run on ``client`` (a ``dask.distributed.Client``, left open) when given,
+    else on the scheduler at ``scheduler``, else on a LocalCluster of ``workers`` processes
+    (default one per core) started and stopped here.
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     rows: dict[int, dict[str, Any]] = {}
     if resume and (out_dir / RESULTS_FILE).exists():
         rows = {int(r["flight"]): r for r in read_rows(out_dir) if int(r["flight"]) < flights}
     write_meta(out_dir, spec)
     todo = [i for i in range(flights) if i not in rows]
-    client, cluster = _client(scheduler, workers or os.cpu_count() or 1) if todo else (None, None)
+    engine = scheduler or ("client" if client is not None else "local")
+    own = client is None and bool(todo)
+    cluster = None
+    if own:
+        client, cluster = _client(scheduler, workers or os.cpu_count() or 1)
     n_workers = len(client.scheduler_info()["workers"]) if client is not None else 0
     counts = Counter(r["verdict"] for r in rows.values())
     interrupted = False
@@ -98,14 +107,14 @@ def run_campaign(spec: CampaignSpec, flights: int, out_dir: Path, *, workers: in
             future.cancel()
     finally:
         wall_s = time.perf_counter() - started
-        if client is not None:
+        if own:
             client.close()
         if cluster is not None:
             cluster.close()
     if rows:
         write_rows(rows.values(), out_dir)
     summary = summarise(list(rows.values()), spec, flights_per_s=flown / wall_s if flown and wall_s > 0 else 0.0,
-                        wall_s=wall_s, workers=n_workers, engine=scheduler or "local",
+                        wall_s=wall_s, workers=n_workers, engine=engine,
                         partial=len(rows) < flights, requested=flights)
     write_summary(summary, out_dir, json_path)
     return RunOutcome(summary, interrupted)
