@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from autopilot.cli_util import HelpFormatter
+from autopilot.ui.cli_edge import HelpFormatter
 from campaign.results import TIMING_COLUMNS, ResultsError, load_meta, read_rows
 from campaign.spec import SpecError, load_spec
 

@@ -24,12 +24,13 @@ import json
 import math
 from array import array
 from collections import Counter
+from collections.abc import MutableSequence
 from pathlib import Path
-from typing import Any, MutableSequence
+from typing import Any
 
 import numpy as np
 
-from autopilot.flight_log import FlightLog
+from autopilot.links.flight_log import FlightLog
 from campaign.loop_step import LoopStep
 from campaign.memory_link import MemoryLink
 from campaign.spec import FlightSpec

@@ -14,9 +14,10 @@ import math
 import os
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from campaign.closed_loop import VERDICTS, fly
 from campaign.results import RESULTS_FILE, read_rows, summarise, write_meta, write_rows, write_summary

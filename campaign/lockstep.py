@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from autopilot.flight_log import read_flight_log
-from autopilot.sim_protocol import mavlink2 as M
-from autopilot.transport import MavlinkLink, open_endpoint
+from autopilot.links.flight_log import read_flight_log
+from autopilot.links.transport import MavlinkLink, open_endpoint
+from autopilot.wire.mavlink import mavlink2 as M
 from campaign.closed_loop import Flight, outcome
 from campaign.spec import FlightSpec, TargetSpec
 

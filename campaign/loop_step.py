@@ -1,11 +1,11 @@
 """TEMPORARY: the step form of the autopilot's real-time loop, until ``FlightLoop`` has its own.
 
-``FlightLoop`` (``autopilot/flight.py``) runs its schedule inside ``run()`` and waits in
+``FlightLoop`` (``autopilot/loop/flight.py``) runs its schedule inside ``run()`` and waits in
 ``select`` on its sockets; the injectable version (``start`` / ``next_wake_s`` / ``wake`` /
 ``on_state`` / ``reposition``) is being landed on main. Until then this class gives the
 campaign that interface over the same per-cycle parts the loop uses: the
-:class:`~autopilot.controller.Controller` step with the deadline budget, the
-:class:`~autopilot.delay.DelayCompensator` prediction, the command repeated 5 ms later,
+:class:`~autopilot.core.controller.Controller` step with the deadline budget, the
+:class:`~autopilot.core.delay.DelayCompensator` prediction, the command repeated 5 ms later,
 the simulator heartbeat, stale-state coasting, the HOLD reference at the first state.
 One difference on purpose: the solver gets no wall-clock time limit (virtual time gives it
 the whole budget, and a limit on the wall clock would make the flight depend on the
@@ -16,16 +16,18 @@ It is deleted when the loop lands, and the campaign then drives ``FlightLoop`` i
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
-from autopilot.controller import Controller, StepResult
-from autopilot.delay import DelayCompensator
-from autopilot.flight_log import FlightLog
-from autopilot.model import linearise
+from autopilot.core.controller import Controller, StepResult
+from autopilot.core.delay import DelayCompensator
+from autopilot.core.model import linearise
+from autopilot.links.flight_log import FlightLog
 from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.sim_protocol import StateAssembler, StateUnit, encode_actuator, mavlink2
+from autopilot.wire.mavlink import mavlink2
+from autopilot.wire.sim_link import StateAssembler, StateUnit, encode_actuator
 
 __all__ = ["LoopStep"]
 

@@ -16,8 +16,8 @@ import struct
 from collections import deque
 from typing import Any
 
-from autopilot.sim_protocol import mavlink2, new_mav
-from autopilot.transport import Received
+from autopilot.links.transport import Received
+from autopilot.wire.mavlink import mavlink2, new_mav
 
 __all__ = ["MemoryLink"]
 
@@ -32,7 +32,7 @@ def _float_fields(msg: mavlink2.MAVLink_message) -> tuple[tuple[str, int], ...]:
     if fields is None:
         fields = _FLOAT_FIELDS[kind] = tuple(
             (name, len(value) if isinstance(value, list) else 0)
-            for name, ftype in zip(msg.fieldnames, msg.fieldtypes) if ftype == "float"
+            for name, ftype in zip(msg.fieldnames, msg.fieldtypes, strict=True) if ftype == "float"
             for value in (getattr(msg, name),))
     return fields
 
@@ -73,7 +73,7 @@ class MemoryLink:
         self.peer_gone = 0
 
     @classmethod
-    def pair(cls, ids_a: tuple[int, int], ids_b: tuple[int, int]) -> tuple["MemoryLink", "MemoryLink"]:
+    def pair(cls, ids_a: tuple[int, int], ids_b: tuple[int, int]) -> tuple[MemoryLink, MemoryLink]:
         a, b = cls(*ids_a), cls(*ids_b)
         a.peer, b.peer = b, a
         return a, b

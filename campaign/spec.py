@@ -59,9 +59,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -221,7 +222,7 @@ class FlightSpec:
     def inputs(self) -> dict[str, Any]:
         """The drawn values as flat columns (what the results table records beside the outcome)."""
         row: dict[str, Any] = {"flight": self.index, "seed": self.seed, "duration_s": self.duration_s}
-        row.update({f"start_{k}": v for k, v in zip(START_KEYS, self.start)})
+        row.update({f"start_{k}": v for k, v in zip(START_KEYS, self.start, strict=True)})
         for i, t in enumerate(self.targets):
             row[f"target{i}_at_s"], row[f"target{i}_x_m"], row[f"target{i}_y_m"] = t.at_s, *t.xy_m
         last = self.targets[-1].xy_m
@@ -233,7 +234,8 @@ class FlightSpec:
             row[f"truth_{name}"] = getattr(self.truth, name)
         row.update(delay_up_ms=self.delay_up_s * 1e3, delay_down_ms=self.delay_down_s * 1e3, drop_up=self.drop_up,
                    drop_down=self.drop_down, state_rate_hz=self.state_rate_hz, thruster_tau_s=self.thruster_tau_s)
-        row.update(zip(("noise_position_m", "noise_angle_rad", "noise_velocity_m_s", "noise_rate_rad_s"), self.noise))
+        names = ("noise_position_m", "noise_angle_rad", "noise_velocity_m_s", "noise_rate_rad_s")
+        row.update(zip(names, self.noise, strict=True))
         return row
 
 
@@ -257,7 +259,7 @@ class CampaignSpec:
     verdict: Verdict
     source: str = ""  # the file's text, kept with the results so a replay needs nothing else
 
-    def with_seed(self, seed: int) -> "CampaignSpec":
+    def with_seed(self, seed: int) -> CampaignSpec:
         return dataclasses.replace(self, seed=seed)
 
     def holdable_force_n(self) -> float:

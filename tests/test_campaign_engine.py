@@ -11,12 +11,13 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import pytest
 
-from autopilot.flight_log import read_flight_log
+from autopilot.links.flight_log import read_flight_log
 from campaign import cli
 from campaign.engine import run_campaign
 from campaign.results import read_rows

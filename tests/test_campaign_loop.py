@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from autopilot.params import VehicleParams
-from autopilot.sim_protocol import StateAssembler, decode_actuator, encode_actuator, encode_state, new_mav
+from autopilot.wire.mavlink import new_mav
+from autopilot.wire.sim_link import StateAssembler, decode_actuator, encode_actuator, encode_state
 from campaign.closed_loop import Flight, fly, outcome
 from campaign.memory_link import quantised
 from campaign.spec import parse_spec

@@ -24,7 +24,7 @@ nothing back, so their stage values are never formed). It agrees with repeated
 from __future__ import annotations
 
 import math
-from typing import MutableSequence
+from collections.abc import MutableSequence
 
 import numpy as np
 

@@ -16,8 +16,8 @@ as a first-order lag, discretised exactly and held within the step
 from __future__ import annotations
 
 import math
+from collections.abc import MutableSequence
 from dataclasses import dataclass
-from typing import MutableSequence
 
 import numpy as np
 
