@@ -31,6 +31,8 @@ from typing import Any
 import numpy as np
 
 from autopilot.links.flight_log import FlightLog
+from autopilot.links.memory import memory_pair
+from autopilot.links.transport import MavlinkLink
 from campaign.loop_step import LoopStep
 from campaign.memory_link import MemoryLink
 from campaign.spec import FlightSpec
@@ -70,12 +72,20 @@ class _Clock:
 class Flight:
     """One flight of a :class:`~campaign.spec.FlightSpec`, set up and ready to :meth:`run`."""
 
-    def __init__(self, spec: FlightSpec, flight_log: Path | None = None) -> None:
+    def __init__(self, spec: FlightSpec, flight_log: Path | None = None, *, wire_bytes: bool = False) -> None:
+        """``wire_bytes`` joins the two sides by real MAVLink bytes (:mod:`autopilot.links.memory`), the same
+        flight at about three times the cost; the default models the wire (:mod:`campaign.memory_link`)."""
         self.spec = spec
         gust_rng, noise_rng, up_rng, down_rng = (np.random.default_rng(s)
                                                  for s in np.random.SeedSequence(spec.seed).spawn(4))
         self.clock = _Clock()
-        ap_end, sim_end = MemoryLink.pair((1, 1), (1, COMPONENT_ID))
+        if wire_bytes:
+            ap_point, sim_point = memory_pair()
+            ap_end, sim_end = MavlinkLink(ap_point, 1, 1), MavlinkLink(sim_point, 1, COMPONENT_ID)
+            self._pending = (ap_point.pending, sim_point.pending)
+        else:
+            ap_end, sim_end = MemoryLink.pair((1, 1), (1, COMPONENT_ID))
+            self._pending = (lambda: ap_end.pending, lambda: sim_end.pending)
         self.sim = _TracedSimulator(spec.truth, spec.start, gust_rng, step_s=spec.step_s,
                                     thruster_tau_s=spec.thruster_tau_s,
                                     wind=Wind(spec.wind_n, spec.gust_std_n, spec.gust_tau_s))
@@ -87,7 +97,6 @@ class Flight:
             clock=self.clock, wait=lambda timeout_s: None)
         self._log = FlightLog(flight_log, spec.belief, spec.controller) if flight_log is not None else None
         self.loop = LoopStep(spec.belief, spec.controller, sim_link=ap_end, clock=self.clock, flight_log=self._log)
-        self._links = (ap_end, sim_end)
         self.refusal = ""
         self.lost = False
 
@@ -135,12 +144,12 @@ class Flight:
     def _settle_instant(self) -> None:
         """Wake the runner and the loop in turn until neither has input pending."""
         now = self.clock.now_s
-        ap_end, sim_end = self._links
+        ap_pending, sim_pending = self._pending
         for _ in range(_MAX_ROUNDS):
             self.runner._pump(now)  # noqa: SLF001 - TEMPORARY until the runner's step form lands
             self.runner._realtime_tick(now)  # noqa: SLF001
             self.loop.wake()
-            if not (ap_end.pending or sim_end.pending):
+            if not (ap_pending() or sim_pending()):
                 return
 
 

@@ -67,7 +67,8 @@ def test_a_gust_integrated_in_one_call_equals_one_call_per_step() -> None:
 
 
 def _comparable(row: dict) -> dict:
-    return {k: v for k, v in row.items() if k not in TIMING}
+    """The row without the measured compute times; NaN as None, so that equal rows compare equal."""
+    return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in row.items() if k not in TIMING}
 
 
 def test_the_same_flight_flown_twice_is_bit_identical() -> None:
@@ -147,3 +148,12 @@ def test_verdicts_on_hand_made_truths() -> None:
     over = _hover_at(1.0, 1.0, 301)
     over[:, 0] = np.concatenate([np.linspace(0.0, 1.3, 100), np.linspace(1.3, 1.0, 100), np.ones(101)])
     assert _judge(over)["overshoot_m"] == pytest.approx(0.3)
+
+
+def test_the_modelled_wire_flies_the_flight_that_real_bytes_fly() -> None:
+    spec = _spec(2.0, wind={"force_n": [1.0, 0.0], "gust_std_n": 0.2}, noise={"position_m": 0.01},
+                 link={"delay_down_ms": 20.0, "drop_up": 0.1, "drop_down": 0.1}).flight(3)
+    modelled, real = Flight(spec), Flight(spec, wire_bytes=True)
+    row_modelled, row_real = modelled.run(), real.run()
+    assert modelled.sim.trace == real.sim.trace
+    assert _comparable(row_modelled) == _comparable(row_real)
