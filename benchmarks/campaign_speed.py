@@ -1,0 +1,144 @@
+"""Campaign speed: in-process flights on a local Dask cluster against the three-process lockstep SITL.
+
+Usage: ``python benchmarks/campaign_speed.py [--json PATH] [--flights 200] [--lockstep-sample 5]
+[--workers W] [--wire-sample 3]``
+
+(a) ``--flights`` flights of 20 s from ``campaigns/envelope.toml`` on a LocalCluster with one
+    worker process per core (``flights_per_s``: flights over the time from the first
+    submission to the last row; ``flights_per_s_with_startup`` counts the cluster's start).
+(b) Baseline, in the same run: the first ``--lockstep-sample`` of those flights flown one at a
+    time as the three-process lockstep SITL (``vehicle-sim --lockstep``, ``autopilot
+    --lockstep``, a scripted ground station), as far as lockstep can fly them (at rest,
+    the first target, no link delay or loss: :func:`campaign.lockstep.lockstep_flight_spec`);
+    ``lockstep_flights_per_s`` over their wall time, programs' start included, and ``ratio``
+    = (a) / (b). Each is also flown in-process and compared (the cross-check): ``crosscheck``
+    lists per flight the verdicts, the final and largest truth difference, and the first
+    differing command with each side's solve path.
+(c) Where a flight's time goes, in this process: ``--wire-sample`` flights with the modelled
+    wire and over real MAVLink bytes (``autopilot.links.memory``), and the share of the
+    simulator's integration and of the controller's compute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+import vehicle_sim.sim  # noqa: E402
+from campaign.closed_loop import Flight  # noqa: E402
+from campaign.engine import run_campaign  # noqa: E402
+from campaign.lockstep import cross_check  # noqa: E402
+from campaign.spec import load_spec  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _where_time_goes(spec: Any, count: int) -> dict[str, Any]:
+    """Per-flight wall time with the modelled wire and with real bytes; integration and controller shares."""
+    integrate = vehicle_sim.sim.integrate
+    spent = [0.0]
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return integrate(*args, **kwargs)
+        finally:
+            spent[0] += time.perf_counter() - t0
+
+    modelled, real, sim_s, ctl_s, build_s = [], [], [], [], []
+    vehicle_sim.sim.integrate = timed
+    try:
+        for i in range(count):
+            flight = spec.flight(i)
+            spent[0] = 0.0
+            t0 = time.perf_counter()
+            one = Flight(flight)
+            t1 = time.perf_counter()
+            one.run()
+            modelled.append(time.perf_counter() - t0)
+            build_s.append(t1 - t0)
+            sim_s.append(spent[0])
+            ctl_s.append(sum(r.total_s for r in one.loop.results))
+            t0 = time.perf_counter()
+            Flight(flight, wire_bytes=True).run()
+            real.append(time.perf_counter() - t0)
+    finally:
+        vehicle_sim.sim.integrate = integrate
+    return {"flights": count, "modelled_wire_s": statistics.median(modelled), "real_bytes_s": statistics.median(real),
+            "real_over_modelled": statistics.median(real) / statistics.median(modelled),
+            "set_up_s": statistics.median(build_s), "integration_s": statistics.median(sim_s),
+            "controller_s": statistics.median(ctl_s)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", type=Path)
+    parser.add_argument("--flights", type=int, default=200)
+    parser.add_argument("--lockstep-sample", type=int, default=5)
+    parser.add_argument("--workers", type=int)
+    parser.add_argument("--wire-sample", type=int, default=3)
+    args = parser.parse_args(argv)
+    spec = load_spec(ROOT / "campaigns" / "envelope.toml")
+    console = Console(highlight=False)
+    where = _where_time_goes(spec, args.wire_sample) if args.wire_sample > 0 else None
+    with tempfile.TemporaryDirectory(prefix="campaign-speed-") as tmp:
+        t0 = time.perf_counter()
+        summary = run_campaign(spec, args.flights, Path(tmp), workers=args.workers, progress=False).summary
+        with_startup = args.flights / (time.perf_counter() - t0)
+    checks = []
+    for i in range(args.lockstep_sample):
+        checks.append(cross_check(spec.flight(i)))
+        console.print(f"lockstep {i}: {checks[-1]['lockstep_wall_s']:.2f} s, verdicts "
+                      f"{checks[-1]['verdict']} / {checks[-1]['process_verdict']}, final difference "
+                      f"{checks[-1]['final_diff_m']:.2e} m")
+    lockstep_s = sum(c["lockstep_wall_s"] for c in checks)
+    lockstep_rate = len(checks) / lockstep_s if checks else None
+    out: dict[str, Any] = {
+        "flights": summary["flights"], "workers": summary["workers"], "flights_per_s": summary["flights_per_s"],
+        "flights_per_s_with_startup": with_startup, "lockstep_flights": len(checks),
+        "lockstep_flights_per_s": lockstep_rate,
+        "ratio": summary["flights_per_s"] / lockstep_rate if lockstep_rate else None,
+        "verdicts": {k: summary[k] for k in ("arrived", "refused", "timed_out", "limit_violations", "left_box",
+                                             "lost")},
+        "deadline_overruns": summary["deadline_overruns"], "where_time_goes": where,
+        "crosscheck": {"flights": len(checks),
+                       "same_verdict": sum(c["verdict"] == c["process_verdict"] for c in checks),
+                       "final_within_1mm": sum(c["final_diff_m"] <= 1e-3 for c in checks),
+                       "bit_identical": sum(c["first_difference"] is None for c in checks),
+                       "per_flight": checks},
+    }
+    table = Table(title="campaign speed (20 s flights, campaigns/envelope.toml)")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    table.add_row(f"in-process on {out['workers']} workers: flights/s", f"{out['flights_per_s']:.2f}")
+    table.add_row("  with the cluster's start", f"{with_startup:.2f}")
+    if lockstep_rate:
+        table.add_row(f"lockstep SITL, one at a time ({len(checks)} flights): flights/s", f"{lockstep_rate:.3f}")
+        table.add_row("ratio", f"x{out['ratio']:.1f}")
+    cc = out["crosscheck"]
+    table.add_row("cross-check: same verdict / final within 1 mm / bit-identical",
+                  f"{cc['same_verdict']} / {cc['final_within_1mm']} / {cc['bit_identical']} of {cc['flights']}")
+    if where:
+        table.add_row("one flight, modelled wire / real bytes (s)",
+                      f"{where['modelled_wire_s']:.3f} / {where['real_bytes_s']:.3f}")
+        table.add_row("  of which set-up / integration / controller (s)",
+                      f"{where['set_up_s']:.3f} / {where['integration_s']:.3f} / {where['controller_s']:.3f}")
+    console.print(table)
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
