@@ -14,15 +14,20 @@ Usage: ``python benchmarks/campaign_speed.py [--json PATH] [--flights 200] [--lo
     = (a) / (b). Each is also flown in-process and compared (the cross-check): ``crosscheck``
     lists per flight the verdicts, the final and largest truth difference, and the first
     differing command with each side's solve path.
-(c) Where a flight's time goes, in this process: ``--wire-sample`` flights with the modelled
-    wire and over real MAVLink bytes (``autopilot.links.memory``), and the share of the
-    simulator's integration and of the controller's compute.
+(c) Where a flight's time goes, in this process: ``--wire-sample`` flights (median of each
+    figure), each flown with the modelled wire and over real MAVLink bytes
+    (``autopilot.links.memory``) in alternating order, and the set-up, the simulator's
+    integration and the controller's compute within the modelled flight.
+(d) The results file: the rows of (a) written and read back by pandas as Parquet, Feather,
+    CSV and JSON lines (size, median write and read time over 5 repeats), which is how the
+    campaign's format was chosen.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -31,6 +36,9 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# One BLAS thread, as Dask's nanny gives its workers: part (c) times flights in this process.
+for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
 
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
@@ -39,6 +47,7 @@ import vehicle_sim.sim  # noqa: E402
 from campaign.closed_loop import Flight  # noqa: E402
 from campaign.engine import run_campaign  # noqa: E402
 from campaign.lockstep import cross_check  # noqa: E402
+from campaign.results import read_rows  # noqa: E402
 from campaign.spec import load_spec  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,18 +70,17 @@ def _where_time_goes(spec: Any, count: int) -> dict[str, Any]:
     try:
         for i in range(count):
             flight = spec.flight(i)
-            spent[0] = 0.0
-            t0 = time.perf_counter()
-            one = Flight(flight)
-            t1 = time.perf_counter()
-            one.run()
-            modelled.append(time.perf_counter() - t0)
-            build_s.append(t1 - t0)
-            sim_s.append(spent[0])
-            ctl_s.append(sum(r.total_s for r in one.loop.results))
-            t0 = time.perf_counter()
-            Flight(flight, wire_bytes=True).run()
-            real.append(time.perf_counter() - t0)
+            for wire_bytes in (False, True) if i % 2 == 0 else (True, False):  # alternate which goes first
+                spent[0] = 0.0
+                t0 = time.perf_counter()
+                one = Flight(flight, wire_bytes=wire_bytes)
+                t1 = time.perf_counter()
+                one.run()
+                (real if wire_bytes else modelled).append(time.perf_counter() - t0)
+                if not wire_bytes:
+                    build_s.append(t1 - t0)
+                    sim_s.append(spent[0])
+                    ctl_s.append(sum(r.total_s for r in one.loop.results))
     finally:
         vehicle_sim.sim.integrate = integrate
     return {"flights": count, "modelled_wire_s": statistics.median(modelled), "real_bytes_s": statistics.median(real),
@@ -81,13 +89,40 @@ def _where_time_goes(spec: Any, count: int) -> dict[str, Any]:
             "controller_s": statistics.median(ctl_s)}
 
 
+def _formats(rows: list[dict[str, Any]], where: Path) -> dict[str, dict[str, float]]:
+    """Size (bytes) and median write / read time (s) of the rows in each candidate format."""
+    import pandas as pd
+
+    frame = pd.DataFrame(rows)
+    formats = {
+        "parquet": (lambda p: frame.to_parquet(p, index=False), pd.read_parquet),
+        "feather": (lambda p: frame.to_feather(p), pd.read_feather),
+        "csv": (lambda p: frame.to_csv(p, index=False), pd.read_csv),
+        "jsonl": (lambda p: frame.to_json(p, orient="records", lines=True), lambda p: pd.read_json(p, lines=True)),
+    }
+    out = {}
+    for name, (write, read) in formats.items():
+        path = where / f"rows.{name}"
+        writes, reads = [], []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            write(path)
+            t1 = time.perf_counter()
+            read(path)
+            writes.append(t1 - t0)
+            reads.append(time.perf_counter() - t1)
+        out[name] = {"bytes": path.stat().st_size, "write_s": statistics.median(writes),
+                     "read_s": statistics.median(reads)}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", type=Path)
     parser.add_argument("--flights", type=int, default=200)
     parser.add_argument("--lockstep-sample", type=int, default=5)
     parser.add_argument("--workers", type=int)
-    parser.add_argument("--wire-sample", type=int, default=3)
+    parser.add_argument("--wire-sample", type=int, default=8)
     args = parser.parse_args(argv)
     spec = load_spec(ROOT / "campaigns" / "envelope.toml")
     console = Console(highlight=False)
@@ -96,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         summary = run_campaign(spec, args.flights, Path(tmp), workers=args.workers, progress=False).summary
         with_startup = args.flights / (time.perf_counter() - t0)
+        formats = _formats(read_rows(Path(tmp)), Path(tmp))
     checks = []
     for i in range(args.lockstep_sample):
         checks.append(cross_check(spec.flight(i)))
@@ -111,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         "ratio": summary["flights_per_s"] / lockstep_rate if lockstep_rate else None,
         "verdicts": {k: summary[k] for k in ("arrived", "refused", "timed_out", "limit_violations", "left_box",
                                              "lost")},
-        "deadline_overruns": summary["deadline_overruns"], "where_time_goes": where,
+        "deadline_overruns": summary["deadline_overruns"], "where_time_goes": where, "formats": formats,
         "crosscheck": {"flights": len(checks),
                        "same_verdict": sum(c["verdict"] == c["process_verdict"] for c in checks),
                        "final_within_1mm": sum(c["final_diff_m"] <= 1e-3 for c in checks),
@@ -134,6 +170,9 @@ def main(argv: list[str] | None = None) -> int:
                       f"{where['modelled_wire_s']:.3f} / {where['real_bytes_s']:.3f}")
         table.add_row("  of which set-up / integration / controller (s)",
                       f"{where['set_up_s']:.3f} / {where['integration_s']:.3f} / {where['controller_s']:.3f}")
+    for name, f in formats.items():
+        table.add_row(f"results as {name}: KB, write / read ms",
+                      f"{f['bytes'] / 1e3:.0f}, {f['write_s'] * 1e3:.1f} / {f['read_s'] * 1e3:.1f}")
     console.print(table)
     if args.json:
         args.json.write_text(json.dumps(out, indent=1) + "\n")

@@ -83,6 +83,17 @@ def run_campaign(spec: CampaignSpec, flights: int, out_dir: Path, *, workers: in
     started = time.perf_counter()
     flown = 0
     futures: list[Any] = []
+
+    def save() -> dict[str, Any]:
+        wall_s = time.perf_counter() - started
+        if rows:
+            write_rows(rows.values(), out_dir)
+        summary = summarise(list(rows.values()), spec, flights_per_s=flown / wall_s if flown and wall_s > 0 else 0.0,
+                            wall_s=wall_s, workers=n_workers, engine=engine, partial=len(rows) < flights,
+                            requested=flights)
+        write_summary(summary, out_dir, json_path)
+        return summary
+
     try:
         if todo:
             from dask.distributed import as_completed
@@ -106,18 +117,15 @@ def run_campaign(spec: CampaignSpec, flights: int, out_dir: Path, *, workers: in
         interrupted = True
         for future in futures:
             future.cancel()
+    except BaseException:
+        save()  # a failing flight stops the campaign, but the finished ones are kept
+        raise
     finally:
-        wall_s = time.perf_counter() - started
         if own:
             client.close()
         if cluster is not None:
             cluster.close()
-    if rows:
-        write_rows(rows.values(), out_dir)
-    summary = summarise(list(rows.values()), spec, flights_per_s=flown / wall_s if flown and wall_s > 0 else 0.0,
-                        wall_s=wall_s, workers=n_workers, engine=engine,
-                        partial=len(rows) < flights, requested=flights)
-    write_summary(summary, out_dir, json_path)
+    summary = save()
     return RunOutcome(summary, interrupted)
 
 

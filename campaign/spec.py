@@ -383,6 +383,8 @@ def parse_spec(doc: Mapping[str, Any], name: str = "campaign", source: str = "")
                                                 "fraction_of_holdable": 0, "gust_std_n": 0, "gust_tau_s": 0})
     if "force_n" in wind and ({"direction_deg", "size_n", "fraction_of_holdable"} & set(wind)):
         raise SpecError("wind: give force_n, or direction_deg with size_n or fraction_of_holdable, not both")
+    if {"size_n", "fraction_of_holdable"} <= set(wind):
+        raise SpecError("wind: give size_n or fraction_of_holdable, not both")
     for key in ("gust_std_n", "size_n", "fraction_of_holdable"):
         if key in wind:
             _check_range(f"wind.{key}", wind[key], 0.0, math.inf)

@@ -223,3 +223,34 @@ def test_a_real_dask_scheduler_with_two_workers_gives_the_same_rows(spec_file: P
             if proc.poll() is None:
                 os.kill(proc.pid, signal.SIGKILL)
                 proc.wait(timeout=10)
+
+
+@pytest.mark.process
+def test_ctrl_c_on_the_command_keeps_finished_flights_and_exits_130(spec_file: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "campaign", "run", str(spec_file), "--flights", "40",
+                             "--workers", "1", "--out", str(out), "--no-figures"],
+                            cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        assert proc.stdout is not None
+        seen = b""
+        deadline = time.monotonic() + 120.0
+        while b"flight " not in seen:  # the first finished flight is reported on stdout
+            left = deadline - time.monotonic()
+            assert left > 0, seen
+            ready, _, _ = select.select([proc.stdout], [], [], left)
+            if ready:
+                chunk = os.read(proc.stdout.fileno(), 65536)
+                assert chunk, proc.stderr.read() if proc.stderr else b""
+                seen += chunk
+        os.kill(proc.pid, signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+    assert proc.returncode == 130, stderr
+    assert b"interrupted: the finished flights are kept" in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    kept = read_rows(out)
+    assert summary["partial"] and summary["flights"] == len(kept) and 1 <= len(kept) < 40
