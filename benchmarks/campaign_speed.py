@@ -80,7 +80,7 @@ def _where_time_goes(spec: Any, count: int) -> dict[str, Any]:
                 if not wire_bytes:
                     build_s.append(t1 - t0)
                     sim_s.append(spent[0])
-                    ctl_s.append(sum(r.total_s for r in one.loop.results))
+                    ctl_s.append(sum(r.total_s for r in one.recorder.results))
     finally:
         vehicle_sim.sim.integrate = integrate
     return {"flights": count, "modelled_wire_s": statistics.median(modelled), "real_bytes_s": statistics.median(real),

@@ -1,25 +1,27 @@
 """One seeded closed-loop flight in-process: the simulator's runner and the autopilot's loop on one virtual clock.
 
-Both sides are the programs' own code: ``vehicle_sim``'s :class:`~vehicle_sim.sim.Simulator`
-and :class:`~vehicle_sim.runner.Runner` (real-time mode: state units at ``state_rate_hz``,
-its seeded loss and delay each way, the failsafe watchdog, actuation latency reported in
-each unit) and the autopilot's real-time loop in step form (delay compensation, repeated
-commands, stale state, the controller with its deadline budget). They are joined by a
+Both sides are the programs' own code in step form: ``vehicle_sim``'s
+:class:`~vehicle_sim.sim.Simulator` and :class:`~vehicle_sim.runner.Runner` (real-time
+mode: state units at ``state_rate_hz``, its seeded loss and delay each way, the failsafe
+watchdog, the actuation latency reported in each unit) and the autopilot's
+:class:`~autopilot.loop.flight.FlightLoop` (delay compensation, repeated commands, stale
+state, the mode machine, the controller), driven by :func:`autopilot.loop.virtual.run_virtual`:
+the clock jumps to the earliest next wake-up and every loop is woken until no message is
+pending (real-time semantics on a virtual clock, not lockstep). They are joined by a
 :class:`~campaign.memory_link.MemoryLink`, which quantises every float field to float32
-as the wire does. The generators are vehicle-sim's: ``SeedSequence(seed).spawn(4)`` for
+as the wire does. The generators are vehicle-sim's, ``SeedSequence(seed).spawn(4)`` for
 gust, noise, up and down, so flight ``i`` is the same flight wherever it runs.
 
-Co-simulation on a virtual clock (real-time semantics, not lockstep): the clock jumps to
-the earliest of the two sides' next wake-ups (and the next target change); events within
-half a microsecond are one instant; then the runner and the loop are woken in turn until
-neither has input pending. Compute takes no virtual time; each cycle's compute is
-measured by the controller's wall-clock timer, and a cycle over the deadline is counted
-as a deadline overrun. The truth is recorded at every integration step, and the flight
-stops early once the vehicle is lost.
+Targets are given at their times with :meth:`FlightLoop.reposition` (HOLD at the point).
+Compute takes no virtual time; each cycle's compute is measured by the controller's wall
+timer, the solver gets no wall-clock limit (:class:`_Recorder`), and a cycle over the
+deadline is counted as a deadline overrun. The truth is recorded at every integration
+step, and the flight stops early once the vehicle is lost.
 """
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 from array import array
@@ -30,10 +32,12 @@ from typing import Any
 
 import numpy as np
 
+from autopilot.core.controller import Controller, StepResult
 from autopilot.links.flight_log import FlightLog
 from autopilot.links.memory import memory_pair
 from autopilot.links.transport import MavlinkLink
-from campaign.loop_step import LoopStep
+from autopilot.loop.flight import FlightLoop, FlightOptions
+from autopilot.loop.virtual import VirtualClock, run_virtual
 from campaign.memory_link import MemoryLink
 from campaign.spec import FlightSpec
 from vehicle_sim.disturbances import StateNoise, Wind
@@ -44,8 +48,6 @@ from vehicle_sim.sim import Simulator
 __all__ = ["VERDICTS", "Flight", "fly"]
 
 VERDICTS = ("arrived", "refused", "timed_out", "limit_violated", "left_box", "lost")
-_SAME_INSTANT_S = 0.5e-6
-_MAX_ROUNDS = 16  # wake-ups per instant; two or three suffice (state in, command out, command in)
 
 
 class _TracedSimulator(Simulator):
@@ -59,14 +61,54 @@ class _TracedSimulator(Simulator):
         super().advance_steps(steps, self.trace if trace is None else trace)
 
 
-class _Clock:
-    """The virtual clock both sides read (seconds)."""
+class _Recorder:
+    """Keeps every result of the loop's controller, and runs its solver without a wall-clock limit.
 
-    def __init__(self) -> None:
-        self.now_s = 0.0
+    A limit on the wall clock would make the flight depend on the machine's load (virtual
+    time gives the cycle its whole budget); a cycle whose measured compute exceeds the
+    deadline is counted as a deadline overrun instead.
+    """
 
-    def __call__(self) -> float:
-        return self.now_s
+    def __init__(self, controller: Controller) -> None:
+        self.results: list[StepResult] = []
+        step, coast = controller.step, controller.coast
+
+        def unlimited_step(state: np.ndarray, time_limit_s: float | None = None) -> StepResult:
+            del time_limit_s
+            result = step(state, time_limit_s=None)
+            self.results.append(result)
+            return result
+
+        def recorded_coast() -> StepResult:
+            result = coast()
+            self.results.append(result)
+            return result
+
+        controller.step = unlimited_step  # type: ignore[method-assign]
+        controller.coast = recorded_coast  # type: ignore[method-assign]
+
+
+class _Script:
+    """A step-form loop of its own: gives the targets at their times and stops a lost flight."""
+
+    def __init__(self, flight: Flight) -> None:
+        self._flight = flight
+        self._targets = list(flight.spec.targets)
+        self._check_s = 0.0
+        self.lost = False
+
+    def next_wake_s(self) -> float:
+        return min(self._targets[0].at_s, self._check_s) if self._targets else self._check_s
+
+    def wake(self) -> None:
+        now = self._flight.clock()
+        while self._targets and self._targets[0].at_s <= now:
+            self._flight.give_target(self._targets.pop(0).xy_m)
+        if now >= self._check_s:
+            self._check_s = now + self._flight.spec.controller.dt_s
+            x, y, psi = self._flight.sim.trace[-8:-5]
+            if not (abs(psi) <= math.pi / 2 and math.hypot(x, y) <= self._flight.spec.verdict.lost_m):  # NaN too
+                self.lost = True
 
 
 class Flight:
@@ -74,18 +116,18 @@ class Flight:
 
     def __init__(self, spec: FlightSpec, flight_log: Path | None = None, *, wire_bytes: bool = False) -> None:
         """``wire_bytes`` joins the two sides by real MAVLink bytes (:mod:`autopilot.links.memory`), the same
-        flight at about three times the cost; the default models the wire (:mod:`campaign.memory_link`)."""
+        flight at about 1.5 times the cost; the default models the wire (:mod:`campaign.memory_link`)."""
         self.spec = spec
         gust_rng, noise_rng, up_rng, down_rng = (np.random.default_rng(s)
                                                  for s in np.random.SeedSequence(spec.seed).spawn(4))
-        self.clock = _Clock()
+        self.clock = VirtualClock()
         if wire_bytes:
             ap_point, sim_point = memory_pair()
             ap_end, sim_end = MavlinkLink(ap_point, 1, 1), MavlinkLink(sim_point, 1, COMPONENT_ID)
-            self._pending = (ap_point.pending, sim_point.pending)
+            self._endpoints: tuple[Any, ...] = (ap_point, sim_point)
         else:
             ap_end, sim_end = MemoryLink.pair((1, 1), (1, COMPONENT_ID))
-            self._pending = (lambda: ap_end.pending, lambda: sim_end.pending)
+            self._endpoints = (ap_end, sim_end)
         self.sim = _TracedSimulator(spec.truth, spec.start, gust_rng, step_s=spec.step_s,
                                     thruster_tau_s=spec.thruster_tau_s,
                                     wind=Wind(spec.wind_n, spec.gust_std_n, spec.gust_tau_s))
@@ -96,61 +138,32 @@ class Flight:
             down=FaultyChannel(LinkFaults(spec.drop_down, spec.delay_down_s), down_rng),
             clock=self.clock, wait=lambda timeout_s: None)
         self._log = FlightLog(flight_log, spec.belief, spec.controller) if flight_log is not None else None
-        self.loop = LoopStep(spec.belief, spec.controller, sim_link=ap_end, clock=self.clock, flight_log=self._log)
+        self.loop = FlightLoop(FlightOptions(), spec.belief, spec.controller, sim_link=ap_end, clock=self.clock,
+                               wait=lambda timeout_s: None, flight_log=self._log, log=lambda line: None)
+        self.recorder = _Recorder(self.loop.controller)
         self.refusal = ""
-        self.lost = False
 
-    def _give_target(self, xy_m: tuple[float, float]) -> None:
+    def give_target(self, xy_m: tuple[float, float]) -> None:
+        """Reposition the loop at ``xy_m`` (as MAV_CMD_DO_REPOSITION would); the first refusal is kept."""
         reason = self.loop.reposition(xy_m)
         if reason is not None and not self.refusal:
             self.refusal = reason
 
     def run(self) -> dict[str, Any]:
         """Fly the whole duration (or until lost); returns the row of outcome and metrics."""
-        spec, clock, runner, loop = self.spec, self.clock, self.runner, self.loop
-        end_s = spec.duration_s
-        targets = list(spec.targets)
-        while targets and targets[0].at_s <= 0.0:
-            self._give_target(targets.pop(0).xy_m)
-        runner._t0 = clock.now_s  # noqa: SLF001 - TEMPORARY until the runner's step form lands
-        runner._heartbeat(clock.now_s)  # noqa: SLF001
-        runner._emit(clock.now_s)  # noqa: SLF001
-        loop.start()
-        self._settle_instant()
-        lost_m = spec.verdict.lost_m
-        next_check_s = 0.0
+        script = _Script(self)
+        script.wake()  # the targets due at 0, before the first state
+        self.runner.start()
+        self.loop.start()
         try:
-            while True:
-                t = min(runner._next_wake_s(), loop.next_wake_s())  # noqa: SLF001
-                if targets:
-                    t = min(t, targets[0].at_s)
-                if t > end_s + _SAME_INSTANT_S:
-                    break
-                clock.now_s = t + _SAME_INSTANT_S
-                while targets and targets[0].at_s <= clock.now_s:
-                    self._give_target(targets.pop(0).xy_m)
-                self._settle_instant()
-                if clock.now_s >= next_check_s:
-                    next_check_s = clock.now_s + spec.controller.dt_s
-                    x, y, psi = self.sim.trace[-8:-5]
-                    if not (abs(psi) <= math.pi / 2 and math.hypot(x, y) <= lost_m):  # also catches NaN
-                        self.lost = True
-                        break
+            run_virtual(self.clock, (script, self.runner, self.loop), self._endpoints, lambda: script.lost,
+                        self.spec.duration_s)
         finally:
+            gc.unfreeze()  # the loop froze the objects of its start; many flights share this process
             if self._log is not None:
                 self._log.close()
-        return outcome(spec, np.frombuffer(self.sim.trace, dtype=float).reshape(-1, 8), loop, self.refusal)
-
-    def _settle_instant(self) -> None:
-        """Wake the runner and the loop in turn until neither has input pending."""
-        now = self.clock.now_s
-        ap_pending, sim_pending = self._pending
-        for _ in range(_MAX_ROUNDS):
-            self.runner._pump(now)  # noqa: SLF001 - TEMPORARY until the runner's step form lands
-            self.runner._realtime_tick(now)  # noqa: SLF001
-            self.loop.wake()
-            if not (ap_pending() or sim_pending()):
-                return
+        trace = np.frombuffer(self.sim.trace, dtype=float).reshape(-1, 8)
+        return outcome(self.spec, trace, self.recorder.results, self.loop.stale.episodes, self.refusal)
 
 
 def fly(spec: FlightSpec, flight_log: Path | None = None) -> dict[str, Any]:
@@ -170,7 +183,8 @@ def _first_settled(ok: np.ndarray, start: int, window: int) -> int | None:
     return start + int(hits[0]) if hits.size else None
 
 
-def outcome(spec: FlightSpec, trace: np.ndarray, loop: LoopStep, refusal: str) -> dict[str, Any]:
+def outcome(spec: FlightSpec, trace: np.ndarray, results: list[StepResult], stale_episodes: int,
+            refusal: str) -> dict[str, Any]:
     """Verdict and metrics of a flight from the truth at every integration step and the loop's cycles."""
     cfg, verdict = spec.controller, spec.verdict
     h = spec.step_s
@@ -217,7 +231,6 @@ def outcome(spec: FlightSpec, trace: np.ndarray, loop: LoopStep, refusal: str) -
         outcome_name = "arrived"
     else:
         outcome_name = "timed_out"
-    results = loop.results
     compute = np.array([r.total_s for r in results]) if results else np.zeros(1)
     fallbacks = Counter(r.fallback for r in results if r.fallback is not None)
     inputs = np.array([r.u_n for r in results]) if results else np.zeros((1, 2))
@@ -234,6 +247,6 @@ def outcome(spec: FlightSpec, trace: np.ndarray, loop: LoopStep, refusal: str) -
         "fallbacks_by_kind": json.dumps(dict(sorted(fallbacks.items()))),
         "deadline_overruns": int(np.count_nonzero(compute > cfg.deadline_s)),
         "compute_p99_ms": float(np.percentile(compute, 99) * 1e3), "compute_max_ms": float(compute.max() * 1e3),
-        "stale_episodes": loop.stale_episodes,
+        "stale_episodes": stale_episodes,
     })
     return row

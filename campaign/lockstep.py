@@ -179,18 +179,19 @@ def cross_check(spec: FlightSpec, workdir: Path | None = None) -> dict[str, Any]
     diff_m = np.hypot(ours[:n, 0] - process_truth[:n, 0], ours[:n, 1] - process_truth[:n, 1])
     sampled = dataclasses.replace(flight, step_s=flight.controller.dt_s)
     u_process = np.asarray(cycles["u_n"], dtype=float)
-    u_ours = np.array([r.u_n for r in inproc.loop.results])
+    results = inproc.recorder.results
+    u_ours = np.array([r.u_n for r in results])
     m = min(len(u_process), len(u_ours))
     differing = np.flatnonzero(np.any(u_process[:m] != u_ours[:m], axis=1))
     first: dict[str, Any] | None = None
     if differing.size:
         k = int(differing[0])
-        mine = inproc.loop.results[k]
+        mine = results[k]
         first = {"cycle": k, "process_source": str(cycles["source"][k]), "process_status": str(cycles["status"][k]),
                  "in_process_source": mine.source.value, "in_process_status": mine.status}
     return {"flight": spec.index, "verdict": row["verdict"],
-            "process_verdict": outcome(sampled, process_truth[:n], inproc.loop, row["refusal"])["verdict"],
-            "in_process_verdict_sampled": outcome(sampled, ours[:n], inproc.loop, row["refusal"])["verdict"],
+            "process_verdict": outcome(sampled, process_truth[:n], results, 0, row["refusal"])["verdict"],
+            "in_process_verdict_sampled": outcome(sampled, ours[:n], results, 0, row["refusal"])["verdict"],
             "final_diff_m": float(diff_m[n - 1]), "max_diff_m": float(np.max(diff_m)), "units": n,
             "cycles": m, "identical_cycles": m - int(differing.size), "first_difference": first,
             "lockstep_wall_s": wall_s}

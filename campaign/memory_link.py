@@ -78,8 +78,8 @@ class MemoryLink:
         a.peer, b.peer = b, a
         return a, b
 
-    @property
     def pending(self) -> bool:
+        """True when a message is waiting (what :func:`autopilot.loop.virtual.run_virtual` asks)."""
         return bool(self.inbox)
 
     def poll(self, limit: int | None = None) -> list[Received]:

@@ -12,7 +12,7 @@ from campaign.spec import load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
 # Wall-clock budgets of the process side's solver: on a loaded machine they can cut a solve
-# short there, where the campaign's solver has no wall-clock limit (see campaign/loop_step.py).
+# short there, where the campaign's solver has no wall-clock limit (see campaign/closed_loop.py).
 TIME_LIMIT_STATUSES = {"time_limit_reached", "socp_MaxTime"}
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -111,8 +110,7 @@ def test_a_second_target_mid_flight_is_flown_to() -> None:
 
 def _judge(trace: np.ndarray, step_s: float = 0.01, **verdict: float) -> dict:
     spec = _spec(float((trace.shape[0] - 1) * step_s), plant={"step_s": step_s}, verdict=verdict).flight(0)
-    loop = SimpleNamespace(results=[], stale_episodes=0)
-    return outcome(spec, trace, loop, "")
+    return outcome(spec, trace, [], 0, "")
 
 
 def _hover_at(x_m: float, y_m: float, n: int) -> np.ndarray:
