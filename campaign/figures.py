@@ -60,7 +60,9 @@ def write_figures(rows: list[dict[str, Any]], out_dir: Path, title: str) -> list
     ax.axis("off")
     cells = [[f"{r[c]:.2f}" if isinstance(r[c], float) else str(r[c]) for c in _WORST_COLUMNS] for r in worst]
     if cells:
-        ax.table(cellText=cells, colLabels=list(_WORST_COLUMNS), loc="center", fontsize=8)
+        table = ax.table(cellText=cells, colLabels=list(_WORST_COLUMNS), loc="center")
+        table.auto_set_font_size(False)
+        table.set_fontsize(9)
     ax.set_title(f"{title}: worst flights")
     paths.append(out_dir / "worst_cases.png")
     fig.savefig(paths[-1], dpi=110)
