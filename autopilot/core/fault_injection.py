@@ -86,7 +86,7 @@ def parse_fault_spec(spec: str) -> FaultPlan:
     missing = [k for k, default in _KEYS.items() if default is None and k not in values]
     if missing:
         raise FaultInjectionError(f"fault spec lacks {', '.join(missing)}")
-    v = {k: values.get(k, default) for k, default in _KEYS.items()}
+    v = {k: values[k] if k in values else _default(k, default) for k, default in _KEYS.items()}
     if v["count"] < 1 or v["max_streak"] < 1 or v["start"] < 0 or v["seed"] < 0:
         raise FaultInjectionError("fault spec needs count >= 1, max_streak >= 1, start >= 0, "
                                   "seed >= 0")
@@ -107,3 +107,9 @@ def require_test_hooks(environ: Mapping[str, str]) -> None:
     if environ.get(TEST_HOOKS_ENV) != "1":
         raise FaultInjectionError(f"solver-fault injection is a test hook; set {TEST_HOOKS_ENV}=1 "
                                   "to enable it")
+
+
+def _default(key: str, default: int | None) -> int:
+    if default is None:  # unreachable: required keys were checked
+        raise FaultInjectionError(f"fault spec lacks {key}")
+    return default
