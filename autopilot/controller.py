@@ -153,19 +153,36 @@ class Controller:
         return self._gamma
 
     # --- commands ---------------------------------------------------------------------
+    def check_reference(self, y_ref_m: tuple[float, float]) -> TargetDecision:
+        """Would :meth:`set_reference` accept ``(x_m, y_m)`` now? Changes nothing.
+
+        The decision uses the current disturbance estimate, as :meth:`set_reference` does;
+        its ``reference_m`` is the reference that would then be active.
+        """
+        ref, solution = self._solve_reference(y_ref_m)
+        if isinstance(solution, str):
+            return TargetDecision(False, solution, self._reference_m)
+        return TargetDecision(True, "", ref)
+
     def set_reference(self, y_ref_m: tuple[float, float]) -> TargetDecision:
         """Request output reference ``(x_m, y_m)``; refused when no admissible steady state reaches it."""
+        ref, solution = self._solve_reference(y_ref_m)
+        if isinstance(solution, str):
+            return TargetDecision(False, solution, self._reference_m)
+        self._reference_m = ref
+        self._set_target(solution)
+        return TargetDecision(True, "", ref)
+
+    def _solve_reference(self, y_ref_m: tuple[float, float]) -> tuple[tuple[float, float], Target | str]:
+        """The reference as floats and its admissible target, or the reason there is none."""
         try:
             ref = (float(y_ref_m[0]), float(y_ref_m[1]))
         except (TypeError, ValueError, IndexError) as exc:
-            return TargetDecision(False, f"reference {y_ref_m!r} is not a pair of numbers: {exc}",
-                                  self._reference_m)
+            return self._reference_m, f"reference {y_ref_m!r} is not a pair of numbers: {exc}"
         solution = self._selector.solve(ref, self._estimator.d_hat)
         if not solution.admissible or solution.target is None:
-            return TargetDecision(False, solution.reason, self._reference_m)
-        self._reference_m = ref
-        self._set_target(solution.target)
-        return TargetDecision(True, "", ref)
+            return ref, solution.reason
+        return ref, solution.target
 
     def step(self, state: np.ndarray, time_limit_s: float | None = None) -> StepResult:
         """One control cycle from the measured ``state`` (8,) with ``time_limit_s`` for the solver."""

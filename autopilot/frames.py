@@ -17,6 +17,7 @@ __all__ = [
     "EARTH_RADIUS_M",
     "Home",
     "global_from_planar",
+    "planar_from_global",
     "ned_from_planar_position",
     "ned_from_planar_velocity",
     "planar_position_from_ned",
@@ -78,3 +79,13 @@ def global_from_planar(x_m: float, y_m: float, home: Home) -> tuple[float, float
     """Planar position to (latitude deg, longitude deg, altitude m MSL) about ``home``."""
     lat = home.lat_deg + math.degrees(x_m / EARTH_RADIUS_M)
     return (lat, home.lon_deg, home.alt_m + y_m)
+
+
+def planar_from_global(lat_deg: float, lon_deg: float, alt_m: float, home: Home) -> tuple[float, float, float]:
+    """Geodetic point to (planar x m, east offset m, planar y m) about ``home``; inverse of
+    :func:`global_from_planar`. ``alt_m`` is above MSL; the east offset is what a planar
+    vehicle cannot fly, returned so that callers can refuse it.
+    """
+    x_m = math.radians(lat_deg - home.lat_deg) * EARTH_RADIUS_M
+    east_m = math.radians(lon_deg - home.lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(home.lat_deg))
+    return (x_m, east_m, alt_m - home.alt_m)
