@@ -38,6 +38,13 @@ that restarts (its clock goes back) is reported and re-anchors the lockstep sche
 Offboard. Streamed setpoints are applied in OFFBOARD mode; the mode is entered only with a
 setpoint received within ``offboard_timeout_s`` that the controller accepts, and when the
 stream stops for that long the vehicle switches to HOLD and keeps the last accepted target.
+
+Missions. In MISSION mode every new state unit advances the
+:class:`~autopilot.loop.mission.MissionExecutor` on the unit's simulated time (so hold
+times follow simulated time in lockstep); each item's point goes through the same target
+check as any setpoint, and a refusal ends the mission in HOLD with the reason. HOLD or
+OFFBOARD interrupt a mission, and MISSION resumes it at the item it was flying; a mission
+changed or cleared while flying ends in HOLD where the vehicle is.
 """
 
 from __future__ import annotations
@@ -59,6 +66,7 @@ from autopilot.delay import DelayCompensator
 from autopilot.fault_injection import FaultPlan
 from autopilot.flight_log import FlightLog
 from autopilot.ground_link import GroundLink
+from autopilot.loop.mission import HOME_M, MissionExecutor
 from autopilot.model import linearise
 from autopilot.modes import FlightMode
 from autopilot.params import ControllerConfig, VehicleParams
@@ -139,6 +147,8 @@ class FlightLoop:
         self._refused: tuple[tuple[float, float], str] | None = None  # the controller refused it
         self._setpoint_refusal: str | None = None  # the latest setpoint could not be decoded
         self._last_result: StepResult | None = None
+        self._mission: MissionExecutor | None = None  # the mission being flown, or paused
+        self._mission_next = 0  # where MISSION starts when no mission is under way
         self._last_command: tuple[int, mavlink2.MAVLink_message] | None = None
         self._pending_config: ControllerConfig | None = None
         self._events_last: dict[str, float] = {}
@@ -195,6 +205,14 @@ class FlightLoop:
             self.telemetry.publish("events", {"time_s": now - self.boot_s, "severity": severity, "text": text})
 
     def request_mode(self, mode: FlightMode) -> str | None:
+        if mode is FlightMode.MISSION:
+            return self.start_mission(None)
+        if mode is FlightMode.RTL:
+            reason = self._apply_reference(HOME_M, announce=True)
+            if reason is not None:
+                return f"RTL refused: {reason}"
+            self._set_mode(FlightMode.RTL, "return to launch")
+            return None
         if mode is FlightMode.HOLD:
             state = self.state()
             if state is not None:
@@ -213,6 +231,61 @@ class FlightLoop:
             return f"offboard refused: {reason}"
         self._set_mode(FlightMode.OFFBOARD, "offboard")
         return None
+
+    def check_reference(self, reference_m: tuple[float, float]) -> str | None:
+        """None if the controller would accept ``reference_m`` now, else the reason; changes nothing."""
+        decision = self.controller.check_reference(reference_m)
+        return None if decision.accepted else decision.reason
+
+    def reposition(self, reference_m: tuple[float, float]) -> str | None:
+        """MAV_CMD_DO_REPOSITION: HOLD at ``reference_m``, as PX4 does; None if accepted, else the reason."""
+        reason = self._apply_reference(reference_m, announce=True)
+        if reason is not None:
+            return f"reposition refused: {reason}"
+        self._set_mode(FlightMode.HOLD, "reposition")
+        return None
+
+    def start_mission(self, first: int | None) -> str | None:
+        """Fly the stored mission from item ``first`` (None: resume, or the current item); None if started."""
+        items = self.ground.mission.items
+        if not items:
+            return "mission refused: no mission uploaded"
+        paused = self._mission
+        if first is None:
+            first = paused.current if paused is not None and not paused.finished else self._mission_next
+        if not 0 <= first < len(items):
+            return f"mission refused: item {first} is outside 0 .. {len(items) - 1}"
+        reason = self._apply_reference(items[first].reference_m, announce=True)
+        if reason is not None:
+            return f"mission refused: item {first}: {reason}"
+        self._mission = MissionExecutor(items, first)
+        self._set_mode(FlightMode.MISSION, f"mission from item {first}")
+        return None
+
+    def set_mission_current(self, seq: int) -> None:
+        """MISSION_SET_CURRENT: fly item ``seq`` next (at once when flying the mission)."""
+        self._mission_next = seq
+        self._mission = None
+        if self.mode is FlightMode.MISSION:
+            self.start_mission(seq)
+
+    def mission_changed(self) -> None:
+        """A new mission was stored or the mission was cleared: forget progress; stop flying the old one."""
+        self._mission, self._mission_next = None, 0
+        if self.mode is FlightMode.MISSION:
+            self.request_mode(FlightMode.HOLD)
+
+    def mission_status(self) -> tuple[int, int, int]:
+        """(current item, item count, MISSION_STATE) for MISSION_CURRENT."""
+        total, ex = len(self.ground.mission.items), self._mission
+        if total == 0:
+            return (0, 0, M.MISSION_STATE_NO_MISSION)
+        if ex is None:
+            return (self._mission_next, total, M.MISSION_STATE_NOT_STARTED)
+        if ex.finished:
+            return (ex.current, total, M.MISSION_STATE_COMPLETE)
+        return (ex.current, total, M.MISSION_STATE_ACTIVE if self.mode is FlightMode.MISSION
+                else M.MISSION_STATE_PAUSED)
 
     def offer_setpoint(self, reference_m: tuple[float, float], now_s: float) -> None:
         self._setpoint, self._setpoint_s = reference_m, now_s
@@ -284,7 +357,22 @@ class FlightLoop:
         if self._stale:
             self._stale = False
             self.event(M.MAV_SEVERITY_NOTICE, "state restored: closed-loop control resumed")
+        self._fly_mission(unit)
         return True
+
+    def _fly_mission(self, unit: StateUnit) -> None:
+        """Advance the mission on a new state unit (simulated time) and apply its reference."""
+        ex = self._mission
+        if self.mode is not FlightMode.MISSION or ex is None or ex.finished:
+            return
+        step = ex.update((float(unit.state[0]), float(unit.state[1])), unit.time_s)
+        if step.reached:
+            self.ground.mission_progress(step.reached)
+        reason = self._apply_reference(step.reference_m, announce=True)
+        if reason is not None:
+            self._set_mode(FlightMode.HOLD, f"mission stopped at item {step.current}: {reason}")
+        elif step.finished:
+            self._set_mode(FlightMode.RTL if step.returned_home else FlightMode.HOLD, "mission complete")
 
     def _service(self, timeout_s: float) -> list[StateUnit]:
         """Wait up to ``timeout_s`` for input and handle it; returns the new state units."""

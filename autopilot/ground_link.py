@@ -5,13 +5,18 @@ MAV_CMD_SET_MESSAGE_INTERVAL): HEARTBEAT, SYS_STATUS (``load`` = loop compute / 
 EXTENDED_SYS_STATE at 1 Hz; ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT (from the
 home point), POSITION_TARGET_LOCAL_NED, DEBUG_VECT ``LOAD`` (theta, theta_dot) at 10 Hz;
 NAMED_VALUE_FLOAT controller health (``SOLVE_MS``, ``MISSES``, ``FALLBACKS``, ``GAMMA``,
-``DHAT_X``, ``DHAT_Y``) at 1 Hz; STATUSTEXT for events.
+``DHAT_X``, ``DHAT_Y``) at 1 Hz; MISSION_CURRENT at 1 Hz and on every change,
+MISSION_ITEM_REACHED as items are reached; STATUSTEXT for events.
 
 Accepted: SET_POSITION_TARGET_LOCAL_NED (see :mod:`autopilot.setpoints`), COMMAND_LONG and
 COMMAND_INT (a truthful COMMAND_ACK for each, DENIED for bad parameters, UNSUPPORTED for
 commands this autopilot lacks), PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET (see
-:mod:`autopilot.param_table`). Messages addressed to another system or component are ignored
-and counted.
+:mod:`autopilot.param_table`), the mission protocol (see :mod:`autopilot.loop.mission`).
+Commands beyond modes and streams: ``MAV_CMD_DO_REPOSITION`` (HOLD at the point, in the
+global frames or, in COMMAND_INT, MAV_FRAME_LOCAL_NED; COMMAND_LONG's altitude is above
+MSL, as PX4 reads it; NaN keeps that coordinate of the active target),
+``MAV_CMD_MISSION_START`` (param1 = first item) and ``MAV_CMD_NAV_RETURN_TO_LAUNCH``.
+Messages addressed to another system or component are ignored and counted.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import numpy as np
 
 from autopilot import frames, modes, param_table, statustext
 from autopilot.modes import FlightMode
+from autopilot.loop.mission import INT32_MAX, MissionProtocol, ProtocolReply, Refused, planar_point
 from autopilot.setpoints import Refusal, decode_setpoint
 from autopilot.sim_protocol import LOAD_VECT_NAME, mavlink2
 from autopilot.transport import Address, MavlinkLink, Received
@@ -48,7 +54,11 @@ _DEFAULT_INTERVALS_S = {
     M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 0.1,
     M.MAVLINK_MSG_ID_DEBUG_VECT: 0.1,
     M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 1.0,
+    M.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
 }
+_MISSION_MESSAGES = ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
+                     "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
+                     "MISSION_ACK")
 
 
 class Vehicle(Protocol):
@@ -68,6 +78,12 @@ class Vehicle(Protocol):
     def offer_setpoint(self, reference_m: tuple[float, float], now_s: float) -> None: ...
     def refuse_setpoint(self, reason: str, now_s: float) -> None: ...
     def set_param(self, name: str, value: float) -> str | None: ...
+    def check_reference(self, reference_m: tuple[float, float]) -> str | None: ...
+    def reposition(self, reference_m: tuple[float, float]) -> str | None: ...
+    def start_mission(self, first: int | None) -> str | None: ...
+    def set_mission_current(self, seq: int) -> None: ...
+    def mission_changed(self) -> None: ...
+    def mission_status(self) -> tuple[int, int, int]: ...
     def event(self, severity: int, text: str, key: str | None = None) -> None: ...
 
 
@@ -90,22 +106,27 @@ class GroundLink:
         self.ignored: dict[str, int] = {}
         self.setpoint_refusals = 0
         self._text_id = 0
+        self.mission = MissionProtocol(home, vehicle.check_reference)
 
     # ---- incoming -------------------------------------------------------------------
     def handle(self, link: MavlinkLink, received: Received) -> None:
         msg, kind = received.msg, received.msg.get_type()
         if kind in ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG", "COMMAND_INT", "PARAM_REQUEST_LIST",
-                    "PARAM_REQUEST_READ", "PARAM_SET") and not self._for_us(msg):
+                    "PARAM_REQUEST_READ", "PARAM_SET", *_MISSION_MESSAGES) and not self._for_us(msg):
             self.ignored["wrong_target"] = self.ignored.get("wrong_target", 0) + 1
             return
         if kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_setpoint(msg)
         elif kind == "COMMAND_LONG":
             self._on_command(link, received.addr, msg, (msg.param1, msg.param2, msg.param3, msg.param4,
-                                                          msg.param5, msg.param6, msg.param7))
+                                                          msg.param5, msg.param6, msg.param7), M.MAV_FRAME_GLOBAL)
         elif kind == "COMMAND_INT":
+            scale = 1e-4 if msg.frame == M.MAV_FRAME_LOCAL_NED else 1e-7  # metres x 1e4, else degrees x 1e7
             self._on_command(link, received.addr, msg, (msg.param1, msg.param2, msg.param3, msg.param4,
-                                                          msg.x * 1e-7, msg.y * 1e-7, msg.z))
+                                                          _int_coordinate(msg.x, scale),
+                                                          _int_coordinate(msg.y, scale), msg.z), int(msg.frame))
+        elif kind in _MISSION_MESSAGES:
+            self._mission_reply(self.mission.handle(msg, (link, received.addr), self.clock()))
         elif kind == "PARAM_REQUEST_LIST":
             for index in range(len(param_table.PARAMS)):
                 link.send_to(self._param_value(index), received.addr)
@@ -138,7 +159,7 @@ class GroundLink:
                                                  msg.get_srcComponent()), addr)
 
     def _on_command(self, link: MavlinkLink, addr: Address, msg: mavlink2.MAVLink_message,
-                    p: tuple[float, ...]) -> None:
+                    p: tuple[float, ...], frame: int) -> None:
         cmd = int(msg.command)
         ok = M.MAV_RESULT_ACCEPTED
         if cmd == M.MAV_CMD_DO_SET_MODE:
@@ -150,7 +171,7 @@ class GroundLink:
             mode = modes.mode_from_custom(main, sub)
             if mode is None:
                 self._deny(link, addr, msg, cmd, f"set mode: PX4 main {main} sub {sub} is not flown here "
-                                                 f"(OFFBOARD = 6, HOLD = 4/3)")
+                                                 f"(OFFBOARD = 6, HOLD = 4/3, MISSION = 4/4, RTL = 4/5)")
                 return
             reason = self.vehicle.request_mode(mode)
             if reason is not None:
@@ -158,6 +179,13 @@ class GroundLink:
                 return
             self._ack(link, addr, msg, cmd, ok)
             self.streams[M.MAVLINK_MSG_ID_HEARTBEAT].next_s = 0.0  # show the new mode at once
+        elif cmd in (M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_MISSION_START, M.MAV_CMD_NAV_RETURN_TO_LAUNCH):
+            reason = self._fly_command(cmd, p, frame)
+            if reason is not None:
+                self._deny(link, addr, msg, cmd, reason)
+                return
+            self._ack(link, addr, msg, cmd, ok)
+            self.streams[M.MAVLINK_MSG_ID_HEARTBEAT].next_s = 0.0
         elif cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] == 1.0:
                 self._ack(link, addr, msg, cmd, ok)  # always armed: the simulated vehicle is airborne
@@ -186,6 +214,48 @@ class GroundLink:
             self._ack(link, addr, msg, cmd, ok)
         else:
             self._ack(link, addr, msg, cmd, M.MAV_RESULT_UNSUPPORTED)
+
+    def _fly_command(self, cmd: int, p: tuple[float, ...], frame: int) -> str | None:
+        """Reposition, mission start or RTL; None if the vehicle took it, else the reason."""
+        if cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return self.vehicle.request_mode(FlightMode.RTL)
+        if cmd == M.MAV_CMD_MISSION_START:
+            first = p[0] if math.isfinite(p[0]) else 0.0
+            if first < 0 or first != int(first):
+                return f"mission start: first item {p[0]:g} is not an item number"
+            return self.vehicle.start_mission(int(first))
+        state = self.vehicle.state()
+        active = self.vehicle.reference_m() or ((float(state[0]), float(state[1])) if state is not None else (0.0, 0.0))
+        point = planar_point(frame, p[4], p[5], p[6], self.home, active)
+        if isinstance(point, Refused):
+            return f"reposition refused: {point.reason}"
+        return self.vehicle.reposition(point)
+
+    def _mission_reply(self, reply: ProtocolReply) -> None:
+        """Send what the mission protocol answered, announce its texts, tell the vehicle what changed."""
+        for severity, text in reply.texts:  # the reason first, so it is there when the ACK is read
+            self.vehicle.event(severity, text)
+        for send in reply.sends:
+            link, addr = send.peer
+            link.send_to(send.msg, addr)
+        if reply.mission_changed:
+            self.vehicle.mission_changed()
+        if reply.set_current is not None:
+            self.vehicle.set_mission_current(reply.set_current)
+        if reply.mission_changed or reply.set_current is not None:
+            self.broadcast(self._mission_current())
+
+    def mission_progress(self, reached: tuple[int, ...]) -> None:
+        """Items just reached: MISSION_ITEM_REACHED for each, then MISSION_CURRENT."""
+        for seq in reached:
+            self.broadcast(self.links[0].mav.mission_item_reached_encode(seq))
+            self.vehicle.event(M.MAV_SEVERITY_INFO, f"mission item {seq} reached")
+        self.broadcast(self._mission_current())
+
+    def _mission_current(self) -> mavlink2.MAVLink_message:
+        seq, total, state = self.vehicle.mission_status()
+        mode = 1 if self.vehicle.mode is FlightMode.MISSION else 2  # in mission mode, or suspended
+        return self.links[0].mav.mission_current_encode(seq, total, state, mode)
 
     def _deny(self, link: MavlinkLink, addr: Address, msg: mavlink2.MAVLink_message, cmd: int,
               reason: str) -> None:
@@ -254,7 +324,9 @@ class GroundLink:
                                          M.MAV_STATE_ACTIVE)
 
     def tick(self, now_s: float) -> None:
-        """Send whatever stream is due at wall time ``now_s``."""
+        """Send whatever stream is due at wall time ``now_s``; re-request a mission item that did not come."""
+        if self.mission.uploading:
+            self._mission_reply(self.mission.tick(now_s))
         for mid, stream in self.streams.items():
             due = stream.next_s
             if now_s < due:
@@ -275,9 +347,18 @@ class GroundLink:
             return [mav.sys_status_encode(_SENSORS, _SENSORS, health, load, 0xFFFF, -1, -1, 0, 0, 0, 0, 0, 0)]
         if mid == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return [mav.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, M.MAV_LANDED_STATE_IN_AIR)]
+        if mid == M.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return [self._mission_current()]
         if mid == M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
             return [mav.named_value_float_encode(boot_ms, name.encode(), float(value))
                     for name, value in self.vehicle.health().items() if math.isfinite(float(value))]
+        if mid == M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
+            ref = self.vehicle.reference_m()
+            if ref is None:
+                return []
+            n, e, d = frames.ned_from_planar_position(*ref)
+            return [mav.position_target_local_ned_encode(boot_ms, M.MAV_FRAME_LOCAL_NED, _POSITION_ONLY_MASK,
+                                                         n, e, d, 0, 0, 0, 0, 0, 0, 0, 0)]
         state = self.vehicle.state()
         if state is None:
             return []
@@ -297,14 +378,12 @@ class GroundLink:
         if mid == M.MAVLINK_MSG_ID_DEBUG_VECT:
             return [mav.debug_vect_encode(LOAD_VECT_NAME.encode(), int((now_s - self.vehicle.boot_s) * 1e6),
                                           theta, theta_dot, 0.0)]
-        if mid == M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
-            ref = self.vehicle.reference_m()
-            if ref is None:
-                return []
-            n, e, d = frames.ned_from_planar_position(*ref)
-            return [mav.position_target_local_ned_encode(boot_ms, M.MAV_FRAME_LOCAL_NED, _POSITION_ONLY_MASK,
-                                                         n, e, d, 0, 0, 0, 0, 0, 0, 0, 0)]
         return []
+
+
+def _int_coordinate(value: int, scale: float) -> float:
+    """A COMMAND_INT x or y field in degrees or metres; INT32_MAX (no value) is NaN."""
+    return math.nan if value == INT32_MAX else value * scale
 
 
 def _int16(value: float) -> int:

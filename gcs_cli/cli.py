@@ -8,12 +8,14 @@ Commands (vehicle instance ``i`` = ``--instance``, default 0)::
                         controller state (--json for scripts)
     gcs param list      every tunable parameter (--json)
     gcs param set N V   set parameter N to V; a refusal prints the autopilot's reason
+    gcs mission upload FILE   upload a QGroundControl .plan mission (waypoints, RTL)
+    gcs mission start   fly the uploaded mission (MAV_CMD_MISSION_START; --first N)
     gcs monitor         live Zenoh telemetry: state, target, d_hat, solve time, misses, who is alive
     gcs timing          the deadline report from Zenoh, or --file REPORT.json (autopilot --report)
     gcs plot LOG        PNG figures of a flight log (autopilot --flight-log) into --out DIR
     gcs animate LOG OUT an animation of a flight log, OUT.gif (or .mp4 when ffmpeg exists)
 
-MAVLink commands (goto, hold, status, param) take ``--link ENDPOINT`` (default
+MAVLink commands (goto, hold, status, param, mission) take ``--link ENDPOINT`` (default
 ``udpout:127.0.0.1:18570+i``, the autopilot's ground-station server), ``--system-id``
 (default 1+i), ``--connect-timeout S`` (default 5) and ``--signing-key FILE`` (MAVLink 2
 signing with the autopilot's key; off by default). Zenoh commands (monitor, timing)
@@ -60,7 +62,7 @@ from autopilot import ports
 from autopilot.signing import Signing, SigningError, load_key
 from autopilot.telemetry import default_endpoint
 from autopilot.transport import EndpointError
-from gcs_cli import animate, goto, hold, monitor, params, plot, status, timing
+from gcs_cli import animate, goto, hold, mission, monitor, params, plot, status, timing
 from gcs_cli.exit_codes import ExitCode, GcsError, UsageError
 from gcs_cli.link import VehicleLink
 from gcs_cli.zenoh_link import open_telemetry
@@ -153,6 +155,13 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("name", metavar="NAME")
     ps.add_argument("value", type=_finite, metavar="VALUE")
 
+    p = sub.add_parser("mission", help="upload or start a mission")
+    msub = p.add_subparsers(dest="mission_command", required=True, metavar="ACTION")
+    mu = msub.add_parser("upload", parents=[mav], help="upload a QGroundControl .plan file")
+    mu.add_argument("plan", type=Path, metavar="FILE", help="QGroundControl plan (JSON)")
+    ms = msub.add_parser("start", parents=[mav], help="fly the uploaded mission")
+    ms.add_argument("--first", type=int, default=0, metavar="N", help="start at item N (default 0)")
+
     p = sub.add_parser("monitor", parents=[zen], help="live telemetry from Zenoh")
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S s")
 
@@ -195,6 +204,7 @@ def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> N
         console.print(f"{args.out} ({frames} frames at {args.fps:g} fps)", soft_wrap=True, markup=False)
         return
     system_id = _system_id(args)
+    plan = mission.load_plan(args.plan) if args.command == "mission" and args.mission_command == "upload" else None
     if args.command in ("monitor", "timing"):
         if args.command == "timing" and args.file is not None:
             timing.show_report(timing.load_report(args.file), console, args.json)
@@ -218,6 +228,11 @@ def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> N
             hold.hold(link, console)
         elif args.command == "status":
             status.status(link, console, args.wait, args.json)
+        elif args.command == "mission":
+            if plan is not None:
+                mission.upload(link, plan, console)
+            else:
+                mission.start(link, console, args.first)
         elif args.param_command == "list":
             params.param_list(link, console, args.wait, args.json)
         else:
@@ -244,7 +259,8 @@ def main(argv: list[str] | None = None, *, stop: threading.Event | None = None) 
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2), already printed
         return int(exc.code or 0)
     stop = stop or threading.Event()
-    name = "param " + args.param_command if args.command == "param" else args.command
+    name = f"{args.command} {args.param_command}" if args.command == "param" else \
+        f"{args.command} {args.mission_command}" if args.command == "mission" else args.command
     console = Console(highlight=False)
     try:
         with _sigint_sets(stop):

@@ -81,6 +81,35 @@ class FakeVehicle:
                 return f"{name} = {value:.1f} m is outside |{name}| <= {LIMIT_M:g} m"
         return None
 
+    def check_reference(self, reference_m: tuple[float, float]) -> str | None:
+        return self._check(reference_m)
+
+    def reposition(self, reference_m: tuple[float, float]) -> str | None:
+        reason = self._check(reference_m)
+        if reason is None:
+            self.reference = reference_m
+            self._set_mode(FlightMode.HOLD)
+        return reason
+
+    def start_mission(self, first: int | None) -> str | None:
+        """Fly to the first item, kinematically; no item sequencing (the flight loop's, tested apart)."""
+        items = self.ground.mission.items if self.ground is not None else ()
+        if not items:
+            return "mission refused: no mission uploaded"
+        self.reference = items[first or 0].reference_m
+        self._set_mode(FlightMode.MISSION)
+        return None
+
+    def set_mission_current(self, seq: int) -> None:
+        pass
+
+    def mission_changed(self) -> None:
+        pass
+
+    def mission_status(self) -> tuple[int, int, int]:
+        total = len(self.ground.mission.items) if self.ground is not None else 0
+        return (0, total, M.MISSION_STATE_ACTIVE if self.mode is FlightMode.MISSION else M.MISSION_STATE_NOT_STARTED)
+
     def _set_mode(self, mode: FlightMode) -> None:
         if mode is not self.mode:
             self.mode = mode
@@ -88,6 +117,8 @@ class FakeVehicle:
             self.entered[mode].set()
 
     def request_mode(self, mode: FlightMode) -> str | None:
+        if mode is FlightMode.MISSION:
+            return self.start_mission(None)
         if mode is FlightMode.HOLD:
             self.reference = (self.position_m[0], self.position_m[1])
             self._set_mode(FlightMode.HOLD)
