@@ -308,7 +308,8 @@ class GroundLink:
     def _one_shot(self, link: MavlinkLink, msg_id: int) -> mavlink2.MAVLink_message | None:
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             caps = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                    | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
+                    | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
             return link.mav.autopilot_version_encode(caps, 0x00010000, 0, 0, 0, b"\0" * 8, b"\0" * 8,
                                                      b"\0" * 8, 0, 0, self.vehicle.system_id)
         if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink import mavutil
 
-from autopilot import modes
+from autopilot import frames, modes
 from tests.procs import ROOT, Ports, free_port, programs
 
 
@@ -58,3 +58,22 @@ def test_mavproxy_sees_the_vehicle_move_while_gcs_flies_it(tmp_path: Path) -> No
     assert len(positions) > 20
     assert np.hypot(*np.subtract(positions[-1], (2.0, 3.0))) < 0.1
     assert np.hypot(*np.subtract(positions[0], (2.0, 3.0))) > 3.0
+
+
+def test_mavsdk_mission_plugin_uploads_and_flies_a_mission(tmp_path: Path) -> None:
+    ports, api_port = Ports(), free_port()
+    home = frames.Home()
+    with programs(tmp_path) as start:
+        ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh", "--lockstep",
+                   "--gcs", f"udpout:127.0.0.1:{api_port}")
+        sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh", "--lockstep")
+        run = subprocess.run([sys.executable, str(ROOT / "tests/interop/mavsdk_mission.py"),
+                              f"udpin://127.0.0.1:{api_port}", str(home.lat_deg), str(home.lon_deg), str(home.alt_m),
+                              "2", "2", "-1", "3"],
+                             capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        assert run.returncode == 0, run.stdout + run.stderr + ap.stderr()
+        assert "downloaded 2 items, same: True" in run.stdout
+        assert "mission finished" in run.stdout
+        assert "mission item 0 reached" in ap.stderr() and "mission item 1 reached" in ap.stderr()
+        assert ap.stderr().index("mission item 0 reached") < ap.stderr().index("mission item 1 reached")
+        assert sim.popen.poll() is None
