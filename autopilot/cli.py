@@ -55,7 +55,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--flight-log", type=Path, default=None,
                    help="record every cycle here as JSON lines (see autopilot.flight_log)")
     p.add_argument("--tlog", type=Path, default=None,
-                   help="record the ground-station links here as a MAVLink .tlog (mavlogdump.py reads it)")
+                   help="record the ground-station traffic here as a MAVLink .tlog (mavlogdump.py reads it): "
+                        "each message once, as one ground station sees the vehicle")
+    p.add_argument("--tlog-sim", type=Path, default=None, metavar="PATH",
+                   help="record the simulator link here as a MAVLink .tlog")
     p.add_argument("--duration", type=float, default=None,
                    help="stop after this many seconds (simulated seconds in lockstep)")
     p.add_argument("--home", type=float, nargs=3, default=None, metavar=("LAT", "LON", "ALT"),
@@ -138,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
-    telemetry = flight_log = tlog = None
+    telemetry = flight_log = tlog = tlog_sim = None
     try:
         options, model, config = _options(args)
         if args.rt_priority is not None:
@@ -149,11 +152,12 @@ def _main(argv: list[str] | None) -> int:
             fault_plan = parse_fault_spec(args.inject_solver_faults)
         flight_log = FlightLog(args.flight_log, model, config) if args.flight_log else None
         tlog = TlogWriter(args.tlog) if args.tlog else None
+        tlog_sim = TlogWriter(args.tlog_sim) if args.tlog_sim else None
         telemetry = _telemetry(args, options.system_id)
         loop = FlightLoop(options, model, config, telemetry=telemetry, flight_log=flight_log, gcs_recorder=tlog,
-                          fault_plan=fault_plan)
+                          sim_recorder=tlog_sim, fault_plan=fault_plan)
     except (ParameterError, EndpointError, ValueError, OSError) as exc:
-        for resource in (telemetry, flight_log, tlog):
+        for resource in (telemetry, flight_log, tlog, tlog_sim):
             if resource is not None:
                 resource.close()
         print(f"autopilot: {exc}", file=sys.stderr)
@@ -174,7 +178,7 @@ def _main(argv: list[str] | None) -> int:
         report = loop.run(lambda: stop["requested"])
     finally:
         loop.close()
-        for resource in (telemetry, flight_log, tlog):
+        for resource in (telemetry, flight_log, tlog, tlog_sim):
             if resource is not None:
                 resource.close()
     if args.report is not None:

@@ -110,7 +110,8 @@ class FlightLoop:
 
     def __init__(self, options: FlightOptions, model: VehicleParams, config: ControllerConfig,
                  telemetry: Telemetry | None = None, flight_log: FlightLog | None = None,
-                 gcs_recorder: Callable[[bytes], None] | None = None, fault_plan: FaultPlan | None = None,
+                 gcs_recorder: Callable[[bytes], None] | None = None,
+                 sim_recorder: Callable[[bytes], None] | None = None, fault_plan: FaultPlan | None = None,
                  clock: Callable[[], float] = time.monotonic, log: Callable[[str], None] | None = None) -> None:
         self.options = options
         self.model = model
@@ -128,12 +129,11 @@ class FlightLoop:
         self.monitor = TimingMonitor(self.period_s, config.deadline_s)
         sim_key, gcs_key = options.sim_signing_key, options.gcs_signing_key
         self.sim = MavlinkLink(open_endpoint(options.sim_endpoint), options.system_id, options.component_id,
-                               signing=Signing(sim_key) if sim_key is not None else None)
+                               recorder=sim_recorder, signing=Signing(sim_key) if sim_key is not None else None)
         self.gcs_links = [MavlinkLink(open_endpoint(e), options.system_id, options.component_id,
-                                      recorder=gcs_recorder,
                                       signing=Signing(gcs_key, link_id=i + 1) if gcs_key is not None else None)
                           for i, e in enumerate(options.gcs_endpoints)]
-        self.ground = GroundLink(self.gcs_links, self, options.home, clock)
+        self.ground = GroundLink(self.gcs_links, self, options.home, clock, recorder=gcs_recorder)
         self.assembler = StateAssembler()
         self.mode = FlightMode.HOLD
         self.boot_s = clock()

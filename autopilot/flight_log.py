@@ -17,10 +17,13 @@ cycle::
 Non-finite numbers are written as ``null``. :func:`read_flight_log` returns the header
 and the cycles as column arrays (what ``gcs plot`` uses).
 
-**Telemetry log** (``autopilot --tlog PATH``): every MAVLink frame sent or received on the
-ground-station links, each preceded by its wall-clock time as a big-endian uint64 of
-microseconds since the Unix epoch: the ``.tlog`` format that MAVProxy writes and
-pymavlink's ``mavlogdump.py`` reads.
+**Telemetry log** (``autopilot --tlog PATH``): every MAVLink message the vehicle sends to
+its ground stations, recorded once (not once per link) in one sequence stream, and every
+message it receives from them, each preceded by its wall-clock time as a big-endian uint64
+of microseconds since the Unix epoch: the ``.tlog`` format that MAVProxy writes and
+pymavlink's ``mavlogdump.py`` reads. ``--tlog-sim PATH`` records the simulator link the
+same way. The file is flushed at least every :data:`TLOG_FLUSH_S` while frames come, so a
+killed autopilot leaves a readable log.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ __all__ = ["FlightLog", "FlightLogError", "TlogWriter", "read_flight_log"]
 
 FORMAT = "tethered-sitl-flight-log"
 VERSION = 1
+TLOG_FLUSH_S = 0.5  # the .tlog is flushed at least this often while frames come
 
 
 class FlightLogError(ValueError):
@@ -102,17 +106,23 @@ def read_flight_log(path: str | Path) -> tuple[dict[str, Any], dict[str, np.ndar
 
 
 class TlogWriter:
-    """Writes MAVLink frames in ``.tlog`` format (timestamp, then the raw frame)."""
+    """Writes MAVLink frames in ``.tlog`` format (timestamp, then the raw frame), flushed every ``flush_s``."""
 
-    def __init__(self, path: str | Path, clock: Callable[[], float] = time.time) -> None:
+    def __init__(self, path: str | Path, clock: Callable[[], float] = time.time, flush_s: float = TLOG_FLUSH_S) -> None:
         self.path = Path(path)
         self._fh = self.path.open("wb")
         self._clock = clock
+        self._flush_s = flush_s
+        self._flushed_s = clock()
         self.frames = 0
 
     def __call__(self, frame: bytes) -> None:
-        self._fh.write(struct.pack(">Q", int(self._clock() * 1e6)) + frame)
+        now = self._clock()
+        self._fh.write(struct.pack(">Q", int(now * 1e6)) + frame)
         self.frames += 1
+        if now - self._flushed_s >= self._flush_s:
+            self._fh.flush()
+            self._flushed_s = now
 
     def close(self) -> None:
         self._fh.close()

@@ -31,7 +31,7 @@ from autopilot import frames, modes, param_table, statustext
 from autopilot.modes import FlightMode
 from autopilot.loop.mission import INT32_MAX, MissionProtocol, ProtocolReply, Refused, planar_point
 from autopilot.setpoints import Refusal, decode_setpoint
-from autopilot.sim_protocol import LOAD_VECT_NAME, mavlink2
+from autopilot.sim_protocol import LOAD_VECT_NAME, mavlink2, new_mav
 from autopilot.transport import Address, MavlinkLink, Received
 
 __all__ = ["GroundLink", "Vehicle"]
@@ -97,8 +97,10 @@ class GroundLink:
     """Serves several MAVLink ground-station links for one vehicle."""
 
     def __init__(self, links: list[MavlinkLink], vehicle: Vehicle, home: frames.Home,
-                 clock: Callable[[], float]) -> None:
+                 clock: Callable[[], float], recorder: Callable[[bytes], None] | None = None) -> None:
         self.links = links
+        self.recorder = recorder  # a .tlog: every message once, as one ground station sees the vehicle
+        self._record_mav = new_mav(vehicle.system_id, vehicle.component_id)  # its one outgoing sequence
         self.vehicle = vehicle
         self.home = home
         self.clock = clock
@@ -111,6 +113,8 @@ class GroundLink:
     # ---- incoming -------------------------------------------------------------------
     def handle(self, link: MavlinkLink, received: Received) -> None:
         msg, kind = received.msg, received.msg.get_type()
+        if self.recorder is not None:
+            self.recorder(bytes(msg.get_msgbuf()))
         if kind in ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG", "COMMAND_INT", "PARAM_REQUEST_LIST",
                     "PARAM_REQUEST_READ", "PARAM_SET", *_MISSION_MESSAGES) and not self._for_us(msg):
             self.ignored["wrong_target"] = self.ignored.get("wrong_target", 0) + 1
@@ -129,11 +133,11 @@ class GroundLink:
             self._mission_reply(self.mission.handle(msg, (link, received.addr), self.clock()))
         elif kind == "PARAM_REQUEST_LIST":
             for index in range(len(param_table.PARAMS)):
-                link.send_to(self._param_value(index), received.addr)
+                self._send_to(link, self._param_value(index), received.addr)
         elif kind == "PARAM_REQUEST_READ":
             index = self._param_index(msg.param_id, msg.param_index)
             if index is not None:
-                link.send_to(self._param_value(index), received.addr)
+                self._send_to(link, self._param_value(index), received.addr)
         elif kind == "PARAM_SET":
             self._on_param_set(link, received.addr, msg)
 
@@ -155,7 +159,7 @@ class GroundLink:
 
     def _ack(self, link: MavlinkLink, addr: Address, msg: mavlink2.MAVLink_message, command: int,
              result: int) -> None:
-        link.send_to(link.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
+        self._send_to(link, link.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
                                                  msg.get_srcComponent()), addr)
 
     def _on_command(self, link: MavlinkLink, addr: Address, msg: mavlink2.MAVLink_message,
@@ -201,7 +205,7 @@ class GroundLink:
                 self._deny(link, addr, msg, cmd, f"request message: id {wanted} is not available")
                 return
             self._ack(link, addr, msg, cmd, ok)
-            link.send_to(reply, addr)
+            self._send_to(link, reply, addr)
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid = int(p[0]) if math.isfinite(p[0]) else -1
             stream = self.streams.get(mid)
@@ -237,7 +241,7 @@ class GroundLink:
             self.vehicle.event(severity, text)
         for send in reply.sends:
             link, addr = send.peer
-            link.send_to(send.msg, addr)
+            self._send_to(link, send.msg, addr)
         if reply.mission_changed:
             self.vehicle.mission_changed()
         if reply.set_current is not None:
@@ -292,12 +296,23 @@ class GroundLink:
             self.vehicle.event(M.MAV_SEVERITY_WARNING, f"param set refused: {reason}",
                                key=f"param:{param_table.PARAMS[index].name}")
         # Either way, answer with the value now in force (the old one when refused).
-        link.send_to(self._param_value(index), addr)
+        self._send_to(link, self._param_value(index), addr)
 
     # ---- outgoing -------------------------------------------------------------------
     def broadcast(self, msg: mavlink2.MAVLink_message) -> None:
         for link in self.links:
             link.send(msg)
+        self._record(msg)
+
+    def _send_to(self, link: MavlinkLink, msg: mavlink2.MAVLink_message, addr: Address) -> None:
+        link.send_to(msg, addr)
+        self._record(msg)
+
+    def _record(self, msg: mavlink2.MAVLink_message) -> None:
+        """Record an outgoing message once, in the recorder's own sequence (each link keeps its own)."""
+        if self.recorder is not None:
+            self.recorder(msg.pack(self._record_mav))
+            self._record_mav.seq = (self._record_mav.seq + 1) % 256
 
     def statustext(self, severity: int, text: str) -> None:
         """Broadcast ``text``, in MAVLink 2 chunks when it is longer than 50 bytes."""

@@ -36,7 +36,7 @@ def test_a_file_of_another_format_is_refused(tmp_path: Path) -> None:
 
 def test_tlog_is_read_by_pymavlink(tmp_path: Path) -> None:
     path = tmp_path / "link.tlog"
-    tlog = TlogWriter(path, clock=iter([1000.0, 1000.5]).__next__)
+    tlog = TlogWriter(path, clock=iter([1000.0, 1000.0, 1000.5]).__next__)
     mav = new_mav(1, 1)
     tlog(mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav))
     tlog(mav.attitude_encode(10, 0.0, 0.25, 0.0, 0.0, 0.0, 0.0).pack(mav))
@@ -46,3 +46,18 @@ def test_tlog_is_read_by_pymavlink(tmp_path: Path) -> None:
     assert first.get_type() == "HEARTBEAT" and second.get_type() == "ATTITUDE"
     assert second.pitch == pytest.approx(0.25)
     assert getattr(second, "_timestamp") == pytest.approx(1000.5)
+
+
+def test_tlog_is_flushed_within_its_interval_so_a_killed_writer_leaves_a_readable_log(tmp_path: Path) -> None:
+    path, now = tmp_path / "link.tlog", [0.0]
+    tlog = TlogWriter(path, clock=lambda: now[0], flush_s=0.5)
+    mav = new_mav(1, 1)
+    tlog(mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav))
+    now[0] = 0.4
+    tlog(mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav))
+    assert path.stat().st_size == 0  # still buffered
+    now[0] = 0.6
+    tlog(mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav))
+    reader = mavutil.mavlink_connection(str(path))  # read while the writer is still open
+    assert [reader.recv_match(blocking=False).get_type() for _ in range(3)] == ["HEARTBEAT"] * 3
+    tlog.close()
