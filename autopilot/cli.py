@@ -23,7 +23,8 @@ from autopilot.params import ControllerConfig, ParameterError, VehicleParams, lo
 from autopilot.report_view import print_report
 from autopilot.fault_injection import TEST_HOOKS_ENV, parse_fault_spec, require_test_hooks
 from autopilot.signing import load_key
-from autopilot.telemetry import Telemetry, default_endpoint, make_config
+from autopilot.links.mcap_log import McapRecorder
+from autopilot.telemetry import Telemetry, default_endpoint, key, make_config
 from autopilot.transport import EndpointError
 
 __all__ = ["main"]
@@ -59,6 +60,9 @@ def _parser() -> argparse.ArgumentParser:
                         "each message once, as one ground station sees the vehicle")
     p.add_argument("--tlog-sim", type=Path, default=None, metavar="PATH",
                    help="record the simulator link here as a MAVLink .tlog")
+    p.add_argument("--mcap", type=Path, default=None, metavar="PATH",
+                   help="record the telemetry topics (state, truth, target, d_hat, plan, cycle, timing, events) "
+                        "here as MCAP with JSON schemas, for Foxglove and PlotJuggler (truth needs Zenoh)")
     p.add_argument("--duration", type=float, default=None,
                    help="stop after this many seconds (simulated seconds in lockstep)")
     p.add_argument("--home", type=float, nargs=3, default=None, metavar=("LAT", "LON", "ALT"),
@@ -131,6 +135,19 @@ def _telemetry(args: argparse.Namespace, system_id: int) -> Telemetry | None:
         raise ValueError(f"cannot open Zenoh session listening on {listen[0]}: {exc}") from exc
 
 
+def _record_truth(telemetry: Telemetry, mcap: McapRecorder) -> Any:
+    """Record the simulator's ``truth`` topic, stamped with its own simulated time; bad payloads are skipped."""
+    def on_sample(sample: Any) -> None:
+        data = bytes(sample.payload.to_bytes())
+        try:
+            time_s = float(json.loads(data)["time_s"])
+        except (ValueError, KeyError, TypeError):
+            return
+        mcap.record("truth", data, time_s)
+
+    return telemetry.session.declare_subscriber(key(telemetry.system_id, "truth"), on_sample)
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         return _main(argv)
@@ -141,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
-    telemetry = flight_log = tlog = tlog_sim = None
+    telemetry = flight_log = tlog = tlog_sim = mcap = None
     try:
         options, model, config = _options(args)
         if args.rt_priority is not None:
@@ -154,10 +171,12 @@ def _main(argv: list[str] | None) -> int:
         tlog = TlogWriter(args.tlog) if args.tlog else None
         tlog_sim = TlogWriter(args.tlog_sim) if args.tlog_sim else None
         telemetry = _telemetry(args, options.system_id)
+        mcap = McapRecorder(args.mcap, options.system_id) if args.mcap else None
+        truth_subscriber = _record_truth(telemetry, mcap) if mcap is not None and telemetry is not None else None
         loop = FlightLoop(options, model, config, telemetry=telemetry, flight_log=flight_log, gcs_recorder=tlog,
-                          sim_recorder=tlog_sim, fault_plan=fault_plan)
+                          sim_recorder=tlog_sim, recorder=mcap.record if mcap else None, fault_plan=fault_plan)
     except (ParameterError, EndpointError, ValueError, OSError) as exc:
-        for resource in (telemetry, flight_log, tlog, tlog_sim):
+        for resource in (telemetry, mcap, flight_log, tlog, tlog_sim):
             if resource is not None:
                 resource.close()
         print(f"autopilot: {exc}", file=sys.stderr)
@@ -178,7 +197,9 @@ def _main(argv: list[str] | None) -> int:
         report = loop.run(lambda: stop["requested"])
     finally:
         loop.close()
-        for resource in (telemetry, flight_log, tlog, tlog_sim):
+        if truth_subscriber is not None:
+            truth_subscriber.undeclare()
+        for resource in (telemetry, mcap, flight_log, tlog, tlog_sim):
             if resource is not None:
                 resource.close()
     if args.report is not None:

@@ -55,7 +55,7 @@ import select
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
@@ -111,13 +111,17 @@ class FlightLoop:
     def __init__(self, options: FlightOptions, model: VehicleParams, config: ControllerConfig,
                  telemetry: Telemetry | None = None, flight_log: FlightLog | None = None,
                  gcs_recorder: Callable[[bytes], None] | None = None,
-                 sim_recorder: Callable[[bytes], None] | None = None, fault_plan: FaultPlan | None = None,
+                 sim_recorder: Callable[[bytes], None] | None = None,
+                 recorder: Callable[[str, Mapping[str, Any], float], None] | None = None,
+                 fault_plan: FaultPlan | None = None,
                  clock: Callable[[], float] = time.monotonic, log: Callable[[str], None] | None = None) -> None:
         self.options = options
         self.model = model
         self.config = config
         self.period_s = config.dt_s
         self.telemetry = telemetry
+        self.recorder = recorder  # (topic, payload, simulated time s), e.g. McapRecorder.record
+        self._publishing = telemetry is not None or recorder is not None
         self.flight_log = flight_log
         self.clock = clock
         self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
@@ -201,8 +205,8 @@ class FlightLoop:
             self._events_last[key] = now
         self._log(f"autopilot[{self.system_id}]: {text}")
         self.ground.statustext(severity, text)
-        if self.telemetry is not None:
-            self.telemetry.publish("events", {"time_s": now - self.boot_s, "severity": severity, "text": text})
+        if self._publishing:
+            self._publish("events", {"time_s": now - self.boot_s, "severity": severity, "text": text})
 
     def request_mode(self, mode: FlightMode) -> str | None:
         if mode is FlightMode.MISSION:
@@ -431,9 +435,9 @@ class FlightLoop:
         if (self.mode is FlightMode.OFFBOARD
                 and now_s - self._setpoint_s > self.options.offboard_timeout_s):
             self._set_mode(FlightMode.HOLD, "offboard setpoints lost; holding the last accepted target")
-        if self.telemetry is not None and now_s >= self._next_report_s:
+        if self._publishing and now_s >= self._next_report_s:
             self._next_report_s = now_s + 1.0
-            self.telemetry.publish("timing", self.report())
+            self._publish("timing", self.report())
             if self._has_reference:
                 self._publish_target()  # also on every change; once a second for late joiners
 
@@ -504,7 +508,7 @@ class FlightLoop:
                        f"deadline miss: response {rec.response_s * 1e3:.1f} ms > {self.monitor.deadline_s * 1e3:.0f} ms",
                        key="deadline")
         self._load_fraction = rec.compute_s / self.period_s
-        if self.telemetry is not None:
+        if self._publishing:
             self._publish_cycle(rec)
         if self.flight_log is not None:
             self._log_cycle(rec)
@@ -523,30 +527,37 @@ class FlightLoop:
             "source": rec.source, "fallback": rec.fallback, "status": rec.solver_status, "mode": self.mode.value, "stale": self._stale})
 
     # ---- telemetry ----------------------------------------------------------------------
+    def _publish(self, topic: str, payload: Mapping[str, Any]) -> None:
+        """Publish on Zenoh and record (MCAP) at the simulated time of the state in force."""
+        if self.telemetry is not None:
+            self.telemetry.publish(topic, payload)
+        if self.recorder is not None:
+            self.recorder(topic, payload, self.latest.time_s if self.latest is not None else 0.0)
+
     def _publish_target(self) -> None:
-        if self.telemetry is None:
+        if not self._publishing:
             return
         x_ref, u_ref = self.controller.target
-        self.telemetry.publish("target", {
+        self._publish("target", {
             "reference_x_m": self.controller.reference_m[0], "reference_y_m": self.controller.reference_m[1],
             "x_ref": x_ref, "u_ref_n": u_ref, "gamma": self.controller.gamma, "mode": self.mode.value})
 
     def _publish_cycle(self, rec: CycleRecord) -> None:
-        tel, unit, result = self.telemetry, self.latest, self._last_result
-        if tel is None or unit is None or result is None:
+        unit, result = self.latest, self._last_result
+        if unit is None or result is None:
             return
         s = unit.state
-        tel.publish("state", {
+        self._publish("state", {
             "time_s": unit.time_s, "x_m": s[0], "y_m": s[1], "psi_rad": s[2], "theta_rad": s[3],
             "vx_m_s": s[4], "vy_m_s": s[5], "psi_dot_rad_s": s[6], "theta_dot_rad_s": s[7],
             "u_n": result.u_n, "mode": self.mode.value, "stale": self._stale})
-        tel.publish("d_hat", {"time_s": unit.time_s, "d_hat": result.d_hat})
+        self._publish("d_hat", {"time_s": unit.time_s, "d_hat": result.d_hat})
         now = self.clock()
         if self.options.publish_plan and now - self._plan_published_s >= _PLAN_INTERVAL_S:
             self._plan_published_s = now
-            tel.publish("plan", {"time_s": unit.time_s, "dt_s": self.period_s, "x_plan": result.x_plan,
+            self._publish("plan", {"time_s": unit.time_s, "dt_s": self.period_s, "x_plan": result.x_plan,
                                  "u_plan_n": result.u_plan, "cost": result.cost})
-        tel.publish("cycle", {
+        self._publish("cycle", {
             "time_s": unit.time_s, "release_jitter_ms": rec.release_jitter_s * 1e3,
             "state_age_ms": rec.state_age_s * 1e3, "loop_delay_ms": rec.loop_delay_s * 1e3,
             "estimator_ms": rec.estimator_s * 1e3,
