@@ -7,6 +7,7 @@ files, signing keys or endpoints (one line on stderr naming the problem).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -171,7 +172,9 @@ def _main(argv: list[str] | None) -> int:
         tlog = TlogWriter(args.tlog) if args.tlog else None
         tlog_sim = TlogWriter(args.tlog_sim) if args.tlog_sim else None
         telemetry = _telemetry(args, options.system_id)
-        mcap = McapRecorder(args.mcap, options.system_id) if args.mcap else None
+        mcap = McapRecorder(args.mcap, options.system_id, {"model": dataclasses.asdict(model),
+                                                           "controller": dataclasses.asdict(config)}) \
+            if args.mcap else None
         truth_subscriber = _record_truth(telemetry, mcap) if mcap is not None and telemetry is not None else None
         loop = FlightLoop(options, model, config, telemetry=telemetry, flight_log=flight_log, gcs_recorder=tlog,
                           sim_recorder=tlog_sim, recorder=mcap.record if mcap else None, fault_plan=fault_plan)

@@ -1,4 +1,9 @@
-"""``gcs plot``: PNG figures of one flight from the autopilot's flight log (``--flight-log``).
+"""``gcs plot``: PNG figures of one flight from the autopilot's flight log (``--flight-log``) or MCAP (``--mcap``).
+
+An MCAP recording is read through its channels: per cycle ``state`` (position, angles,
+thrusts), ``d_hat`` and ``cycle`` (response time), joined by log time; the reference and
+trim input from ``target`` as of each cycle (it is published on change and at 1 Hz); the
+limits from the recording's metadata.
 
 Figures (file names under the output folder):
 
@@ -26,6 +31,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from autopilot.flight_log import FlightLogError, read_flight_log
+from autopilot.links.mcap_log import McapLogError, read_mcap
 from autopilot.model import STATE_NAMES
 from autopilot.params import ControllerConfig, ParameterError, VehicleParams, from_mapping
 from gcs_cli.exit_codes import UsageError
@@ -58,8 +64,18 @@ def load_position(state: np.ndarray, tether_length_m: float) -> np.ndarray:
                             state[:, 1] - tether_length_m * np.cos(theta)])
 
 
+_MCAP_MAGIC = b"\x89MCAP"
+
+
 def load_flight(path: Path) -> Flight:
-    """Read and check a flight log; raises :class:`UsageError` naming what is wrong."""
+    """Read and check a flight log or MCAP recording; raises :class:`UsageError` naming what is wrong."""
+    try:
+        with path.open("rb") as fh:
+            is_mcap = fh.read(len(_MCAP_MAGIC)) == _MCAP_MAGIC
+    except OSError as exc:
+        raise UsageError(f"cannot read {path}: {exc.strerror}") from exc
+    if is_mcap:
+        return _load_mcap(path)
     try:
         header, columns = read_flight_log(path)
         model = from_mapping(VehicleParams, header["model"])
@@ -79,6 +95,41 @@ def load_flight(path: Path) -> Flight:
             raise UsageError(f"{path}: column {name!r} is missing or not {shape[1:] or 'scalar'} numbers")
         arrays[name] = column
     return Flight(model=model, config=config, **arrays)
+
+
+def _load_mcap(path: Path) -> Flight:
+    try:
+        metadata, messages = read_mcap(path)
+        model = from_mapping(VehicleParams, metadata["model"])
+        config = from_mapping(ControllerConfig, metadata["controller"])
+    except McapLogError as exc:
+        raise UsageError(str(exc)) from exc
+    except (KeyError, TypeError, ParameterError) as exc:
+        raise UsageError(f"{path}: no usable tethered-sitl metadata ({exc})") from exc
+    states, targets = messages.get("state", []), messages.get("target", [])
+    if not states or not targets:
+        raise UsageError(f"{path}: no {'state' if not states else 'target'} messages")
+    times = np.array([t for t, _ in states])
+    by_time = {name: {t: p for t, p in messages.get(name, [])} for name in ("d_hat", "cycle")}
+    target_times = np.array([t for t, _ in targets])
+    as_of = np.maximum(np.searchsorted(target_times, times, side="right") - 1, 0)
+
+    def per_cycle(name: str, field: str, width: int) -> np.ndarray:
+        rows = [by_time[name].get(t, {}).get(field) for t in times]
+        return np.array([[np.nan] * width if r is None else r for r in rows], dtype=float).reshape(len(times), -1)
+
+    fields = ("x_m", "y_m", "psi_rad", "theta_rad", "vx_m_s", "vy_m_s", "psi_dot_rad_s", "theta_dot_rad_s")
+    try:
+        return Flight(
+            model=model, config=config, time_s=np.array([p["time_s"] for _, p in states], dtype=float),
+            state=np.array([[p[f] for f in fields] for _, p in states], dtype=float),
+            reference_m=np.array([[targets[i][1]["reference_x_m"], targets[i][1]["reference_y_m"]] for i in as_of],
+                                 dtype=float),
+            u_n=np.array([p["u_n"] for _, p in states], dtype=float),
+            u_ref_n=np.array([targets[i][1]["u_ref_n"] for i in as_of], dtype=float),
+            d_hat=per_cycle("d_hat", "d_hat", 8), response_ms=per_cycle("cycle", "response_ms", 1)[:, 0])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise UsageError(f"{path}: a message lacks a field or has the wrong shape ({exc})") from exc
 
 
 def _new_figure(rows: int = 1, height_in: float = 3.2) -> tuple[Figure, Any]:

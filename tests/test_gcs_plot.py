@@ -6,6 +6,7 @@ truth) in the autopilot's own record format; one flies the real programs in lock
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -16,6 +17,7 @@ import pytest
 
 from autopilot.controller import Controller
 from autopilot.flight_log import FlightLog
+from autopilot.links.mcap_log import McapRecorder
 from autopilot.params import ControllerConfig, VehicleParams
 from gcs_cli.cli import main
 from gcs_cli.plot import Flight, load_flight, load_position
@@ -125,3 +127,39 @@ def test_plot_of_a_log_from_the_real_programs_in_lockstep(tmp_path: Path) -> Non
     assert done.returncode == 0, done.stderr
     for name in FIGURES:
         assert_real_png(tmp_path / "figs" / name, min_bytes=5000)
+
+
+def test_an_mcap_recording_plots_the_same_flight_as_the_flight_log(tmp_path: Path) -> None:
+    """The same closed loop written both ways (payloads as the flight loop publishes them) reads back equal."""
+    params, config = VehicleParams(), ControllerConfig()
+    ctl = Controller(params, config)
+    ctl.set_reference((2.0, 1.0))
+    log = FlightLog(tmp_path / "f.jsonl", params, config)
+    rec = McapRecorder(tmp_path / "f.mcap", 1, {"model": dataclasses.asdict(params),
+                                                 "controller": dataclasses.asdict(config)})
+    x_ref, u_ref = ctl.target
+    rec.record("target", {"reference_x_m": 2.0, "reference_y_m": 1.0, "x_ref": x_ref, "u_ref_n": u_ref,
+                          "gamma": ctl.gamma, "mode": "OFFBOARD"}, 0.0)
+    x = np.zeros(8)
+    for k in range(30):
+        r, t = ctl.step(x), k * config.dt_s
+        log.write({"time_s": t, "state": x, "reference_m": ctl.reference_m, "u_ref_n": u_ref, "d_hat": r.d_hat,
+                   "u_n": r.u_n, "response_ms": 0.5 + k})
+        rec.record("state", {"time_s": t, **dict(zip(("x_m", "y_m", "psi_rad", "theta_rad", "vx_m_s", "vy_m_s",
+                                                        "psi_dot_rad_s", "theta_dot_rad_s"), x)),
+                             "u_n": r.u_n, "mode": "OFFBOARD", "stale": False}, t)
+        rec.record("d_hat", {"time_s": t, "d_hat": r.d_hat}, t)
+        rec.record("cycle", {"time_s": t, "response_ms": 0.5 + k}, t)
+        x = simulate(x, r.u_n, params, config.dt_s)
+    log.close()
+    rec.close()
+    a, b = load_flight(tmp_path / "f.jsonl"), load_flight(tmp_path / "f.mcap")
+    assert a.model == b.model and a.config == b.config
+    for name in ("time_s", "state", "reference_m", "u_n", "u_ref_n", "d_hat", "response_ms"):
+        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=1e-12, err_msg=name)
+
+
+def test_a_truncated_mcap_is_refused_naming_the_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "bad.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x01" * 40)
+    assert main(["plot", str(tmp_path / "bad.mcap"), "--out", str(tmp_path)]) == 2
+    assert "bad.mcap" in capsys.readouterr().err

@@ -11,6 +11,8 @@ from mcap.reader import make_reader
 
 from autopilot.links.mcap_log import SCHEMAS, McapRecorder
 from autopilot.sim_protocol import mavlink2 as M
+from gcs_cli.cli import main as gcs_main
+from tests.images import assert_real_png
 from tests.procs import GroundStation, Ports, programs
 
 
@@ -79,3 +81,6 @@ def test_a_lockstep_flight_records_every_topic_with_one_state_per_cycle(tmp_path
     assert truth_ns and times_ns[0] - 1e9 <= min(truth_ns) and max(truth_ns) <= times_ns[-1] + 1e9
     assert abs(states[-1][1]["x_m"] - 3.0) < 0.1 and abs(states[-1][1]["y_m"] - 2.0) < 0.1
     assert any("target accepted" in p["text"] for _, p in messages["tethered/1/events"])
+    assert gcs_main(["plot", str(path), "--out", str(tmp_path / "figs")]) == 0  # gcs plot reads MCAP too
+    for name in ("positions.png", "angles.png", "thrusts.png", "d_hat.png", "response.png", "path.png"):
+        assert_real_png(tmp_path / "figs" / name)

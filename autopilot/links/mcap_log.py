@@ -10,6 +10,10 @@ in force) added to the wall-clock epoch at which the recorder opened, so a locks
 replays at simulated speed and the truth (stamped by the simulator) lines up with the
 state. ``publish_time`` is the wall clock when it was recorded.
 
+A metadata record named :data:`METADATA_NAME` carries the parameters in force
+(``model`` and ``controller`` as JSON, as the flight log's header does), so a plot of the
+file can draw the limits. :func:`read_mcap` reads a file back.
+
 The writer is the ``mcap`` package's (chunked, zstd-compressed, indexed); it is
 thread-safe here, since the truth arrives on a Zenoh callback thread.
 """
@@ -22,11 +26,15 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from autopilot.telemetry import key, to_json
 
-__all__ = ["SCHEMAS", "McapRecorder"]
+__all__ = ["METADATA_NAME", "SCHEMAS", "McapLogError", "McapRecorder", "read_mcap"]
+
+METADATA_NAME = "tethered-sitl"
 
 _NUMBER: dict[str, Any] = {"type": ["number", "null"]}  # non-finite values are written as null
 _VECTOR: dict[str, Any] = {"type": "array", "items": _NUMBER}
@@ -68,7 +76,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 class McapRecorder:
     """Writes telemetry payloads as MCAP messages; :meth:`record` takes (topic, payload, simulated time)."""
 
-    def __init__(self, path: str | Path, system_id: int, wall_ns: Callable[[], int] = time.time_ns) -> None:
+    def __init__(self, path: str | Path, system_id: int, metadata: Mapping[str, Any] | None = None,
+                 wall_ns: Callable[[], int] = time.time_ns) -> None:
         self.path = Path(path)
         self.system_id = system_id
         self._wall_ns = wall_ns
@@ -76,6 +85,9 @@ class McapRecorder:
         self._fh = self.path.open("wb")
         self._writer = Writer(self._fh)
         self._writer.start(profile="", library="tethered-sitl")
+        if metadata is not None:
+            self._writer.add_metadata(METADATA_NAME, {name: to_json(value) if isinstance(value, Mapping) else
+                                                      str(value) for name, value in metadata.items()})
         self._channels: dict[str, int] = {}
         self._sequence = 0
         self._lock = threading.Lock()
@@ -107,3 +119,31 @@ class McapRecorder:
         with self._lock:
             self._writer.finish()
             self._fh.close()
+
+
+class McapLogError(ValueError):
+    """An MCAP file that cannot be read as a tethered-sitl recording."""
+
+
+def read_mcap(path: str | Path) -> tuple[dict[str, Any], dict[str, list[tuple[int, dict[str, Any]]]]]:
+    """(metadata, topic -> [(log time ns, payload)]) of a recording; topics without the key prefix.
+
+    Metadata values are parsed from JSON. Raises :class:`McapLogError` naming the problem.
+    """
+    path = Path(path)
+    metadata: dict[str, Any] = {}
+    messages: dict[str, list[tuple[int, dict[str, Any]]]] = {}
+    try:
+        with path.open("rb") as fh:
+            reader = make_reader(fh)
+            for record in reader.iter_metadata():
+                if record.name == METADATA_NAME:
+                    metadata = {name: json.loads(value) for name, value in record.metadata.items()}
+            for _, channel, message in reader.iter_messages(log_time_order=True):
+                topic = channel.topic.split("/", 2)[-1]
+                messages.setdefault(topic, []).append((message.log_time, json.loads(message.data)))
+    except OSError as exc:
+        raise McapLogError(f"cannot read {path}: {exc.strerror}") from exc
+    except (McapError, json.JSONDecodeError, UnicodeDecodeError, ValueError) as exc:
+        raise McapLogError(f"{path} is not a readable MCAP recording: {exc}") from exc
+    return metadata, messages
