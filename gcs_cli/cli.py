@@ -11,6 +11,7 @@ Commands (vehicle instance ``i`` = ``--instance``, default 0)::
     gcs mission upload FILE   upload a QGroundControl .plan mission (waypoints, RTL)
     gcs mission start   fly the uploaded mission (MAV_CMD_MISSION_START; --first N)
     gcs monitor         live Zenoh telemetry: state, target, d_hat, solve time, misses, who is alive
+    gcs foxglove        live Foxglove view (WebSocket, --port 8765): scene and timing series, from Zenoh
     gcs timing          the deadline report from Zenoh, or --file REPORT.json (autopilot --report)
     gcs plot LOG        PNG figures of a flight log (autopilot --flight-log) into --out DIR
     gcs animate LOG OUT an animation of a flight log, OUT.gif (or .mp4 when ffmpeg exists)
@@ -18,7 +19,7 @@ Commands (vehicle instance ``i`` = ``--instance``, default 0)::
 MAVLink commands (goto, hold, status, param, mission) take ``--link ENDPOINT`` (default
 ``udpout:127.0.0.1:18570+i``, the autopilot's ground-station server), ``--system-id``
 (default 1+i), ``--connect-timeout S`` (default 5) and ``--signing-key FILE`` (MAVLink 2
-signing with the autopilot's key; off by default). Zenoh commands (monitor, timing)
+signing with the autopilot's key; off by default). Zenoh commands (monitor, foxglove, timing)
 take ``--zenoh-connect ENDPOINT`` (repeatable; default ``tcp/127.0.0.1:7447+i``, the
 autopilot's session) or ``--zenoh-config FILE`` (a Zenoh JSON5 config, e.g. for a router on
 another host), and ``--system-id``.
@@ -59,6 +60,7 @@ from typing import Iterator
 from rich.console import Console
 
 from autopilot import ports
+from autopilot.params import ControllerConfig, ParameterError, VehicleParams, load_toml
 from autopilot.signing import Signing, SigningError, load_key
 from autopilot.telemetry import default_endpoint
 from autopilot.transport import EndpointError
@@ -165,6 +167,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("monitor", parents=[zen], help="live telemetry from Zenoh")
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S s")
 
+    p = sub.add_parser("foxglove", parents=[zen], help="serve a live Foxglove view (WebSocket) bridged from Zenoh")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; 0 picks a free one)")
+    p.add_argument("--params", type=Path, default=None, metavar="FILE",
+                   help="the autopilot's parameter file, for the arm and tether lengths and the box (default: "
+                        "the defaults)")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S s")
+
     p = sub.add_parser("timing", parents=[zen], help="the deadline report")
     p.add_argument("--file", type=Path, default=None, metavar="REPORT",
                    help="read the report from this JSON file (autopilot --report) instead of Zenoh")
@@ -194,6 +204,15 @@ def _system_id(args: argparse.Namespace) -> int:
     return system_id
 
 
+def _load_params(path: Path | None) -> tuple[VehicleParams, ControllerConfig]:
+    if path is None:
+        return VehicleParams(), ControllerConfig()
+    try:
+        return load_toml(path)
+    except ParameterError as exc:
+        raise UsageError(str(exc)) from exc
+
+
 def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> None:
     if args.command == "plot":
         for path in plot.plot_flight(plot.load_flight(args.log), args.out):
@@ -205,7 +224,7 @@ def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> N
         return
     system_id = _system_id(args)
     plan = mission.load_plan(args.plan) if args.command == "mission" and args.mission_command == "upload" else None
-    if args.command in ("monitor", "timing"):
+    if args.command in ("monitor", "timing", "foxglove"):
         if args.command == "timing" and args.file is not None:
             timing.show_report(timing.load_report(args.file), console, args.json)
             return
@@ -213,6 +232,11 @@ def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> N
         with open_telemetry(system_id, connect, args.zenoh_config) as telemetry:
             if args.command == "monitor":
                 monitor.monitor(telemetry, console, args.duration, stop)
+            elif args.command == "foxglove":
+                from gcs_cli import foxglove_view  # the SDK loads only for this command
+                model, config = _load_params(args.params)
+                foxglove_view.serve(telemetry, model, config, args.host, args.port, args.duration, stop,
+                                    lambda line: console.print(line, soft_wrap=True, markup=False))
             else:
                 timing.show_report(timing.wait_report(telemetry, args.wait, stop), console, args.json)
         return

@@ -1,8 +1,9 @@
 """``python -m gcs_cli.demo`` (``make demo``): fly the simulated vehicle to (5, 5), then show the timing report.
 
-Starts ``vehicle-sim`` (real time) and ``autopilot --report PATH`` for instance ``i`` as
+Starts ``vehicle-sim`` (real time) and ``autopilot --report PATH --mcap PATH`` for instance ``i`` as
 child processes on their default ports, runs ``gcs goto 5 5`` in this process, then stops
-the autopilot with SIGINT (it prints its timing report and writes PATH) and the simulator.
+the autopilot with SIGINT (it prints its timing report and writes the report and the MCAP
+recording of the flight, which Foxglove opens) and the simulator.
 Every wait is bounded; a child still running at the end is killed by its pid.
 
 Exit code: that of ``gcs goto`` (see :mod:`gcs_cli.cli`); 2 for bad flags.
@@ -32,6 +33,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--instance", type=int, default=0, help="vehicle instance (offsets ports and ids; default 0)")
     p.add_argument("--report", type=Path, default=Path("out/demo-report.json"),
                    help="where the autopilot writes its timing report (default out/demo-report.json)")
+    p.add_argument("--mcap", type=Path, default=Path("out/demo.mcap"),
+                   help="where the autopilot records the flight as MCAP (default out/demo.mcap)")
     p.add_argument("--connect-timeout", type=float, default=30.0,
                    help="seconds to wait for the autopilot's first HEARTBEAT; it builds its QP first (default 30)")
     p.add_argument("--timeout", type=float, default=60.0, help="goto gives up after this many seconds (default 60)")
@@ -57,19 +60,21 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:
         return int(exc.code or 0)
     args.report.parent.mkdir(parents=True, exist_ok=True)
+    args.mcap.parent.mkdir(parents=True, exist_ok=True)
     instance = str(args.instance)
     children: list[tuple[str, subprocess.Popen[bytes]]] = []
     try:
         children.append(("vehicle-sim", subprocess.Popen([sys.executable, "-m", "vehicle_sim", "--instance",
                                                           instance])))
         children.append(("autopilot", subprocess.Popen([sys.executable, "-m", "autopilot", "--instance", instance,
-                                                        "--report", str(args.report)])))
+                                                        "--report", str(args.report), "--mcap",
+                                                        str(args.mcap)])))
         code = cli.main(["goto", *TARGET_M, "--instance", instance, "--connect-timeout", str(args.connect_timeout),
                          "--timeout", str(args.timeout)])
         for name, proc in reversed(children):  # the autopilot first: its report, then the simulator
             _stop(proc, name)
         if code == ExitCode.OK and args.report.exists():
-            print(f"demo: arrived; timing report written to {args.report}")
+            print(f"demo: arrived; timing report written to {args.report}, MCAP recording to {args.mcap}")
         return code
     finally:
         for name, proc in children:
