@@ -50,11 +50,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import math
 import signal
 import sys
 import threading
 from pathlib import Path
+from types import ModuleType
 from typing import Iterator
 
 from rich.console import Console
@@ -64,7 +66,7 @@ from autopilot.params import ControllerConfig, ParameterError, VehicleParams, lo
 from autopilot.signing import Signing, SigningError, load_key
 from autopilot.telemetry import default_endpoint
 from autopilot.transport import EndpointError
-from gcs_cli import animate, goto, hold, mission, monitor, params, plot, status, timing
+from gcs_cli import goto, hold, mission, monitor, params, status, timing
 from gcs_cli.exit_codes import ExitCode, GcsError, UsageError
 from gcs_cli.link import VehicleLink
 from gcs_cli.zenoh_link import open_telemetry
@@ -213,13 +215,23 @@ def _load_params(path: Path | None) -> tuple[VehicleParams, ControllerConfig]:
         raise UsageError(str(exc)) from exc
 
 
+def _optional(module: str, extra: str) -> ModuleType:
+    """Import a command's module whose dependencies are an extra, only when that command runs."""
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        raise UsageError(f"needs the {exc.name} package: pip install 'tethered-sitl[{extra}]'") from exc
+
+
 def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> None:
+    if args.command in ("plot", "animate"):  # matplotlib loads only for these
+        plot = _optional("gcs_cli.plot", "plot")
     if args.command == "plot":
         for path in plot.plot_flight(plot.load_flight(args.log), args.out):
             console.print(str(path), soft_wrap=True, markup=False)
         return
     if args.command == "animate":
-        frames = animate.animate_flight(plot.load_flight(args.log), args.out, args.fps)
+        frames = _optional("gcs_cli.animate", "plot").animate_flight(plot.load_flight(args.log), args.out, args.fps)
         console.print(f"{args.out} ({frames} frames at {args.fps:g} fps)", soft_wrap=True, markup=False)
         return
     system_id = _system_id(args)
@@ -233,9 +245,8 @@ def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> N
             if args.command == "monitor":
                 monitor.monitor(telemetry, console, args.duration, stop)
             elif args.command == "foxglove":
-                from gcs_cli import foxglove_view  # the SDK loads only for this command
                 model, config = _load_params(args.params)
-                foxglove_view.serve(telemetry, model, config, args.host, args.port, args.duration, stop,
+                _optional("gcs_cli.foxglove_view", "foxglove").serve(telemetry, model, config, args.host, args.port, args.duration, stop,
                                     lambda line: console.print(line, soft_wrap=True, markup=False))
             else:
                 timing.show_report(timing.wait_report(telemetry, args.wait, stop), console, args.json)
