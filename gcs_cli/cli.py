@@ -55,17 +55,17 @@ import math
 import signal
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
-from typing import Iterator
 
 from rich.console import Console
 
-from autopilot import ports
+from autopilot.links.transport import EndpointError
 from autopilot.params import ControllerConfig, ParameterError, VehicleParams, load_toml
-from autopilot.signing import Signing, SigningError, load_key
-from autopilot.telemetry import default_endpoint
-from autopilot.transport import EndpointError
+from autopilot.wire import ports
+from autopilot.wire.signing import Signing, SigningError, load_key
+from autopilot.wire.zenoh_keys import default_endpoint
 from gcs_cli import goto, hold, mission, monitor, params, status, timing
 from gcs_cli.exit_codes import ExitCode, GcsError, UsageError
 from gcs_cli.link import VehicleLink
@@ -246,8 +246,9 @@ def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> N
                 monitor.monitor(telemetry, console, args.duration, stop)
             elif args.command == "foxglove":
                 model, config = _load_params(args.params)
-                _optional("gcs_cli.foxglove_view", "foxglove").serve(telemetry, model, config, args.host, args.port, args.duration, stop,
-                                    lambda line: console.print(line, soft_wrap=True, markup=False))
+                view = _optional("gcs_cli.foxglove_view", "foxglove")
+                view.serve(telemetry, model, config, args.host, args.port, args.duration, stop,
+                           lambda line: console.print(line, soft_wrap=True, markup=False))
             else:
                 timing.show_report(timing.wait_report(telemetry, args.wait, stop), console, args.json)
         return

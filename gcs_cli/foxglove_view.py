@@ -9,7 +9,7 @@ untouched, and serves them with ``foxglove-sdk``'s WebSocket server (default
   Planar x is the world's x, planar y its z (up); the scene is redrawn on each ``state``
   message, at most :data:`SCENE_MAX_HZ` times a second of wall time.
 * ``tethered/<id>/<topic>``: every Zenoh topic (state, truth, target, d_hat, plan, cycle,
-  timing, events) as JSON with its JSON schema (:data:`autopilot.links.mcap_log.SCHEMAS`),
+  timing, events) as JSON with its JSON schema (:data:`autopilot.wire.zenoh_keys.SCHEMAS`),
   so the Plot panel draws the timing series (``cycle.response_ms``, ``cycle.mpc_ms``, ...)
   and the positions.
 
@@ -25,16 +25,28 @@ import math
 import queue
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import foxglove
 from foxglove.channels import SceneUpdateChannel
-from foxglove.messages import (Color, CubePrimitive, LinePrimitive, LinePrimitiveLineType, Point3, Pose, Quaternion,
-                               SceneEntity, SceneUpdate, SpherePrimitive, Vector3)
+from foxglove.messages import (
+    Color,
+    CubePrimitive,
+    LinePrimitive,
+    LinePrimitiveLineType,
+    Point3,
+    Pose,
+    Quaternion,
+    SceneEntity,
+    SceneUpdate,
+    SpherePrimitive,
+    Vector3,
+)
 
-from autopilot.links.mcap_log import SCHEMAS
+from autopilot.links.telemetry import Telemetry
 from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.telemetry import Telemetry, key
+from autopilot.wire.zenoh_keys import SCHEMAS, key
 from gcs_cli.exit_codes import UsageError
 
 __all__ = ["SCENE_TOPIC", "FoxgloveBridge", "serve"]

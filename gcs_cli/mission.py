@@ -23,7 +23,7 @@ from typing import Any
 
 from rich.console import Console
 
-from autopilot.sim_protocol import mavlink2
+from autopilot.wire.mavlink import mavlink2
 from gcs_cli.exit_codes import Refused, TimedOut, UsageError
 from gcs_cli.link import VehicleLink, text_of
 

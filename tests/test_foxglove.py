@@ -1,4 +1,4 @@
-"""`gcs foxglove`: a Foxglove WebSocket client subscribes and decodes the scene and the state during a lockstep flight."""
+"""`gcs foxglove`: a Foxglove WebSocket client decodes the scene and the state during a lockstep flight."""
 
 from __future__ import annotations
 
@@ -18,10 +18,8 @@ import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from websockets.sync.client import connect
 
-from autopilot.sim_protocol import mavlink2 as M
+from autopilot.wire.mavlink import mavlink2 as M
 from tests.procs import ROOT, GroundStation, Ports, free_port, programs
-
-pytestmark = pytest.mark.process
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]  # the SDK's name, and the protocol spec's
 MESSAGE_DATA = 0x01  # binary opcode: subscription id (u32), log time (u64), payload

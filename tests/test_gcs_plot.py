@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot.controller import Controller
-from autopilot.flight_log import FlightLog
+from autopilot.core.controller import Controller
+from autopilot.links.flight_log import FlightLog
 from autopilot.links.mcap_log import McapRecorder
 from autopilot.params import ControllerConfig, VehicleParams
 from gcs_cli.cli import main
@@ -29,7 +29,7 @@ FIGURES = ("positions.png", "angles.png", "thrusts.png", "d_hat.png", "response.
 
 
 def write_flight_log(path: Path, seconds: float = 4.0, reference_m: tuple[float, float] = (2.0, 1.0)) -> Path:
-    """A flight log of ``seconds`` of closed loop from rest at (0, 0), fields as autopilot.flight writes them."""
+    """A flight log of ``seconds`` of closed loop from rest at (0, 0), fields as autopilot.loop.flight writes them."""
     params, config = VehicleParams(), ControllerConfig()
     ctl = Controller(params, config)
     ctl.set_reference(reference_m)
@@ -146,7 +146,7 @@ def test_an_mcap_recording_plots_the_same_flight_as_the_flight_log(tmp_path: Pat
         log.write({"time_s": t, "state": x, "reference_m": ctl.reference_m, "u_ref_n": u_ref, "d_hat": r.d_hat,
                    "u_n": r.u_n, "response_ms": 0.5 + k})
         rec.record("state", {"time_s": t, **dict(zip(("x_m", "y_m", "psi_rad", "theta_rad", "vx_m_s", "vy_m_s",
-                                                        "psi_dot_rad_s", "theta_dot_rad_s"), x)),
+                                                        "psi_dot_rad_s", "theta_dot_rad_s"), x, strict=True)),
                              "u_n": r.u_n, "mode": "OFFBOARD", "stale": False}, t)
         rec.record("d_hat", {"time_s": t, "d_hat": r.d_hat}, t)
         rec.record("cycle", {"time_s": t, "response_ms": 0.5 + k}, t)

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from autopilot.links.mcap_log import SCHEMAS, McapRecorder
-from autopilot.sim_protocol import mavlink2 as M
+from autopilot.links.mcap_log import McapRecorder
+from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.zenoh_keys import SCHEMAS
 from gcs_cli.cli import main as gcs_main
 from tests.images import assert_real_png
 from tests.procs import GroundStation, Ports, programs
@@ -48,7 +49,6 @@ def test_recorder_stamps_simulated_time_and_refuses_an_unknown_topic(tmp_path: P
     assert schemas["tethered/3/d_hat"]["title"] == "tethered.DisturbanceEstimate"
 
 
-@pytest.mark.process
 def test_a_lockstep_flight_records_every_topic_with_one_state_per_cycle(tmp_path: Path) -> None:
     ports, path, report_path = Ports(), tmp_path / "flight.mcap", tmp_path / "report.json"
     with programs(tmp_path) as start:

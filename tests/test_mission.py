@@ -6,10 +6,18 @@ import math
 
 import pytest
 
-from autopilot import frames
-from autopilot.loop.mission import (DEFAULT_ACCEPTANCE_M, REQUEST_RETRIES, REQUEST_TIMEOUT_S, MissionExecutor,
-                                    MissionProtocol, Refused, decode_item, planar_point)
-from autopilot.sim_protocol import mavlink2, new_mav
+from autopilot.loop.mission import (
+    DEFAULT_ACCEPTANCE_M,
+    REQUEST_RETRIES,
+    REQUEST_TIMEOUT_S,
+    MissionExecutor,
+    MissionProtocol,
+    Refused,
+    decode_item,
+    planar_point,
+)
+from autopilot.wire import frames
+from autopilot.wire.mavlink import mavlink2, new_mav
 
 M = mavlink2
 HOME = frames.Home()

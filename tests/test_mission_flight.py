@@ -8,12 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from autopilot import frames, modes
-from autopilot.sim_protocol import mavlink2 as M
-from autopilot.statustext import StatusTextAssembler
+from autopilot.wire import frames, modes
+from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.statustext import StatusTextAssembler
 from tests.procs import GroundStation, Ports, programs
-
-pytestmark = pytest.mark.process
 
 HOME = frames.Home()
 WAYPOINTS_M = ((2.0, 2.0, 0.5), (4.0, 3.0, 0.0), (1.0, 4.0, 0.0))  # x, y, hold s

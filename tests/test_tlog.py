@@ -12,10 +12,8 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from autopilot.sim_protocol import mavlink2 as M
+from autopilot.wire.mavlink import mavlink2 as M
 from tests.procs import GroundStation, Ports, programs
-
-pytestmark = pytest.mark.process
 
 MAVLOGDUMP = Path(sys.executable).parent / "mavlogdump.py"
 
@@ -60,7 +58,8 @@ def test_a_60_s_flight_tlog_has_each_stream_once_at_its_rate(tmp_path: Path) -> 
     while (msg := reader.recv_match(blocking=False)) is not None:
         if msg.get_srcSystem() == 1:
             seqs.append(msg.get_seq())
-    assert len(seqs) > 100 and all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:]))  # one sequence stream
+    steps = [(b - a) % 256 for a, b in zip(seqs, seqs[1:], strict=False)]
+    assert len(seqs) > 100 and set(steps) == {1}  # one sequence stream
     sim_units = dump(tlog_sim, "ODOMETRY", 1)
     commands = dump(tlog_sim, "HIL_ACTUATOR_CONTROLS", 1)
     assert len(sim_units) >= 590 and len(commands) >= 590  # 60 s of 10 Hz lockstep, both directions

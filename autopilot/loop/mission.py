@@ -37,11 +37,11 @@ after its hold time; after the last (or an RTL item) the mission is finished.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
-from typing import Callable, Hashable
 
-from autopilot import frames
-from autopilot.sim_protocol import mavlink2
+from autopilot.wire import frames
+from autopilot.wire.mavlink import mavlink2
 
 __all__ = [
     "DEFAULT_ACCEPTANCE_M",

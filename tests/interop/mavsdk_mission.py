@@ -33,8 +33,10 @@ async def fly(url: str, home: tuple[float, float, float], points_m: list[tuple[f
             await mission.upload_mission(MissionPlan(items))
             print(f"uploaded {len(items)} items", flush=True)
             downloaded = await mission.download_mission()
-            same = all(abs(a.latitude_deg - b.latitude_deg) < 2e-7 and abs(a.relative_altitude_m - b.relative_altitude_m)
-                       < 1e-3 for a, b in zip(downloaded.mission_items, items))
+            same = len(downloaded.mission_items) == len(items) and all(
+                abs(a.latitude_deg - b.latitude_deg) < 2e-7
+                and abs(a.relative_altitude_m - b.relative_altitude_m) < 1e-3
+                for a, b in zip(downloaded.mission_items, items, strict=True))
             print(f"downloaded {len(downloaded.mission_items)} items, same: {same}", flush=True)
             await mission.start_mission()
             print("started", flush=True)
@@ -46,10 +48,10 @@ async def fly(url: str, home: tuple[float, float, float], points_m: list[tuple[f
             if progress.current == progress.total and await mission.is_mission_finished():
                 print("mission finished", flush=True)
                 break
-        return 0 if same and len(downloaded.mission_items) == len(items) else 1
+        return 0 if same else 1
 
 
 if __name__ == "__main__":
     args = [float(a) for a in sys.argv[2:]]
-    pairs = list(zip(args[3::2], args[4::2]))
+    pairs = list(zip(args[3::2], args[4::2], strict=True))
     sys.exit(asyncio.run(asyncio.wait_for(fly(sys.argv[1], (args[0], args[1], args[2]), pairs), 90.0)))

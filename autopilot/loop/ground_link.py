@@ -8,10 +8,10 @@ NAMED_VALUE_FLOAT controller health (``SOLVE_MS``, ``MISSES``, ``FALLBACKS``, ``
 ``DHAT_X``, ``DHAT_Y``) at 1 Hz; MISSION_CURRENT at 1 Hz and on every change,
 MISSION_ITEM_REACHED as items are reached; STATUSTEXT for events.
 
-Accepted: SET_POSITION_TARGET_LOCAL_NED (see :mod:`autopilot.setpoints`), COMMAND_LONG and
+Accepted: SET_POSITION_TARGET_LOCAL_NED (see :mod:`autopilot.wire.setpoints`), COMMAND_LONG and
 COMMAND_INT (a truthful COMMAND_ACK for each, DENIED for bad parameters, UNSUPPORTED for
 commands this autopilot lacks), PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET (see
-:mod:`autopilot.param_table`), the mission protocol (see :mod:`autopilot.loop.mission`).
+:mod:`autopilot.wire.param_table`), the mission protocol (see :mod:`autopilot.loop.mission`).
 Commands beyond modes and streams: ``MAV_CMD_DO_REPOSITION`` (HOLD at the point, in the
 global frames or, in COMMAND_INT, MAV_FRAME_LOCAL_NED; COMMAND_LONG's altitude is above
 MSL, as PX4 reads it; NaN keeps that coordinate of the active target),
@@ -22,17 +22,19 @@ Messages addressed to another system or component are ignored and counted.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 
-from autopilot import frames, modes, param_table, statustext
-from autopilot.modes import FlightMode
+from autopilot.links.transport import Address, MavlinkLink, Received
 from autopilot.loop.mission import INT32_MAX, MissionProtocol, ProtocolReply, Refused, planar_point
-from autopilot.setpoints import Refusal, decode_setpoint
-from autopilot.sim_protocol import LOAD_VECT_NAME, mavlink2, new_mav
-from autopilot.transport import Address, MavlinkLink, Received
+from autopilot.wire import frames, modes, param_table, statustext
+from autopilot.wire.mavlink import mavlink2, new_mav
+from autopilot.wire.modes import FlightMode
+from autopilot.wire.setpoints import Refusal, decode_setpoint
+from autopilot.wire.sim_link import LOAD_VECT_NAME
 
 __all__ = ["GroundLink", "Vehicle"]
 
@@ -73,7 +75,7 @@ class Vehicle(Protocol):
     def reference_m(self) -> tuple[float, float] | None: ...
     def health(self) -> dict[str, float]: ...
     def load_fraction(self) -> float: ...
-    def params(self) -> "param_table.ControllerConfig": ...
+    def params(self) -> param_table.ControllerConfig: ...
     def request_mode(self, mode: FlightMode) -> str | None: ...
     def offer_setpoint(self, reference_m: tuple[float, float], now_s: float) -> None: ...
     def refuse_setpoint(self, reason: str, now_s: float) -> None: ...
