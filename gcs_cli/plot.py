@@ -72,8 +72,8 @@ def load_flight(path: Path) -> Flight:
     try:
         with path.open("rb") as fh:
             is_mcap = fh.read(len(_MCAP_MAGIC)) == _MCAP_MAGIC
-    except OSError as exc:
-        raise UsageError(f"cannot read {path}: {exc.strerror}") from exc
+    except OSError:
+        is_mcap = False  # the flight-log reader names the problem
     if is_mcap:
         return _load_mcap(path)
     try:
