@@ -99,8 +99,8 @@ def test_items_in_every_supported_frame_map_to_the_same_planar_point(frame: int)
 def test_unsupported_frames_commands_and_parameters_are_refused_with_a_reason() -> None:
     body = item_msg(0, 1.0, 1.0, frame=M.MAV_FRAME_BODY_FRD)
     assert decode_item(body, HOME).result == M.MAV_MISSION_UNSUPPORTED_FRAME
-    takeoff = decode_item(item_msg(0, 1.0, 1.0, command=M.MAV_CMD_NAV_TAKEOFF), HOME)
-    assert takeoff.result == M.MAV_MISSION_UNSUPPORTED and "NAV_WAYPOINT = 16" in takeoff.reason
+    land = decode_item(item_msg(0, 1.0, 1.0, command=M.MAV_CMD_NAV_LAND), HOME)
+    assert land.result == M.MAV_MISSION_UNSUPPORTED and "NAV_WAYPOINT = 16" in land.reason
     assert decode_item(item_msg(0, 1.0, 1.0, hold_s=-1.0), HOME).result == M.MAV_MISSION_INVALID_PARAM1
     assert decode_item(item_msg(0, 1.0, 1.0, acceptance_m=math.inf), HOME).result == M.MAV_MISSION_INVALID_PARAM2
 
@@ -217,3 +217,12 @@ def test_executor_refuses_an_empty_mission_or_a_start_beyond_it() -> None:
         MissionExecutor(())
     with pytest.raises(ValueError, match="outside 0 .. 0"):
         MissionExecutor(_items(item_msg(0, 1.0, 1.0)), start=1)
+
+
+def test_a_takeoff_item_climbs_at_its_position_or_above_home() -> None:
+    at = decode_item(item_msg(0, 1.5, 3.0, hold_s=15.0, command=M.MAV_CMD_NAV_TAKEOFF), HOME)  # param1: pitch
+    assert at.reference_m == pytest.approx((1.5, 3.0), abs=0.011) and at.hold_s == 0.0
+    bare = wire(QGC.mission_item_int_encode(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_TAKEOFF, 0,
+                                            1, 0, 0, 0, math.nan, 0, 0, 2.5, M.MAV_MISSION_TYPE_MISSION))
+    item = decode_item(bare, HOME)
+    assert item.reference_m == pytest.approx((0.0, 2.5), abs=1e-9) and (item.x, item.y) == (0, 0)  # stored as sent

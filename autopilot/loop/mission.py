@@ -26,6 +26,9 @@ Items (anything else is refused at upload, naming what is supported):
   y; the east offset must be within :data:`EAST_TOLERANCE_M` of 0 (the home meridian),
   else the item is refused because the vehicle is planar. The planar point must pass the
   controller's target check (an admissible steady state reaches it).
+* ``MAV_CMD_NAV_TAKEOFF`` (QGroundControl starts every multicopter plan with one): a
+  waypoint at the item's altitude, at its position when it has one, else above home;
+  no hold, the default acceptance radius.
 * ``MAV_CMD_NAV_RETURN_TO_LAUNCH``: fly home (planar (0, 0)) and hold there.
 
 :class:`MissionExecutor` flies a stored mission: :meth:`MissionExecutor.update` takes the
@@ -157,20 +160,27 @@ def decode_item(msg: mavlink2.MAVLink_message, home: frames.Home) -> MissionItem
     if command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
         return MissionItem(frame, command, int(msg.autocontinue), params, x_int, y_int, float(msg.z), HOME_M,
                            0.0, DEFAULT_ACCEPTANCE_M)
-    if command != M.MAV_CMD_NAV_WAYPOINT:
-        return Refused(M.MAV_MISSION_UNSUPPORTED,
-                       f"command {command} is not flown here (NAV_WAYPOINT = 16, NAV_RETURN_TO_LAUNCH = 20)")
-    hold_s, acceptance_m = params[0], params[1]
+    if command not in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_TAKEOFF):
+        return Refused(M.MAV_MISSION_UNSUPPORTED, f"command {command} is not flown here "
+                                                  "(NAV_WAYPOINT = 16, NAV_TAKEOFF = 22, NAV_RETURN_TO_LAUNCH = 20)")
+    takeoff = command == M.MAV_CMD_NAV_TAKEOFF
+    hold_s, acceptance_m = (0.0, 0.0) if takeoff else (params[0], params[1])  # a takeoff's param1 is a pitch
     if not (math.isfinite(hold_s) and 0.0 <= hold_s <= 3600.0):
         return Refused(M.MAV_MISSION_INVALID_PARAM1, f"hold time {hold_s:g} s is outside 0 .. 3600 s")
     if not (math.isfinite(acceptance_m) and 0.0 <= acceptance_m <= 100.0):
         return Refused(M.MAV_MISSION_INVALID_PARAM2, f"acceptance radius {acceptance_m:g} m is outside 0 .. 100 m")
     scale = 1e-4 if frame == M.MAV_FRAME_LOCAL_NED else 1e-7
-    point = planar_point(frame, x_int * scale, y_int * scale, float(msg.z), home, (math.nan, math.nan))
+    x, y = (x_int * scale, y_int * scale) if not (takeoff and x_int == 0 and y_int == 0) else _home(frame, home)
+    point = planar_point(frame, x, y, float(msg.z), home, (math.nan, math.nan))
     if isinstance(point, Refused):
         return point
     return MissionItem(frame, command, int(msg.autocontinue), params, x_int, y_int, float(msg.z), point, hold_s,
                        acceptance_m if acceptance_m > 0 else DEFAULT_ACCEPTANCE_M)
+
+
+def _home(frame: int, home: frames.Home) -> tuple[float, float]:
+    """The home point's x, y in ``frame`` (degrees in the global frames, metres in the local one)."""
+    return (0.0, 0.0) if frame == M.MAV_FRAME_LOCAL_NED else (home.lat_deg, home.lon_deg)
 
 
 @dataclass(frozen=True)
