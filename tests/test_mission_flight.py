@@ -61,6 +61,13 @@ def upload(gs: GroundStation, items: list) -> int:
     return ack.msg.type
 
 
+def command(gs: GroundStation, cmd: int, *params: float) -> int | None:
+    """COMMAND_LONG to the vehicle; the COMMAND_ACK's result (None if none came)."""
+    gs.send(gs.mav.command_long_encode(1, 1, cmd, 0, *params, *[0.0] * (7 - len(params))))
+    ack = gs.wait_for(of_type("COMMAND_ACK", command=cmd), 5.0)
+    return None if ack is None else ack.msg.result
+
+
 def download(gs: GroundStation, mission_type: int = M.MAV_MISSION_TYPE_MISSION) -> list:
     gs.send(gs.mav.mission_request_list_encode(1, 1, mission_type))
     count = gs.wait_for(of_type("MISSION_COUNT", mission_type=mission_type), 5.0)
@@ -94,13 +101,20 @@ def test_qgroundcontrol_uploads_and_flies_a_three_waypoint_mission(tmp_path: Pat
             got = download(gs)
             assert [[getattr(g, f) for f in ITEM_FIELDS] for g in got] == \
                 [[getattr(s, f) for f in ITEM_FIELDS] for s in items]
-            gs.send(gs.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                               modes.PX4_MAIN_AUTO, modes.PX4_AUTO_MISSION, 0, 0, 0, 0))
-            ack = gs.wait_for(of_type("COMMAND_ACK", command=M.MAV_CMD_DO_SET_MODE), 5.0)
-            assert ack is not None and ack.msg.result == M.MAV_RESULT_ACCEPTED, ap.stderr()
+            assert command(gs, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, modes.PX4_MAIN_AUTO,
+                           modes.PX4_AUTO_MISSION) == M.MAV_RESULT_ACCEPTED, ap.stderr()
             sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--lockstep", "--no-zenoh",
-                        "--duration", "30")
-            reached = []
+                        "--duration", "90")
+            first = gs.wait_for(of_type("MISSION_ITEM_REACHED", seq=0), 60.0)
+            assert first is not None, ap.stderr()
+            # HOLD interrupts the mission; MISSION resumes it at the item it was flying
+            assert command(gs, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, modes.PX4_MAIN_AUTO,
+                           modes.PX4_AUTO_LOITER) == M.MAV_RESULT_ACCEPTED
+            paused = gs.wait_for(of_type("MISSION_CURRENT", mission_state=M.MISSION_STATE_PAUSED), 5.0)
+            assert paused is not None and paused.msg.seq in (0, 1) and paused.msg.total == 3, ap.stderr()
+            assert command(gs, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, modes.PX4_MAIN_AUTO,
+                           modes.PX4_AUTO_MISSION) == M.MAV_RESULT_ACCEPTED
+            reached = [0]
             while len(reached) < 3:
                 rec = gs.wait_for(lambda r: r.msg.get_type() == "MISSION_ITEM_REACHED", 60.0)
                 assert rec is not None, (reached, ap.stderr())
@@ -111,6 +125,11 @@ def test_qgroundcontrol_uploads_and_flies_a_three_waypoint_mission(tmp_path: Pat
             assert done is not None, ap.stderr()
             current = gs.wait_for(of_type("MISSION_CURRENT", mission_state=M.MISSION_STATE_COMPLETE), 30.0)
             assert current is not None and current.msg.total == 3
+            # RTL flies home and holds there
+            assert command(gs, M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED
+            home = gs.wait_for(lambda r: r.msg.get_type() == "LOCAL_POSITION_NED"
+                               and math.hypot(r.msg.x, r.msg.z) < 0.1, 60.0)
+            assert home is not None, ap.stderr()
             assert sim.wait(timeout_s=60) == 0, sim.stderr()
         finally:
             gs.close()
@@ -119,7 +138,11 @@ def test_qgroundcontrol_uploads_and_flies_a_three_waypoint_mission(tmp_path: Pat
                       and modes.mode_from_heartbeat(m.custom_mode) is modes.FlightMode.MISSION]
         assert in_mission  # the heartbeat showed AUTO.MISSION while it flew
         positions = [(m.x, -m.z) for m in seen if m.get_type() == "LOCAL_POSITION_NED"]
-        assert math.dist(positions[-1], WAYPOINTS_M[-1][:2]) < 0.25
+        assert min(math.dist(p, WAYPOINTS_M[-1][:2]) for p in positions) < 0.2  # it went to the last item
+        assert math.hypot(*positions[-1]) < 0.1  # and ended at home
+        rtl = [m for m in seen if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1
+               and modes.mode_from_heartbeat(m.custom_mode) is modes.FlightMode.RTL]
+        assert rtl
         assert ap.stop() == 0, ap.stderr()
 
 

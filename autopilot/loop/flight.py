@@ -257,14 +257,15 @@ class FlightLoop:
         if not items:
             return "mission refused: no mission uploaded"
         paused = self._mission
+        resume = first is None and paused is not None and not paused.finished
         if first is None:
-            first = paused.current if paused is not None and not paused.finished else self._mission_next
+            first = paused.current if resume and paused is not None else self._mission_next
         if not 0 <= first < len(items):
             return f"mission refused: item {first} is outside 0 .. {len(items) - 1}"
         reason = self._apply_reference(items[first].reference_m, announce=True)
         if reason is not None:
             return f"mission refused: item {first}: {reason}"
-        self._mission = MissionExecutor(items, first)
+        self._mission = paused if resume else MissionExecutor(items, first)
         self._set_mode(FlightMode.MISSION, f"mission from item {first}")
         return None
 
@@ -321,6 +322,7 @@ class FlightLoop:
         if mode is not self.mode:
             self.mode = mode
             self.event(M.MAV_SEVERITY_INFO, f"mode {mode.value} ({why})")
+            self.ground.mission_progress(())  # MISSION_CURRENT shows active / paused at once
 
     def _apply_reference(self, reference_m: tuple[float, float], announce: bool) -> str | None:
         """Ask the controller for a new reference; None if accepted, else the reason."""

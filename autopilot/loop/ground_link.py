@@ -252,7 +252,7 @@ class GroundLink:
             self.broadcast(self._mission_current())
 
     def mission_progress(self, reached: tuple[int, ...]) -> None:
-        """Items just reached: MISSION_ITEM_REACHED for each, then MISSION_CURRENT."""
+        """Items just reached (if any): MISSION_ITEM_REACHED for each, then MISSION_CURRENT."""
         for seq in reached:
             self.broadcast(self.links[0].mav.mission_item_reached_encode(seq))
             self.vehicle.event(M.MAV_SEVERITY_INFO, f"mission item {seq} reached")
