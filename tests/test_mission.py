@@ -1,11 +1,15 @@
-"""The mission protocol and mission flight as pure policies, on a fake clock (no sockets)."""
+"""The mission protocol and mission flight: pure policies on a fake clock, and the real loop in-process."""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
+from autopilot.links.memory import memory_pair
+from autopilot.links.transport import MavlinkLink
+from autopilot.loop.flight import FlightLoop, FlightOptions
 from autopilot.loop.mission import (
     DEFAULT_ACCEPTANCE_M,
     REQUEST_RETRIES,
@@ -16,8 +20,13 @@ from autopilot.loop.mission import (
     decode_item,
     planar_point,
 )
+from autopilot.loop.virtual import VirtualClock, run_virtual
+from autopilot.params import ControllerConfig, VehicleParams
 from autopilot.wire import frames
 from autopilot.wire.mavlink import mavlink2, new_mav
+from autopilot.wire.modes import FlightMode
+from vehicle_sim.runner import Runner, RunnerConfig
+from vehicle_sim.sim import Simulator
 
 M = mavlink2
 HOME = frames.Home()
@@ -226,3 +235,67 @@ def test_a_takeoff_item_climbs_at_its_position_or_above_home() -> None:
                                             1, 0, 0, 0, math.nan, 0, 0, 2.5, M.MAV_MISSION_TYPE_MISSION))
     item = decode_item(bare, HOME)
     assert item.reference_m == pytest.approx((0.0, 2.5), abs=1e-9) and (item.x, item.y) == (0, 0)  # stored as sent
+
+
+# ---- the real flight loop against the real simulator loop, in-process on a virtual clock ------
+
+def _mission_flight():  # noqa: ANN202 - (loop, runner, clock, endpoints, station)
+    """Lockstep closed loop with an in-memory ground-station link (QGroundControl's ids)."""
+    clock = VirtualClock()
+    sim_ours, sim_theirs = memory_pair()
+    gcs_ours, gcs_theirs = memory_pair(("memory", 10), ("memory", 11))
+    runner = Runner(Simulator(VehicleParams(), (0.0,) * 8, np.random.default_rng(0)), MavlinkLink(sim_theirs, 1, 200),
+                    RunnerConfig(lockstep=True), clock=clock, wait=lambda _s: None)
+    loop = FlightLoop(FlightOptions(lockstep=True), VehicleParams(), ControllerConfig(),
+                      sim_link=MavlinkLink(sim_ours, 1, 1), gcs_links=[MavlinkLink(gcs_ours, 1, 1)], clock=clock,
+                      wait=lambda _s: None, log=lambda _line: None)
+    station = MavlinkLink(gcs_theirs, 255, 190)
+    return loop, runner, clock, [sim_ours, sim_theirs, gcs_ours, gcs_theirs], station
+
+
+def _ask(loop: FlightLoop, station: MavlinkLink, msg: mavlink2.MAVLink_message) -> list:
+    station.send(msg)
+    loop.wake()
+    return [r.msg for r in station.poll()]
+
+
+def test_the_flight_loop_flies_a_mission_in_order_is_interrupted_by_hold_and_resumes() -> None:
+    loop, runner, clock, endpoints, station = _mission_flight()
+    runner.start()
+    loop.start()
+    mav = station.mav
+    replies = _ask(loop, station, mav.mission_count_encode(1, 1, 3, M.MAV_MISSION_TYPE_MISSION))
+    for seq, (x, y) in enumerate(((2.0, 2.0), (4.0, 3.0), (1.0, 4.0))):
+        (request,) = [m for m in replies if m.get_type() == "MISSION_REQUEST_INT"]
+        assert request.seq == seq
+        lat, lon, _ = frames.global_from_planar(x, y, HOME)
+        replies = _ask(loop, station, mav.mission_item_int_encode(
+            1, 1, seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, 0, 1, 1.0 if seq == 0 else 0.0,
+            0, 0, math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)), y, M.MAV_MISSION_TYPE_MISSION))
+    assert [m.type for m in replies if m.get_type() == "MISSION_ACK"] == [M.MAV_MISSION_ACCEPTED]
+    assert loop.request_mode(FlightMode.MISSION) is None and loop.mode is FlightMode.MISSION
+    seen: list = []
+
+    def reached() -> list[int]:
+        seen.extend(r.msg for r in station.poll())
+        return [m.seq for m in seen if m.get_type() == "MISSION_ITEM_REACHED"]
+
+    run_virtual(clock, [runner, loop], endpoints, until=lambda: reached() == [0], max_s=60.0)
+    t_reached = runner.sim.time_s
+    run_virtual(clock, [runner, loop], endpoints, until=lambda: runner.sim.time_s >= t_reached + 0.5, max_s=60.0)
+    assert loop.request_mode(FlightMode.HOLD) is None  # HOLD interrupts during item 0's 1 s hold
+    assert loop.mission_status() == (0, 3, M.MISSION_STATE_PAUSED)
+    run_virtual(clock, [runner, loop], endpoints, until=lambda: runner.sim.time_s >= t_reached + 3.0, max_s=60.0)
+    assert reached() == [0] and loop.mode is FlightMode.HOLD  # nothing advanced while holding
+    assert loop.request_mode(FlightMode.MISSION) is None  # resumes: the hold is already over
+    run_virtual(clock, [runner, loop], endpoints, until=lambda: loop.mode is not FlightMode.MISSION, max_s=120.0)
+    assert reached() == [0, 1, 2] and loop.mode is FlightMode.HOLD
+    assert loop.mission_status() == (2, 3, M.MISSION_STATE_COMPLETE)
+    assert math.dist(runner.sim.state[:2], (1.0, 4.0)) < DEFAULT_ACCEPTANCE_M
+    assert loop.controller.reference_m == pytest.approx((1.0, 4.0), abs=0.011)
+    currents = [m for m in seen if m.get_type() == "MISSION_CURRENT"]
+    assert currents[-1].mission_state == M.MISSION_STATE_COMPLETE and currents[-1].total == 3
+    # RTL flies home and holds there
+    assert loop.request_mode(FlightMode.RTL) is None
+    run_virtual(clock, [runner, loop], endpoints, until=lambda: runner.sim.time_s >= t_reached + 40.0, max_s=120.0)
+    assert math.hypot(*runner.sim.state[:2]) < 0.05 and loop.mode is FlightMode.RTL
