@@ -78,12 +78,9 @@ def load_flight(path: Path) -> Flight:
         return _load_mcap(path)
     try:
         header, columns = read_flight_log(path)
-        model = from_mapping(VehicleParams, header["model"])
-        config = from_mapping(ControllerConfig, header["controller"])
     except FlightLogError as exc:
         raise UsageError(str(exc)) from exc
-    except (KeyError, TypeError, ParameterError) as exc:
-        raise UsageError(f"{path}: bad header ({exc})") from exc
+    model, config = _parameters(header, f"{path}: bad header")
     if not columns:
         raise UsageError(f"{path} has a header but no cycles")
     cycles = len(next(iter(columns.values())))
@@ -97,15 +94,20 @@ def load_flight(path: Path) -> Flight:
     return Flight(model=model, config=config, **arrays)
 
 
+def _parameters(header: dict[str, Any], problem: str) -> tuple[VehicleParams, ControllerConfig]:
+    """The ``model`` and ``controller`` a log's header or metadata records; UsageError(problem) if unusable."""
+    try:
+        return from_mapping(VehicleParams, header["model"]), from_mapping(ControllerConfig, header["controller"])
+    except (KeyError, TypeError, ParameterError) as exc:
+        raise UsageError(f"{problem} ({exc})") from exc
+
+
 def _load_mcap(path: Path) -> Flight:
     try:
         metadata, messages = read_mcap(path)
-        model = from_mapping(VehicleParams, metadata["model"])
-        config = from_mapping(ControllerConfig, metadata["controller"])
     except McapLogError as exc:
         raise UsageError(str(exc)) from exc
-    except (KeyError, TypeError, ParameterError) as exc:
-        raise UsageError(f"{path}: no usable tethered-sitl metadata ({exc})") from exc
+    model, config = _parameters(metadata, f"{path}: no usable tethered-sitl metadata")
     states, targets = messages.get("state", []), messages.get("target", [])
     if not states or not targets:
         raise UsageError(f"{path}: no {'state' if not states else 'target'} messages")

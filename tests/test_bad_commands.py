@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from autopilot.wire import param_table
+from autopilot.wire import frames, param_table
 from autopilot.wire.mavlink import mavlink2 as M
 from autopilot.wire.statustext import StatusTextAssembler
 from tests.procs import ROOT, GroundStation, Ports, programs
@@ -46,7 +46,9 @@ SETPOINTS = [
     ("east", M.MAV_FRAME_LOCAL_NED, POS, (1.0, 0.5, -1.0), (0, 0, 0), "cannot move east"),
     ("offset out of box", M.MAV_FRAME_LOCAL_OFFSET_NED, POS, (20.0, 0.0, 0.0), (0, 0, 0), "outside |x| <= 10 m"),
 ]
-UNKNOWN_COMMANDS = [31000, 65535, 12345, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_DO_REPOSITION]
+UNKNOWN_COMMANDS = [31000, 65535, 12345, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND]
+HOME = frames.Home()
+NORTH_12_M = HOME.lat_deg + math.degrees(12.0 / frames.EARTH_RADIUS_M)  # planar x = 12 m
 # (command, params, words in the reason)
 DENIED_COMMANDS = [
     (M.MAV_CMD_DO_SET_MODE, (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 99, 0), "is not flown here"),
@@ -56,6 +58,11 @@ DENIED_COMMANDS = [
     (M.MAV_CMD_COMPONENT_ARM_DISARM, (0,), "disarm refused"),
     (M.MAV_CMD_REQUEST_MESSAGE, (99999,), "is not available"),
     (M.MAV_CMD_SET_MESSAGE_INTERVAL, (12345, 100000), "is not streamed here"),
+    (M.MAV_CMD_DO_REPOSITION, (-1, 1, 0, NAN, HOME.lat_deg, HOME.lon_deg + 2e-4, HOME.alt_m + 2), "planar"),
+    (M.MAV_CMD_DO_REPOSITION, (-1, 1, 0, NAN, NAN, HOME.lon_deg, HOME.alt_m + 2), "both be given"),
+    (M.MAV_CMD_DO_REPOSITION, (-1, 1, 0, NAN, NORTH_12_M, HOME.lon_deg, HOME.alt_m + 2), "outside |x| <= 10 m"),
+    (M.MAV_CMD_MISSION_START, (0, 0), "no mission uploaded"),
+    (M.MAV_CMD_DO_SET_MODE, (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 4), "no mission uploaded"),
     (M.MAV_CMD_SET_MESSAGE_INTERVAL, (M.MAVLINK_MSG_ID_ATTITUDE, NAN), "is not streamed here"),
 ]
 BAD_PARAMS = [("MPC_Q_X", v) for v in (-1.0, 1e5, NAN, INF)] + [

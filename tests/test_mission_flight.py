@@ -167,18 +167,14 @@ def test_do_reposition_holds_at_the_point_and_an_east_offset_is_refused(tmp_path
             assert modes.mode_from_heartbeat(hb.msg.custom_mode) is modes.FlightMode.HOLD
             # COMMAND_LONG, 10 m east of the home meridian: refused, the vehicle is planar
             east_lon = lon + math.degrees(10.0 / (frames.EARTH_RADIUS_M * math.cos(math.radians(HOME.lat_deg))))
-            gs.send(gs.mav.command_long_encode(1, 1, M.MAV_CMD_DO_REPOSITION, 0, -1, 1, 0, math.nan,
-                                               lat, east_lon, alt))
-            ack = gs.wait_for(of_type("COMMAND_ACK", command=M.MAV_CMD_DO_REPOSITION), 5.0)
-            assert ack is not None and ack.msg.result == M.MAV_RESULT_DENIED
+            assert command(gs, M.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat, east_lon, alt) == \
+                M.MAV_RESULT_DENIED
             why = statustext(gs, "reposition refused: east offset")
             assert why is not None and "planar" in why, why
             # an inadmissible point (beyond the state box) is refused naming the limit
             far_lat, _, _ = frames.global_from_planar(12.0, 2.0, HOME)
-            gs.send(gs.mav.command_long_encode(1, 1, M.MAV_CMD_DO_REPOSITION, 0, -1, 1, 0, math.nan,
-                                               far_lat, lon, alt))
-            ack = gs.wait_for(of_type("COMMAND_ACK", command=M.MAV_CMD_DO_REPOSITION), 5.0)
-            assert ack is not None and ack.msg.result == M.MAV_RESULT_DENIED
+            assert command(gs, M.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, far_lat, lon, alt) == \
+                M.MAV_RESULT_DENIED
             why = statustext(gs, "reposition refused: x = 12")
             assert why is not None and "10 m" in why, why
         finally:
