@@ -259,7 +259,7 @@ def _ask(loop: FlightLoop, station: MavlinkLink, msg: mavlink2.MAVLink_message) 
     return [r.msg for r in station.poll()]
 
 
-def test_the_flight_loop_flies_a_mission_in_order_is_interrupted_by_hold_and_resumes() -> None:
+def test_the_flight_loop_flies_a_mission_in_order_hold_and_offboard_interrupt_and_rtl_flies_home() -> None:
     loop, runner, clock, endpoints, station = _mission_flight()
     runner.start()
     loop.start()
@@ -288,6 +288,12 @@ def test_the_flight_loop_flies_a_mission_in_order_is_interrupted_by_hold_and_res
     run_virtual(clock, [runner, loop], endpoints, until=lambda: runner.sim.time_s >= t_reached + 3.0, max_s=60.0)
     assert reached() == [0] and loop.mode is FlightMode.HOLD  # nothing advanced while holding
     assert loop.request_mode(FlightMode.MISSION) is None  # resumes: the hold is already over
+    run_virtual(clock, [runner, loop], endpoints, until=lambda: reached() == [0, 1], max_s=60.0)
+    loop.offer_setpoint((2.5, 3.5), clock.now_s)  # OFFBOARD interrupts too
+    assert loop.request_mode(FlightMode.OFFBOARD) is None and loop.controller.reference_m == (2.5, 3.5)
+    assert loop.mission_status() == (2, 3, M.MISSION_STATE_PAUSED)
+    assert loop.request_mode(FlightMode.MISSION) is None  # and MISSION resumes at item 2
+    assert loop.controller.reference_m == pytest.approx((1.0, 4.0), abs=0.011)
     run_virtual(clock, [runner, loop], endpoints, until=lambda: loop.mode is not FlightMode.MISSION, max_s=120.0)
     assert reached() == [0, 1, 2] and loop.mode is FlightMode.HOLD
     assert loop.mission_status() == (2, 3, M.MISSION_STATE_COMPLETE)
