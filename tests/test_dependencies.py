@@ -11,7 +11,10 @@ _PROBE = """
 import sys
 from gcs_cli import cli
 for argv in (["status", "--help"], ["goto", "--help"], ["mission", "upload", "--help"]):
-    cli.main(argv)
+    try:
+        cli.main(argv)
+    except SystemExit:  # --help
+        pass
 print(" ".join(sorted(m for m in ("matplotlib", "psutil", "foxglove") if m in sys.modules)) or "none")
 """
 
