@@ -23,13 +23,14 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/python -m ruff check .
 
-# The whole test suite, every tier, after the lint (what .ci/run calls).
-test: lint
-	$(BIN)/python -m pytest -q
+# The whole test suite, every tier, after the lint (what .ci/run calls): the fast tier on both
+# cores, then the tests that start processes one at a time (they share loopback ports and time).
+test: lint test-fast
+	$(BIN)/python -m pytest -q -m process
 
 # The fast tier: unit tests and in-process loops, no processes started (under a minute).
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not process"
+	$(BIN)/python -m pytest -q -n 2 -m "not process"
 
 # Benchmarks print their figures and write docs/data/*.json; docs/benchmarks.md is rendered from them.
 bench: $(STAMP)

@@ -1,7 +1,7 @@
 """Run one benchmark in this tree and in a baseline checkout, alternately, and compare figures.
 
 Usage: ``python benchmarks/compare_trees.py BASELINE_DIR BENCH [--rounds 2] [--key a.b.c ...]
-[--json PATH] [-- ARGS...]``. ``BENCH`` is a script under ``benchmarks/`` that both trees have
+[--json PATH] [-- ARGS...]`` (after ``--``: the benchmark's own arguments). ``BENCH`` is a script under ``benchmarks/`` that both trees have
 and that writes ``--json``; each round runs it in the baseline, then here (same interpreter),
 so both see the same machine load, and the medians over rounds of each ``--key`` (a dotted
 path into the JSON) are printed side by side with their ratio (this tree / baseline). Make a
@@ -43,9 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--key", action="append", required=True, help="dotted path of a figure, repeatable")
     parser.add_argument("--json", type=Path)
-    parser.add_argument("extra", nargs=argparse.REMAINDER, help="after --: arguments for the benchmark")
-    args = parser.parse_args(argv)
-    extra = args.extra[1:] if args.extra[:1] == ["--"] else args.extra
+    argv = sys.argv[1:] if argv is None else argv
+    ours, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    args = parser.parse_args(ours)
     runs: dict[str, list[dict[str, Any]]] = {"baseline": [], "this": []}
     for _ in range(args.rounds):
         runs["baseline"].append(_run(args.baseline, args.bench, extra))
