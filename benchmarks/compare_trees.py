@@ -1,11 +1,12 @@
 """Run one benchmark in this tree and in a baseline checkout, alternately, and compare figures.
 
-Usage: ``python benchmarks/compare_trees.py BASELINE_DIR BENCH [--rounds 2] [--key a.b.c ...]
-[--json PATH] [-- ARGS...]`` (after ``--``: the benchmark's own arguments). ``BENCH`` is a script under ``benchmarks/`` that both trees have
-and that writes ``--json``; each round runs it in the baseline, then here (same interpreter),
-so both see the same machine load, and the medians over rounds of each ``--key`` (a dotted
-path into the JSON) are printed side by side with their ratio (this tree / baseline). Make a
-baseline with ``git worktree add /tmp/base <commit>``.
+Usage: ``python benchmarks/compare_trees.py BASELINE_DIR BENCH --key a.b.c [--key ...]
+[--rounds 2] [--json PATH] [-- ARGS...]``, where ARGS are the benchmark's own arguments.
+``BENCH`` is a script under ``benchmarks/`` that both trees have and that writes ``--json``;
+each round runs it in the baseline, then here (same interpreter), so both see the same
+machine load, and the medians over rounds of each ``--key`` (a dotted path into the JSON)
+are printed side by side with their ratio (this tree / baseline). Make a baseline with
+``git worktree add /tmp/base <commit>``.
 """
 
 from __future__ import annotations
