@@ -29,14 +29,14 @@ from rich.text import Text
 from autopilot.wire import frames, modes
 from autopilot.wire.mavlink import mavlink2
 from autopilot.wire.modes import FlightMode
+from autopilot.wire.setpoints import encode_position_setpoint
+from autopilot.wire.statustext import REFUSAL_PREFIXES
 from gcs_cli.exit_codes import ExitCode, GcsError, Interrupted
 from gcs_cli.link import PendingCommand, VehicleLink, text_of
 
-__all__ = ["GotoOptions", "GotoTracker", "Progress", "ProgressView", "REFUSAL_PREFIXES", "Verdict", "goto"]
+__all__ = ["GotoOptions", "GotoTracker", "Progress", "ProgressView", "Verdict", "goto"]
 
 M = mavlink2
-REFUSAL_PREFIXES = ("target refused", "setpoint refused", "offboard refused")
-POSITION_ONLY_MASK = 0b0000_1101_1111_1000  # ignore velocity, acceleration, yaw and yaw rate
 SETPOINT_INTERVAL_S = 0.1  # 10 Hz, twice what PX4 needs to stay in OFFBOARD
 SETPOINTS_BEFORE_MODE = 3  # PX4 enters OFFBOARD only with a setpoint stream already running
 REASON_WAIT_S = 0.5  # after a DENIED ack, how long to wait for the STATUSTEXT giving the reason
@@ -174,10 +174,8 @@ class GotoTracker:
 
 def setpoint_message(link: VehicleLink, target_m: tuple[float, float], boot_ms: int) -> mavlink2.MAVLink_message:
     """SET_POSITION_TARGET_LOCAL_NED for planar ``target_m``, addressed to the vehicle."""
-    north, east, down = frames.ned_from_planar_position(*target_m)
-    return link.mav.set_position_target_local_ned_encode(
-        boot_ms & 0xFFFFFFFF, link.system_id, link.component_id, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
-        north, east, down, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return encode_position_setpoint(link.mav, *target_m, target_system=link.system_id,
+                                    target_component=link.component_id, time_boot_ms=boot_ms)
 
 
 def progress_text(options: GotoOptions, p: Progress) -> str:

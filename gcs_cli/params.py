@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 from autopilot.wire.mavlink import mavlink2
+from autopilot.wire.statustext import PARAM_SET_REFUSED
 from gcs_cli.exit_codes import Refused, TimedOut, UsageError
 from gcs_cli.link import VehicleLink, text_of
 
@@ -22,7 +23,6 @@ __all__ = ["MAX_NAME_LENGTH", "param_list", "param_set"]
 
 M = mavlink2
 MAX_NAME_LENGTH = 16  # PARAM_SET.param_id is char[16]
-REFUSAL_PREFIX = "param set refused"
 REASON_WAIT_S = 0.5
 ATTEMPTS = 3
 RETRY_INTERVAL_S = 1.0
@@ -83,7 +83,7 @@ def param_set(link: VehicleLink, console: Console, name: str, value: float) -> N
         while answer is None and reason is None and (now := link.clock()) < deadline:
             for msg in link.receive(deadline - now):
                 kind = msg.get_type()
-                if kind == "STATUSTEXT" and text_of(msg.text).startswith(REFUSAL_PREFIX):
+                if kind == "STATUSTEXT" and text_of(msg.text).startswith(PARAM_SET_REFUSED):
                     reason = text_of(msg.text)
                 elif kind == "PARAM_VALUE" and text_of(msg.param_id) == name:
                     answer = float(msg.param_value)
@@ -92,7 +92,7 @@ def param_set(link: VehicleLink, console: Console, name: str, value: float) -> N
     if reason is not None and answer is None:
         answer = _await_value(link, name, REASON_WAIT_S)
     elif reason is None and answer is not None and not math.isclose(answer, wanted, rel_tol=1e-6, abs_tol=1e-12):
-        reason = link.await_statustext(lambda text: text.startswith(REFUSAL_PREFIX), REASON_WAIT_S)
+        reason = link.await_statustext(lambda text: text.startswith(PARAM_SET_REFUSED), REASON_WAIT_S)
         reason = reason or f"{name} kept: no reason given"
     if reason is not None:
         kept = "" if answer is None else f" ({name} is still {answer:g})"

@@ -28,9 +28,8 @@ from typing import Any
 
 from autopilot.links.flight_log import read_flight_log
 from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.setpoints import encode_position_setpoint
 from tests.procs import GroundStation, Ports, Program, free_port, programs
-
-POSITION_ONLY = 0b0000_1101_1111_1000
 
 
 def _pin(prog: Program, core: int) -> None:
@@ -52,8 +51,7 @@ def _wait_text(prog: Program, words: str, timeout_s: float) -> bool:
 
 
 def _goto(gs: GroundStation, x_m: float, y_m: float) -> M.MAVLink_message | None:
-    setpoint = gs.mav.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY,
-                                                           x_m, 0.0, -y_m, 0, 0, 0, 0, 0, 0, 0, 0)
+    setpoint = encode_position_setpoint(gs.mav, x_m, y_m)
     offboard = gs.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                           6, 0, 0, 0, 0, 0)
     rec = gs.wait_for(lambda r: r.msg.get_type() == "COMMAND_ACK" and r.msg.command == M.MAV_CMD_DO_SET_MODE,

@@ -35,6 +35,7 @@ import numpy as np
 
 from autopilot.wire.mavlink import mavlink2 as M
 from autopilot.wire.mavlink import new_mav
+from autopilot.wire.setpoints import POSITION_ONLY_MASK
 from autopilot.wire.sim_link import LOAD_VECT_NAME
 
 KINDS = ("random_bytes", "truncated", "oversized", "random_payload", "mavlink1", "unknown_id", "extreme",
@@ -43,7 +44,6 @@ _EXTREMES = (math.nan, math.inf, -math.inf, 1e38, -1e38)
 _NON_FINITE = (math.nan, math.inf, -math.inf)
 _MSG_IDS = sorted(M.mavlink_map)
 _TARGETS = ("autopilot_sim", "sim", "autopilot_gcs")
-_POSITION_ONLY = 0b0000_1101_1111_1000
 
 
 def _raw_v2(msg_id: int, payload: bytes, rng: np.random.Generator) -> bytes:
@@ -86,7 +86,7 @@ def _extreme_message(mav: M.MAVLink, rng: np.random.Generator, target_system: in
                                                 M.MAV_MODE_FLAG_SAFETY_ARMED, int(rng.integers(0, 2)))
     if which == 3:
         return mav.set_position_target_local_ned_encode(0, target_system, 1, M.MAV_FRAME_LOCAL_NED,
-                                                        _POSITION_ONLY, nf(), ex(), nf(), ex(), ex(), ex(),
+                                                        POSITION_ONLY_MASK, nf(), ex(), nf(), ex(), ex(), ex(),
                                                         ex(), ex(), ex(), ex(), ex())
     if which == 4:
         command = (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_REQUEST_MESSAGE,
@@ -105,7 +105,7 @@ def _wrong_target_message(mav: M.MAVLink, rng: np.random.Generator, system_id: i
     system, component = (other, 1) if rng.random() < 0.5 else (system_id, int(rng.integers(2, 256)))
     which = int(rng.integers(3))
     if which == 0:
-        return mav.set_position_target_local_ned_encode(0, system, component, M.MAV_FRAME_LOCAL_NED, _POSITION_ONLY,
+        return mav.set_position_target_local_ned_encode(0, system, component, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
                                                         float(rng.uniform(-5, 5)), 0.0, float(rng.uniform(-5, 5)),
                                                         0, 0, 0, 0, 0, 0, 0, 0)
     if which == 1:

@@ -22,10 +22,10 @@ from pathlib import Path
 from autopilot.links.flight_log import read_flight_log
 from autopilot.links.transport import MavlinkLink, Received, open_endpoint
 from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.setpoints import encode_position_setpoint
 from autopilot.wire.signing import Signing
 
 ROOT = Path(__file__).resolve().parent.parent
-POSITION_ONLY = 0b0000_1101_1111_1000  # SET_POSITION_TARGET_LOCAL_NED type_mask: x, y, z only
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
@@ -162,8 +162,7 @@ class GroundStation:
 
     def setpoint(self, x_m: float, y_m: float, system_id: int = 1):  # noqa: ANN201 - a pymavlink message
         """A position-only SET_POSITION_TARGET_LOCAL_NED for planar (x, y-up)."""
-        return self.mav.set_position_target_local_ned_encode(0, system_id, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY,
-                                                             x_m, 0.0, -y_m, 0, 0, 0, 0, 0, 0, 0, 0)
+        return encode_position_setpoint(self.mav, x_m, y_m, target_system=system_id)
 
     def offboard(self, system_id: int = 1):  # noqa: ANN201 - a pymavlink message
         """COMMAND_LONG DO_SET_MODE to PX4 OFFBOARD."""

@@ -20,12 +20,12 @@ import pytest
 
 from autopilot.links.flight_log import read_flight_log
 from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.setpoints import encode_position_setpoint
 from tests.procs import GroundStation, Ports, programs
 
 FLIGHT_S = 16.0
 TOLERANCE_M = 0.1
 FAULTS = ("--drop-up", "0.2", "--drop-down", "0.2", "--delay-up-ms", "50", "--delay-down-ms", "50")
-POSITION_ONLY = 0b0000_1101_1111_1000
 
 
 def _fly(workdir: Path, faults: tuple[str, ...]) -> dict:
@@ -37,8 +37,7 @@ def _fly(workdir: Path, faults: tuple[str, ...]) -> dict:
         ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh", "--duration", str(FLIGHT_S),
                    "--flight-log", str(flight), "--report", str(report))
         gs = GroundStation(ports.gcs)
-        setpoint = gs.mav.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY,
-                                                               5.0, 0.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0)
+        setpoint = encode_position_setpoint(gs.mav, 5.0, 5.0)
         offboard = gs.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                               6, 0, 0, 0, 0, 0)
         try:

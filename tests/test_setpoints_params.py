@@ -10,15 +10,29 @@ from autopilot.params import ControllerConfig
 from autopilot.wire import param_table
 from autopilot.wire.mavlink import mavlink2 as M
 from autopilot.wire.mavlink import new_mav
-from autopilot.wire.setpoints import Refusal, SetpointRequest, decode_setpoint
+from autopilot.wire.setpoints import (
+    POSITION_ONLY_MASK,
+    Refusal,
+    SetpointRequest,
+    decode_setpoint,
+    encode_position_setpoint,
+)
 
-POSITION_ONLY = 0b0000_1101_1111_1000
+POSITION_ONLY = 0b0000_1101_1111_1000  # from the MAVLink POSITION_TARGET_TYPEMASK table, written out
 MAV = new_mav(255, 190)
 
 
 def _sp(n: float, e: float, d: float, mask: int = POSITION_ONLY, frame: int = M.MAV_FRAME_LOCAL_NED,
         vx: float = 0.0):
     return MAV.set_position_target_local_ned_encode(0, 1, 1, frame, mask, n, e, d, vx, 0, 0, 0, 0, 0, 0, 0)
+
+
+def test_the_encoder_sends_position_only_and_the_decoder_reads_it_back() -> None:
+    assert POSITION_ONLY_MASK == POSITION_ONLY
+    msg = encode_position_setpoint(MAV, 3.5, -2.25, target_system=7, target_component=3, time_boot_ms=2**32 + 5)
+    assert (msg.target_system, msg.target_component, msg.time_boot_ms, msg.type_mask) == (7, 3, 5, POSITION_ONLY)
+    assert (msg.x, msg.y, msg.z, msg.coordinate_frame) == (3.5, 0.0, 2.25, M.MAV_FRAME_LOCAL_NED)
+    assert decode_setpoint(msg, (0.0, 0.0), None) == SetpointRequest((3.5, -2.25))
 
 
 def test_north_down_become_planar_x_and_up() -> None:

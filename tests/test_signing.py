@@ -11,10 +11,10 @@ import pytest
 
 from autopilot.wire.mavlink import mavlink2 as M
 from autopilot.wire.mavlink import new_mav
+from autopilot.wire.setpoints import encode_position_setpoint
 from autopilot.wire.signing import STALE_WINDOW_S, Signing, SigningError, load_key
 from tests.procs import GroundStation, Ports, programs
 
-POSITION_ONLY = 0b0000_1101_1111_1000
 SYSID = 1
 BAD_EACH = 100
 GOOD = 100
@@ -61,8 +61,7 @@ def test_check_names_each_reason_and_accepts_fresh_frames() -> None:
 
 
 def _setpoint(mav: M.MAVLink, x_m: float, y_m: float) -> M.MAVLink_message:
-    return mav.set_position_target_local_ned_encode(0, SYSID, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY,
-                                                    x_m, 0.0, -y_m, 0, 0, 0, 0, 0, 0, 0, 0)
+    return encode_position_setpoint(mav, x_m, y_m, target_system=SYSID)
 
 
 @pytest.mark.timeout(90)

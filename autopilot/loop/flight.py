@@ -74,6 +74,7 @@ from autopilot.wire import frames, param_table
 from autopilot.wire.mavlink import mavlink2
 from autopilot.wire.modes import FlightMode
 from autopilot.wire.sim_link import StateAssembler, StateUnit, encode_actuator
+from autopilot.wire.statustext import TARGET_REFUSED
 
 __all__ = ["FlightLoop", "FlightOptions", "Link", "Publisher", "RowSink"]
 
@@ -278,7 +279,7 @@ class FlightLoop:
         decision = self.controller.set_reference(reference_m)
         if not decision.accepted:
             self._refused = (reference_m, decision.reason)
-            self.event(M.MAV_SEVERITY_WARNING, f"target refused: {decision.reason}", key="target")
+            self.event(M.MAV_SEVERITY_WARNING, f"{TARGET_REFUSED}: {decision.reason}", key="target")
             return decision.reason
         self._refused = None
         self._has_reference = True

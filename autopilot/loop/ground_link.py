@@ -27,7 +27,7 @@ from autopilot.links.transport import Address, MavlinkLink, Received
 from autopilot.wire import frames, modes, param_table, statustext
 from autopilot.wire.mavlink import mavlink2
 from autopilot.wire.modes import FlightMode
-from autopilot.wire.setpoints import Refusal, decode_setpoint
+from autopilot.wire.setpoints import POSITION_ONLY_MASK, Refusal, decode_setpoint
 from autopilot.wire.sim_link import LOAD_VECT_NAME
 
 __all__ = ["GroundLink", "Vehicle"]
@@ -36,7 +36,6 @@ M = mavlink2
 _TYPE = M.MAV_TYPE_QUADROTOR  # ground stations treat it as a multicopter; the planar vehicle has two rotors
 _AUTOPILOT = M.MAV_AUTOPILOT_PX4  # so MAVSDK and QGC decode custom_mode as PX4 does
 _BASE_MODE = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_SAFETY_ARMED | M.MAV_MODE_FLAG_GUIDED_ENABLED
-_POSITION_ONLY_MASK = 0b0000_1101_1111_1000  # what POSITION_TARGET_LOCAL_NED reports: position used
 _SENSORS = M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_GPS
 
 # Default stream intervals (s), by message id.
@@ -216,12 +215,13 @@ class GroundLink:
         index = self._param_index(msg.param_id, -1)
         if index is None:
             name = msg.param_id.decode("ascii", "replace") if isinstance(msg.param_id, bytes) else msg.param_id
-            self.vehicle.event(M.MAV_SEVERITY_WARNING, f"param set refused: unknown parameter {name.rstrip(chr(0))!r}",
+            self.vehicle.event(M.MAV_SEVERITY_WARNING,
+                               f"{statustext.PARAM_SET_REFUSED}: unknown parameter {name.rstrip(chr(0))!r}",
                                key="param:unknown")
             return
         reason = self.vehicle.set_param(param_table.PARAMS[index].name, float(msg.param_value))
         if reason is not None:
-            self.vehicle.event(M.MAV_SEVERITY_WARNING, f"param set refused: {reason}",
+            self.vehicle.event(M.MAV_SEVERITY_WARNING, f"{statustext.PARAM_SET_REFUSED}: {reason}",
                                key=f"param:{param_table.PARAMS[index].name}")
         # Either way, answer with the value now in force (the old one when refused).
         link.send_to(self._param_value(index), addr)
@@ -304,7 +304,7 @@ class GroundLink:
             if ref is None:
                 return []
             n, e, d = frames.ned_from_planar_position(*ref)
-            return [mav.position_target_local_ned_encode(boot_ms, M.MAV_FRAME_LOCAL_NED, _POSITION_ONLY_MASK,
+            return [mav.position_target_local_ned_encode(boot_ms, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
                                                          n, e, d, 0, 0, 0, 0, 0, 0, 0, 0)]
         return []
 

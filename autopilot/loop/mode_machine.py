@@ -21,6 +21,7 @@ from collections.abc import Callable
 
 from autopilot.wire.mavlink import mavlink2
 from autopilot.wire.modes import FlightMode
+from autopilot.wire.statustext import OFFBOARD_REFUSED, SETPOINT_REFUSED
 
 __all__ = ["ModeMachine"]
 
@@ -54,12 +55,12 @@ class ModeMachine:
             self._set_mode(FlightMode.HOLD, "hold requested")
             return None
         if self._setpoint_refusal is not None:
-            return f"offboard refused: {self._setpoint_refusal}"
+            return f"{OFFBOARD_REFUSED}: {self._setpoint_refusal}"
         if self.setpoint is None or now_s - self.setpoint_s > self.offboard_timeout_s:
-            return f"offboard refused: stream setpoints first (none in the last {self.offboard_timeout_s:g} s)"
+            return f"{OFFBOARD_REFUSED}: stream setpoints first (none in the last {self.offboard_timeout_s:g} s)"
         reason = self._apply(self.setpoint)
         if reason is not None:
-            return f"offboard refused: {reason}"
+            return f"{OFFBOARD_REFUSED}: {reason}"
         self._set_mode(FlightMode.OFFBOARD, "offboard")
         return None
 
@@ -80,7 +81,7 @@ class ModeMachine:
     def refuse_setpoint(self, reason: str) -> None:
         """A setpoint that could not be decoded: say why; the active target stays."""
         self._setpoint_refusal = reason
-        self._announce(M.MAV_SEVERITY_WARNING, f"setpoint refused: {reason}", "setpoint")
+        self._announce(M.MAV_SEVERITY_WARNING, f"{SETPOINT_REFUSED}: {reason}", "setpoint")
 
     def tick(self, now_s: float) -> None:
         """The offboard timeout: a stream silent for ``offboard_timeout_s`` drops OFFBOARD for HOLD."""

@@ -14,7 +14,9 @@ what a planar vehicle can do:
 * a setpoint with every position component ignored is refused.
 
 The result is a :class:`SetpointRequest` (planar reference) or a :class:`Refusal` with a
-one-line reason; nothing here raises on hostile values.
+one-line reason; nothing here raises on hostile values. :func:`encode_position_setpoint` is the
+sending side, the one encoder every ground station of this project (``gcs``, the tests, the
+benchmarks, the campaign's cross-check) uses.
 """
 
 from __future__ import annotations
@@ -25,10 +27,15 @@ from dataclasses import dataclass
 from autopilot.wire import frames
 from autopilot.wire.mavlink import mavlink2
 
-__all__ = ["Refusal", "SetpointRequest", "decode_setpoint"]
+__all__ = ["POSITION_ONLY_MASK", "Refusal", "SetpointRequest", "decode_setpoint", "encode_position_setpoint"]
 
 _EAST_TOLERANCE_M = 1e-3
 M = mavlink2
+# type_mask of a position-only setpoint: velocity, acceleration, yaw and yaw rate ignored.
+POSITION_ONLY_MASK = (M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE
+                      | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE | M.POSITION_TARGET_TYPEMASK_AX_IGNORE
+                      | M.POSITION_TARGET_TYPEMASK_AY_IGNORE | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+                      | M.POSITION_TARGET_TYPEMASK_YAW_IGNORE | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
 _IGNORE_X = M.POSITION_TARGET_TYPEMASK_X_IGNORE
 _IGNORE_Y = M.POSITION_TARGET_TYPEMASK_Y_IGNORE
 _IGNORE_Z = M.POSITION_TARGET_TYPEMASK_Z_IGNORE
@@ -84,3 +91,13 @@ def decode_setpoint(
     ref_x = active_reference_m[0] if mask & _IGNORE_X else base[0] + x_m
     ref_y = active_reference_m[1] if mask & _IGNORE_Z else base[1] + y_m
     return SetpointRequest((ref_x, ref_y))
+
+
+
+def encode_position_setpoint(mav: mavlink2.MAVLink, x_m: float, y_m: float, *, target_system: int = 1,
+                             target_component: int = 1, time_boot_ms: int = 0) -> mavlink2.MAVLink_message:
+    """SET_POSITION_TARGET_LOCAL_NED for the planar position (``x_m`` north, ``y_m`` up), position only."""
+    north, east, down = frames.ned_from_planar_position(x_m, y_m)
+    return mav.set_position_target_local_ned_encode(time_boot_ms & 0xFFFFFFFF, target_system, target_component,
+                                                    M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK, north, east, down,
+                                                    0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)

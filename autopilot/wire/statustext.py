@@ -11,9 +11,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-__all__ = ["CHUNK_BYTES", "StatusTextAssembler", "split"]
+__all__ = ["CHUNK_BYTES", "OFFBOARD_REFUSED", "PARAM_SET_REFUSED", "REFUSAL_PREFIXES", "SETPOINT_REFUSED",
+           "TARGET_REFUSED", "StatusTextAssembler", "split"]
 
 CHUNK_BYTES = 50
+
+# How the autopilot's refusals begin ("<prefix>: <reason naming the limit>"); ground stations
+# read these to tell a refusal from other news.
+TARGET_REFUSED = "target refused"
+SETPOINT_REFUSED = "setpoint refused"
+OFFBOARD_REFUSED = "offboard refused"
+PARAM_SET_REFUSED = "param set refused"
+REFUSAL_PREFIXES = (TARGET_REFUSED, SETPOINT_REFUSED, OFFBOARD_REFUSED)  # what refuses a goto
 
 
 def split(text: str, text_id: int) -> list[tuple[bytes, int, int]]:
