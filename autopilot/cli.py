@@ -7,6 +7,7 @@ files, signing keys or endpoints (one line on stderr naming the problem).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -18,6 +19,7 @@ from typing import Any
 
 from autopilot.core.fault_injection import TEST_HOOKS_ENV, parse_fault_spec, require_test_hooks
 from autopilot.links.flight_log import FlightLog, TlogWriter
+from autopilot.links.mcap_log import McapRecorder
 from autopilot.links.telemetry import Telemetry, TelemetryError, make_config
 from autopilot.links.transport import MavlinkLink, open_endpoint
 from autopilot.loop.flight import FlightLoop, FlightOptions
@@ -27,7 +29,7 @@ from autopilot.ui.report_view import print_report
 from autopilot.wire import ports
 from autopilot.wire.frames import Home
 from autopilot.wire.signing import Signing, load_key
-from autopilot.wire.zenoh_keys import default_endpoint
+from autopilot.wire.zenoh_keys import default_endpoint, key
 
 __all__ = ["DEFAULT_RT_PRIORITY", "main"]
 
@@ -59,7 +61,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--flight-log", type=Path, default=None,
                    help="record every cycle here as JSON lines (see autopilot.links.flight_log)")
     p.add_argument("--tlog", type=Path, default=None,
-                   help="record the ground-station links here as a MAVLink .tlog (mavlogdump.py reads it)")
+                   help="record the ground-station traffic here as a MAVLink .tlog (mavlogdump.py reads it): "
+                        "each message once, as one ground station sees the vehicle")
+    p.add_argument("--tlog-sim", type=Path, default=None, metavar="PATH",
+                   help="record the simulator link here as a MAVLink .tlog")
+    p.add_argument("--mcap", type=Path, default=None, metavar="PATH",
+                   help="record the telemetry topics (state, truth, target, d_hat, plan, cycle, timing, events) "
+                        "here as MCAP with JSON schemas, for Foxglove and PlotJuggler (truth needs Zenoh)")
     p.add_argument("--duration", type=float, default=None,
                    help="stop after this many seconds (simulated seconds in lockstep)")
     p.add_argument("--home", type=float, nargs=3, default=None, metavar=("LAT", "LON", "ALT"),
@@ -122,16 +130,19 @@ def _options(args: argparse.Namespace) -> tuple[FlightOptions, _Links, VehiclePa
 
 
 def _open_links(links: _Links, options: FlightOptions,
-                recorder: Callable[[bytes], None] | None) -> tuple[MavlinkLink, list[MavlinkLink]]:
-    """The simulator link and the ground-station links; every one opened, or none (EndpointError)."""
+                sim_recorder: Callable[[bytes], None] | None) -> tuple[MavlinkLink, list[MavlinkLink]]:
+    """The simulator link and the ground-station links; every one opened, or none (EndpointError).
+
+    ``sim_recorder`` records the simulator link (``--tlog-sim``); the ground-station traffic
+    is recorded once by the loop's ground link (``--tlog``), not per link.
+    """
     opened: list[MavlinkLink] = []
     sim_key, gcs_key = links.sim_signing_key, links.gcs_signing_key
     try:
         opened.append(MavlinkLink(open_endpoint(links.sim_endpoint), options.system_id, options.component_id,
-                                  signing=Signing(sim_key) if sim_key is not None else None))
+                                  recorder=sim_recorder, signing=Signing(sim_key) if sim_key is not None else None))
         for i, endpoint in enumerate(links.gcs_endpoints):
             opened.append(MavlinkLink(open_endpoint(endpoint), options.system_id, options.component_id,
-                                      recorder=recorder,
                                       signing=Signing(gcs_key, link_id=i + 1) if gcs_key is not None else None))
     except BaseException:
         for link in opened:
@@ -166,13 +177,26 @@ def _telemetry(args: argparse.Namespace, system_id: int) -> Telemetry | None:
         raise TelemetryError(f"cannot open Zenoh session listening on {listen[0]}: {exc}") from exc
 
 
+def _record_truth(telemetry: Telemetry, mcap: McapRecorder) -> Any:
+    """Record the simulator's ``truth`` topic, stamped with its own simulated time; bad payloads are skipped."""
+    def on_sample(sample: Any) -> None:
+        data = bytes(sample.payload.to_bytes())
+        try:
+            time_s = float(json.loads(data)["time_s"])
+        except (ValueError, KeyError, TypeError):
+            return
+        mcap.record("truth", data, time_s)
+
+    return telemetry.session.declare_subscriber(key(telemetry.system_id, "truth"), on_sample)
+
+
 def main(argv: list[str] | None = None) -> int:
     return run("autopilot", lambda: _main(argv))
 
 
 def _main(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
-    telemetry = flight_log = tlog = None
+    telemetry = flight_log = tlog = tlog_sim = mcap = None
     try:
         options, links, model, config = _options(args)
         scheduler = _realtime_priority(args.rt_priority)
@@ -182,12 +206,18 @@ def _main(argv: list[str] | None) -> int:
             fault_plan = parse_fault_spec(args.inject_solver_faults)
         flight_log = FlightLog(args.flight_log, model, config) if args.flight_log else None
         tlog = TlogWriter(args.tlog) if args.tlog else None
+        tlog_sim = TlogWriter(args.tlog_sim) if args.tlog_sim else None
         telemetry = _telemetry(args, options.system_id)
-        sim_link, gcs_links = _open_links(links, options, tlog)
+        mcap = McapRecorder(args.mcap, options.system_id, {"model": dataclasses.asdict(model),
+                                                           "controller": dataclasses.asdict(config)}) \
+            if args.mcap else None
+        truth_subscriber = _record_truth(telemetry, mcap) if mcap is not None and telemetry is not None else None
+        sim_link, gcs_links = _open_links(links, options, tlog_sim)
         loop = FlightLoop(options, model, config, sim_link=sim_link, gcs_links=gcs_links, telemetry=telemetry,
-                          flight_log=flight_log, fault_plan=fault_plan)
+                          flight_log=flight_log, fault_plan=fault_plan, recorder=mcap.record if mcap else None,
+                          gcs_recorder=tlog)
     except BaseException:
-        for resource in (telemetry, flight_log, tlog):
+        for resource in (telemetry, mcap, flight_log, tlog, tlog_sim):
             if resource is not None:
                 resource.close()
         raise
@@ -207,7 +237,9 @@ def _main(argv: list[str] | None) -> int:
         report = loop.run(lambda: stop["requested"])
     finally:
         loop.close()
-        for resource in (telemetry, flight_log, tlog):
+        if truth_subscriber is not None:
+            truth_subscriber.undeclare()
+        for resource in (telemetry, mcap, flight_log, tlog, tlog_sim):
             if resource is not None:
                 resource.close()
     if args.report is not None:

@@ -41,7 +41,18 @@ last plan while it lasts, then the target's trim thrust. Closed-loop control res
 itself with the first fresh state; the estimator skips the gap. A simulator that restarts
 (its clock goes back) is reported and re-anchors the lockstep schedule.
 
-Modes (:mod:`autopilot.loop.mode_machine`): OFFBOARD for streamed setpoints, HOLD otherwise.
+Modes (:mod:`autopilot.loop.mode_machine`): OFFBOARD for streamed setpoints, HOLD otherwise,
+and the two AUTO modes the loop flies itself: MISSION and RTL.
+
+Missions. In MISSION mode every new state unit advances the
+:class:`~autopilot.loop.mission.MissionExecutor` on the unit's simulated time (so hold
+times follow simulated time in lockstep); each item's point goes through the same target
+check as any setpoint, and a refusal ends the mission in HOLD with the reason. HOLD or
+OFFBOARD interrupt a mission, and MISSION resumes it where it was; a mission changed or
+cleared while flying ends in HOLD where the vehicle is. RTL flies home and holds there.
+
+Recording. Everything published as telemetry also goes to the optional ``recorder``
+(``(topic, payload, simulated time s)``, e.g. :meth:`autopilot.links.mcap_log.McapRecorder.record`).
 """
 
 from __future__ import annotations
@@ -66,6 +77,7 @@ from autopilot.loop import payloads
 from autopilot.loop.deadline import CycleRecord, TimingMonitor
 from autopilot.loop.events import EventLimiter
 from autopilot.loop.ground_link import GroundLink
+from autopilot.loop.mission import HOME_M, MissionExecutor
 from autopilot.loop.mode_machine import ModeMachine
 from autopilot.loop.schedule import LockstepSchedule, ReleaseSchedule
 from autopilot.loop.stale import StaleDetector
@@ -155,7 +167,9 @@ class FlightLoop:
                  sim_link: Link, gcs_links: Sequence[Link] = (), clock: Callable[[], float] = time.monotonic,
                  wait: Callable[[float], None] | None = None, telemetry: Publisher | None = None,
                  flight_log: RowSink | None = None, fault_plan: FaultPlan | None = None,
-                 log: Callable[[str], None] | None = None, timer: Callable[[], float] = time.perf_counter) -> None:
+                 log: Callable[[str], None] | None = None, timer: Callable[[], float] = time.perf_counter,
+                 recorder: Callable[[str, Mapping[str, Any], float], None] | None = None,
+                 gcs_recorder: Callable[[bytes], None] | None = None) -> None:
         self.options = options
         self.model = model
         self.config = config
@@ -165,6 +179,8 @@ class FlightLoop:
         self.clock = clock
         self._wait = wait or self._select_wait
         self.telemetry = telemetry
+        self.recorder = recorder
+        self._publishing = telemetry is not None or recorder is not None
         self.flight_log = flight_log
         self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.system_id = options.system_id
@@ -178,7 +194,11 @@ class FlightLoop:
                                    else options.stale_periods * self.period_s)
         self.modes = ModeMachine(options.offboard_timeout_s, self._apply_reference, self.event)
         self._events = EventLimiter(_EVENT_REPEAT_S)
-        self.ground = GroundLink(self.gcs_links, self, options.home, clock) if self.gcs_links else None
+        self.ground = GroundLink(self.gcs_links, self, options.home, clock, recorder=gcs_recorder) \
+            if self.gcs_links else None
+        self._mission: MissionExecutor | None = None  # the mission being flown, or paused
+        self._mission_next = 0  # where MISSION starts when no mission is under way
+        self._shown_mode = FlightMode.HOLD  # the mode MISSION_CURRENT last went out with
         self.boot_s = clock()
         self.latest: StateUnit | None = None
         self._has_reference = False
@@ -240,17 +260,90 @@ class FlightLoop:
         self._log(f"autopilot[{self.system_id}]: {text}")
         if self.ground is not None:
             self.ground.statustext(severity, text)
-        if self.telemetry is not None:
-            self.telemetry.publish("events", {"time_s": now - self.boot_s, "severity": severity, "text": text})
+        if self._publishing:
+            self._publish("events", {"time_s": now - self.boot_s, "severity": severity, "text": text})
 
     def request_mode(self, mode: FlightMode) -> str | None:
+        if mode is FlightMode.MISSION:
+            return self.start_mission(None)
+        if mode is FlightMode.RTL:
+            reason = self._apply_reference(HOME_M)
+            if reason is not None:
+                return f"RTL refused: {reason}"
+            self.modes.enter(FlightMode.RTL, "return to launch")
+            return None
         state = self.state()
         position = None if state is None else (float(state[0]), float(state[1]))
         return self.modes.request(mode, self.clock(), position)
 
     def reposition(self, reference_m: tuple[float, float]) -> str | None:
         """HOLD at ``reference_m`` (what MAV_CMD_DO_REPOSITION asks); the reason when it is refused."""
-        return self.modes.reposition(reference_m)
+        reason = self.modes.reposition(reference_m)
+        return None if reason is None else f"reposition refused: {reason}"
+
+    def check_reference(self, reference_m: tuple[float, float]) -> str | None:
+        """None if the controller would accept ``reference_m`` now, else the reason; changes nothing."""
+        decision = self.controller.check_reference(reference_m)
+        return None if decision.accepted else decision.reason
+
+    def _mission_items(self) -> tuple:
+        return self.ground.mission.items if self.ground is not None else ()
+
+    def start_mission(self, first: int | None) -> str | None:
+        """Fly the stored mission from item ``first`` (None: resume, or the current item); None if started."""
+        items = self._mission_items()
+        if not items:
+            return "mission refused: no mission uploaded"
+        paused = self._mission
+        resume = first is None and paused is not None and not paused.finished
+        if first is None:
+            first = paused.current if resume and paused is not None else self._mission_next
+        if not 0 <= first < len(items):
+            return f"mission refused: item {first} is outside 0 .. {len(items) - 1}"
+        reason = self._apply_reference(items[first].reference_m)
+        if reason is not None:
+            return f"mission refused: item {first}: {reason}"
+        self._mission = paused if resume else MissionExecutor(items, first)
+        self.modes.enter(FlightMode.MISSION, f"mission from item {first}")
+        return None
+
+    def set_mission_current(self, seq: int) -> None:
+        """MISSION_SET_CURRENT: fly item ``seq`` next (at once when flying the mission)."""
+        self._mission_next, self._mission = seq, None
+        if self.mode is FlightMode.MISSION:
+            self.start_mission(seq)
+
+    def mission_changed(self) -> None:
+        """A new mission was stored or the mission was cleared: forget progress; stop flying the old one."""
+        self._mission, self._mission_next = None, 0
+        if self.mode is FlightMode.MISSION:
+            self.request_mode(FlightMode.HOLD)
+
+    def mission_status(self) -> tuple[int, int, int]:
+        """(current item, item count, MISSION_STATE) for MISSION_CURRENT."""
+        total, ex = len(self._mission_items()), self._mission
+        if total == 0:
+            return (0, 0, M.MISSION_STATE_NO_MISSION)
+        if ex is None:
+            return (self._mission_next, total, M.MISSION_STATE_NOT_STARTED)
+        if ex.finished:
+            return (ex.current, total, M.MISSION_STATE_COMPLETE)
+        return (ex.current, total, M.MISSION_STATE_ACTIVE if self.mode is FlightMode.MISSION
+                else M.MISSION_STATE_PAUSED)
+
+    def _fly_mission(self, unit: StateUnit) -> None:
+        """Advance the mission on a new state unit (simulated time) and apply its reference."""
+        ex = self._mission
+        if self.mode is not FlightMode.MISSION or ex is None or ex.finished:
+            return
+        step = ex.update((float(unit.state[0]), float(unit.state[1])), unit.time_s)
+        if step.reached and self.ground is not None:
+            self.ground.mission_progress(step.reached)
+        reason = self._apply_reference(step.reference_m)
+        if reason is not None:
+            self.modes.enter(FlightMode.HOLD, f"mission stopped at item {step.current}: {reason}")
+        elif step.finished:
+            self.modes.enter(FlightMode.RTL if step.returned_home else FlightMode.HOLD, "mission complete")
 
     def offer_setpoint(self, reference_m: tuple[float, float], now_s: float) -> None:
         self.modes.offer_setpoint(reference_m, now_s)
@@ -307,6 +400,7 @@ class FlightLoop:
             self._apply_reference((round(float(unit.state[0]), 2), round(float(unit.state[1]), 2)))
         if self.stale.on_state(now_s, self.sim.peer_gone):
             self.event(M.MAV_SEVERITY_NOTICE, "state restored: closed-loop control resumed")
+        self._fly_mission(unit)
         return True
 
     def _read_links(self, now_s: float) -> None:
@@ -464,22 +558,28 @@ class FlightLoop:
                        f"{self.monitor.deadline_s * 1e3:.0f} ms", key="deadline")
         self._load_fraction = rec.compute_s / self.period_s
         mode, stale = self.mode.value, self.stale.stale
-        if self.telemetry is not None:
-            tel = self.telemetry
-            tel.publish("state", payloads.state_payload(unit, result, mode, stale))
-            tel.publish("d_hat", payloads.d_hat_payload(unit, result))
+        if self._publishing:
+            self._publish("state", payloads.state_payload(unit, result, mode, stale))
+            self._publish("d_hat", payloads.d_hat_payload(unit, result))
             now = self.clock()
             if self.options.publish_plan and now - self._plan_published_s >= _PLAN_INTERVAL_S:
                 self._plan_published_s = now
-                tel.publish("plan", payloads.plan_payload(unit, result, self.period_s))
-            tel.publish("cycle", payloads.cycle_payload(unit, rec, result))
+                self._publish("plan", payloads.plan_payload(unit, result, self.period_s))
+            self._publish("cycle", payloads.cycle_payload(unit, rec, result))
         if self.flight_log is not None:
             self.flight_log.write(payloads.log_row(unit, rec, result, self.controller.reference_m,
                                                    self.monitor.deadline_s, mode, stale))
 
-    def _publish_target(self) -> None:
+    def _publish(self, topic: str, payload: Mapping[str, Any]) -> None:
+        """Telemetry out, and to the recorder at the simulated time of the state in force."""
         if self.telemetry is not None:
-            self.telemetry.publish("target", payloads.target_payload(
+            self.telemetry.publish(topic, payload)
+        if self.recorder is not None:
+            self.recorder(topic, payload, self.latest.time_s if self.latest is not None else 0.0)
+
+    def _publish_target(self) -> None:
+        if self._publishing:
+            self._publish("target", payloads.target_payload(
                 self.controller.reference_m, self.controller.target, self.controller.gamma, self.mode.value))
 
     # ---- housekeeping -------------------------------------------------------------------
@@ -496,9 +596,12 @@ class FlightLoop:
             self.ground.tick(now_s)
         self._check_stale(now_s)
         self.modes.tick(now_s)
-        if self.telemetry is not None and now_s >= self._next_report_s:
+        if self.mode is not self._shown_mode and self.ground is not None:
+            self._shown_mode = self.mode
+            self.ground.mission_progress(())  # MISSION_CURRENT shows active / paused at once
+        if self._publishing and now_s >= self._next_report_s:
             self._next_report_s = now_s + 1.0
-            self.telemetry.publish("timing", self.report())
+            self._publish("timing", self.report())
             if self._has_reference:
                 self._publish_target()  # also on every change; once a second for late joiners
 
@@ -508,7 +611,7 @@ class FlightLoop:
                self.modes.next_timeout_s()]
         if self.ground is not None:
             due.extend(s.next_s for s in self.ground.streams.values())
-        if self.telemetry is not None:
+        if self._publishing:
             due.append(self._next_report_s)
         return min(due)
 

@@ -8,6 +8,9 @@
   the last accepted target.
 * HOLD on request holds where the vehicle is; :meth:`ModeMachine.reposition` holds at a new
   point (what MAV_CMD_DO_REPOSITION asks), through the same acceptance.
+* MISSION and RTL are flown by the flight loop, which enters them with
+  :meth:`ModeMachine.enter` once their first target is accepted; HOLD and OFFBOARD requests
+  leave them by the rules above.
 
 The machine decides; applying a target and telling the world are injected
 (``apply(reference_m) -> reason | None`` and ``announce(severity, text, key)``), so the flight
@@ -47,8 +50,12 @@ class ModeMachine:
             self.mode = mode
             self._announce(M.MAV_SEVERITY_INFO, f"mode {mode.value} ({why})", None)
 
+    def enter(self, mode: FlightMode, why: str) -> None:
+        """Switch to ``mode`` (MISSION, RTL, or HOLD when a mission ends), its target already accepted."""
+        self._set_mode(mode, why)
+
     def request(self, mode: FlightMode, now_s: float, position_m: Reference | None) -> str | None:
-        """A ground station asks for ``mode``; None when granted, else the reason."""
+        """A ground station asks for HOLD or OFFBOARD; None when granted, else the reason."""
         if mode is FlightMode.HOLD:
             if position_m is not None:
                 self._apply(position_m)

@@ -14,7 +14,9 @@ Key expressions live under ``tethered/<system_id>/``:
 ``alive/<program>``       liveliness tokens (``autopilot``, ``vehicle-sim``, ``gcs-<pid>``)
 ========================  ==========================================================
 
-Payloads are JSON objects with units in the field names (``x_m``, ``solve_time_ms``).
+Payloads are JSON objects with units in the field names (``x_m``, ``solve_time_ms``);
+:data:`SCHEMAS` gives each topic's JSON schema (what MCAP recordings and the Foxglove view
+declare).
 
 By default the autopilot's session is a Zenoh *router* listening on
 ``tcp/127.0.0.1:<7447 + instance>``; the other programs are *peers* that connect to it and
@@ -34,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["KEY_PREFIX", "ZENOH_BASE_PORT", "default_endpoint", "key", "to_json"]
+__all__ = ["KEY_PREFIX", "SCHEMAS", "ZENOH_BASE_PORT", "default_endpoint", "key", "to_json"]
 
 KEY_PREFIX = "tethered"
 ZENOH_BASE_PORT = 7447
@@ -70,3 +72,40 @@ def _clean(value: Any) -> Any:
 def to_json(payload: Mapping[str, Any]) -> str:
     """Strict JSON (no NaN) of a payload that may hold numpy arrays."""
     return json.dumps(_clean(payload), allow_nan=False, separators=(",", ":"))
+
+
+_NUMBER: dict[str, Any] = {"type": ["number", "null"]}  # non-finite values are written as null
+_VECTOR: dict[str, Any] = {"type": "array", "items": _NUMBER}
+_MATRIX: dict[str, Any] = {"type": "array", "items": _VECTOR}
+_TEXT: dict[str, Any] = {"type": "string"}
+_FLAG: dict[str, Any] = {"type": "boolean"}
+_STATE_FIELDS = ("time_s", "x_m", "y_m", "psi_rad", "theta_rad", "vx_m_s", "vy_m_s", "psi_dot_rad_s",
+                 "theta_dot_rad_s")
+
+
+def _object(title: str, properties: Mapping[str, dict[str, Any]], open_ended: bool = False) -> dict[str, Any]:
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "type": "object",
+            "properties": dict(properties), "required": list(properties), "additionalProperties": open_ended}
+
+
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "state": _object("tethered.State", {**{n: _NUMBER for n in _STATE_FIELDS}, "u_n": _VECTOR, "mode": _TEXT,
+                                        "stale": _FLAG}),
+    "truth": _object("tethered.Truth", {**{n: _NUMBER for n in _STATE_FIELDS}, **{n: _NUMBER for n in (
+        "load_x_m", "load_y_m", "u1_n", "u2_n", "fx_n", "fy_n")}, "failsafe": _FLAG}),
+    "target": _object("tethered.Target", {"reference_x_m": _NUMBER, "reference_y_m": _NUMBER, "x_ref": _VECTOR,
+                                          "u_ref_n": _VECTOR, "gamma": _NUMBER, "mode": _TEXT}),
+    "d_hat": _object("tethered.DisturbanceEstimate", {"time_s": _NUMBER, "d_hat": _VECTOR}),
+    "plan": _object("tethered.Plan", {"time_s": _NUMBER, "dt_s": _NUMBER, "x_plan": _MATRIX, "u_plan_n": _MATRIX,
+                                      "cost": _NUMBER}),
+    "cycle": _object("tethered.Cycle", {
+        **{n: _NUMBER for n in ("time_s", "release_jitter_ms", "state_age_ms", "loop_delay_ms", "estimator_ms",
+                                "ots_ms", "mpc_ms", "compute_ms", "response_ms")},
+        "iterations": {"type": ["integer", "null"]}, "status": _TEXT, "source": _TEXT,
+        "fallback": {"type": ["string", "null"]}, "terminal_active": _FLAG, "gamma": _NUMBER,
+        "target_status": _TEXT}),
+    "timing": _object("tethered.TimingReport", {"cycles": {"type": "integer"}, "period_ms": _NUMBER,
+                                                "deadline_ms": _NUMBER, "misses": {"type": "integer"}},
+                      open_ended=True),
+    "events": _object("tethered.Event", {"time_s": _NUMBER, "severity": {"type": "integer"}, "text": _TEXT}),
+}
