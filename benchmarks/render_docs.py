@@ -71,6 +71,12 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               (Row("dynamics alone (1 ms RK4): simulated s per wall s", lambda d: f"{d['dynamics_rtf']:.0f}", ">= 500"),
                Row("lockstep over UDP, scripted peer answering at once", lambda d: f"{d['lockstep_rtf']:.0f}",
                    ">= 100"))),
+    Benchmark("cli_startup", "python benchmarks/cli_startup.py --baseline DIR --json docs/data/cli_startup.json",
+              "wall time of `gcs status --help`, this tree against DIR, a checkout from before matplotlib and "
+              "psutil moved to extras, run alternately",
+              (Row("ours / baseline, median", lambda d: f"{d['ours_median_s']:.2f} / {d['baseline_median_s']:.2f} s "
+                   f"(median of {d['runs']})"),
+               Row("ratio baseline / ours", lambda d: f"x{d['ratio_baseline_over_ours']:.2f}"))),
     Benchmark("campaign_speed", "python benchmarks/campaign_speed.py --json docs/data/campaign_speed.json",
               "200 flights of 20 s from campaigns/envelope.toml in-process on a local Dask cluster (one worker "
               "per core) against the first 20 of them flown one at a time as the three-process lockstep SITL "

@@ -8,15 +8,18 @@ Commands (vehicle instance ``i`` = ``--instance``, default 0)::
                         controller state (--json for scripts)
     gcs param list      every tunable parameter (--json)
     gcs param set N V   set parameter N to V; a refusal prints the autopilot's reason
+    gcs mission upload FILE   upload a QGroundControl .plan mission (waypoints, RTL)
+    gcs mission start   fly the uploaded mission (MAV_CMD_MISSION_START; --first N)
     gcs monitor         live Zenoh telemetry: state, target, d_hat, solve time, misses, who is alive
+    gcs foxglove        live Foxglove view (WebSocket, --port 8765): scene and timing series, from Zenoh
     gcs timing          the deadline report from Zenoh, or --file REPORT.json (autopilot --report)
     gcs plot LOG        PNG figures of a flight log (autopilot --flight-log) into --out DIR
     gcs animate LOG OUT an animation of a flight log, OUT.gif (or .mp4 when ffmpeg exists)
 
-MAVLink commands (goto, hold, status, param) take ``--link ENDPOINT`` (default
+MAVLink commands (goto, hold, status, param, mission) take ``--link ENDPOINT`` (default
 ``udpout:127.0.0.1:18570+i``, the autopilot's ground-station server), ``--system-id``
 (default 1+i), ``--connect-timeout S`` (default 5) and ``--signing-key FILE`` (MAVLink 2
-signing with the autopilot's key; off by default). Zenoh commands (monitor, timing)
+signing with the autopilot's key; off by default). Zenoh commands (monitor, foxglove, timing)
 take ``--zenoh-connect ENDPOINT`` (repeatable; default ``tcp/127.0.0.1:7447+i``, the
 autopilot's session) or ``--zenoh-config FILE`` (a Zenoh JSON5 config, e.g. for a router on
 another host), and ``--system-id``.
@@ -47,20 +50,23 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import math
 import signal
 import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+from types import ModuleType
 
 from rich.console import Console
 
+from autopilot.params import ControllerConfig, ParameterError, VehicleParams, load_toml
 from autopilot.ui.cli_edge import ArgumentParser, run
 from autopilot.wire import ports
 from autopilot.wire.signing import Signing, load_key
 from autopilot.wire.zenoh_keys import default_endpoint
-from gcs_cli import animate, goto, hold, monitor, params, plot, status, timing
+from gcs_cli import goto, hold, mission, monitor, params, status, timing
 from gcs_cli.exit_codes import ExitCode, UsageError
 from gcs_cli.link import VehicleLink
 from gcs_cli.zenoh_link import open_telemetry
@@ -153,7 +159,22 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("name", metavar="NAME")
     ps.add_argument("value", type=_finite, metavar="VALUE")
 
+    p = sub.add_parser("mission", help="upload or start a mission")
+    msub = p.add_subparsers(dest="mission_command", required=True, metavar="ACTION")
+    mu = msub.add_parser("upload", parents=[mav], help="upload a QGroundControl .plan file")
+    mu.add_argument("plan", type=Path, metavar="FILE", help="QGroundControl plan (JSON)")
+    ms = msub.add_parser("start", parents=[mav], help="fly the uploaded mission")
+    ms.add_argument("--first", type=int, default=0, metavar="N", help="start at item N (default 0)")
+
     p = sub.add_parser("monitor", parents=[zen], help="live telemetry from Zenoh")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S s")
+
+    p = sub.add_parser("foxglove", parents=[zen], help="serve a live Foxglove view (WebSocket) bridged from Zenoh")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; 0 picks a free one)")
+    p.add_argument("--params", type=Path, default=None, metavar="FILE",
+                   help="the autopilot's parameter file, for the arm and tether lengths and the box (default: "
+                        "the defaults)")
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S s")
 
     p = sub.add_parser("timing", parents=[zen], help="the deadline report")
@@ -185,17 +206,37 @@ def _system_id(args: argparse.Namespace) -> int:
     return system_id
 
 
+def _load_params(path: Path | None) -> tuple[VehicleParams, ControllerConfig]:
+    if path is None:
+        return VehicleParams(), ControllerConfig()
+    try:
+        return load_toml(path)
+    except ParameterError as exc:
+        raise UsageError(str(exc)) from exc
+
+
+def _optional(module: str, extra: str) -> ModuleType:
+    """Import a command's module whose dependencies are an extra, only when that command runs."""
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        raise UsageError(f"needs the {exc.name} package: pip install 'tethered-sitl[{extra}]'") from exc
+
+
 def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> None:
+    if args.command in ("plot", "animate"):  # matplotlib loads only for these
+        plot = _optional("gcs_cli.plot", "plot")
     if args.command == "plot":
         for path in plot.plot_flight(plot.load_flight(args.log), args.out):
             console.print(str(path), soft_wrap=True, markup=False)
         return
     if args.command == "animate":
-        frames = animate.animate_flight(plot.load_flight(args.log), args.out, args.fps)
+        frames = _optional("gcs_cli.animate", "plot").animate_flight(plot.load_flight(args.log), args.out, args.fps)
         console.print(f"{args.out} ({frames} frames at {args.fps:g} fps)", soft_wrap=True, markup=False)
         return
     system_id = _system_id(args)
-    if args.command in ("monitor", "timing"):
+    plan = mission.load_plan(args.plan) if args.command == "mission" and args.mission_command == "upload" else None
+    if args.command in ("monitor", "timing", "foxglove"):
         if args.command == "timing" and args.file is not None:
             timing.show_report(timing.load_report(args.file), console, args.json)
             return
@@ -203,6 +244,11 @@ def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> N
         with open_telemetry(system_id, connect, args.zenoh_config) as telemetry:
             if args.command == "monitor":
                 monitor.monitor(telemetry, console, args.duration, stop)
+            elif args.command == "foxglove":
+                model, config = _load_params(args.params)
+                view = _optional("gcs_cli.foxglove_view", "foxglove")
+                view.serve(telemetry, model, config, args.host, args.port, args.duration, stop,
+                           lambda line: console.print(line, soft_wrap=True, markup=False))
             else:
                 timing.show_report(timing.wait_report(telemetry, args.wait, stop), console, args.json)
         return
@@ -218,6 +264,11 @@ def _run(args: argparse.Namespace, console: Console, stop: threading.Event) -> N
             hold.hold(link, console)
         elif args.command == "status":
             status.status(link, console, args.wait, args.json)
+        elif args.command == "mission":
+            if plan is not None:
+                mission.upload(link, plan, console)
+            else:
+                mission.start(link, console, args.first)
         elif args.param_command == "list":
             params.param_list(link, console, args.wait, args.json)
         else:
@@ -243,7 +294,8 @@ def main(argv: list[str] | None = None, *, stop: threading.Event | None = None) 
 
 
 def _command(args: argparse.Namespace, stop: threading.Event) -> int:
-    name = "param " + args.param_command if args.command == "param" else args.command
+    name = f"{args.command} {args.param_command}" if args.command == "param" else \
+        f"{args.command} {args.mission_command}" if args.command == "mission" else args.command
     console = Console(highlight=False)
 
     def body() -> int:

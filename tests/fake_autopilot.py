@@ -80,15 +80,49 @@ class FakeVehicle:
     def params(self) -> ControllerConfig:
         return self.config
 
-    def _apply(self, ref: tuple[float, float]) -> str | None:
-        """The controller's part: |x|, |y| <= 10 m, else refused with a reason."""
+    def check_reference(self, ref: tuple[float, float]) -> str | None:
+        """The controller's check: |x|, |y| <= 10 m, else the reason."""
         for name, value in zip("xy", ref, strict=True):
             if abs(value) > LIMIT_M:
-                reason = f"{name} = {value:.1f} m is outside |{name}| <= {LIMIT_M:g} m"
-                self.event(M.MAV_SEVERITY_WARNING, f"target refused: {reason}")
-                return reason
+                return f"{name} = {value:.1f} m is outside |{name}| <= {LIMIT_M:g} m"
+        return None
+
+    def _apply(self, ref: tuple[float, float]) -> str | None:
+        """The controller's part: the check, then the reference; a refusal is announced."""
+        reason = self.check_reference(ref)
+        if reason is not None:
+            self.event(M.MAV_SEVERITY_WARNING, f"target refused: {reason}")
+            return reason
         self.reference = ref
         return None
+
+    def reposition(self, reference_m: tuple[float, float]) -> str | None:
+        before = self.mode
+        reason = self.modes.reposition(reference_m)
+        self._note_mode(before)
+        return reason
+
+    def start_mission(self, first: int | None) -> str | None:
+        """Fly to the first item, kinematically; no item sequencing (the flight loop's, tested apart)."""
+        items = self.ground.mission.items if self.ground is not None else ()
+        if not items:
+            return "mission refused: no mission uploaded"
+        reason = self._apply(items[first or 0].reference_m)
+        if reason is None:
+            before = self.mode
+            self.modes.enter(FlightMode.MISSION, "mission")
+            self._note_mode(before)
+        return reason
+
+    def set_mission_current(self, seq: int) -> None:
+        del seq  # no sequencing here
+
+    def mission_changed(self) -> None:
+        pass  # no sequencing here
+
+    def mission_status(self) -> tuple[int, int, int]:
+        total = len(self.ground.mission.items) if self.ground is not None else 0
+        return (0, total, M.MISSION_STATE_ACTIVE if self.mode is FlightMode.MISSION else M.MISSION_STATE_NOT_STARTED)
 
     def _note_mode(self, before: FlightMode) -> None:
         if self.mode is not before:
@@ -96,6 +130,8 @@ class FakeVehicle:
             self.entered[self.mode].set()
 
     def request_mode(self, mode: FlightMode) -> str | None:
+        if mode is FlightMode.MISSION:
+            return self.start_mission(None)
         before = self.mode
         reason = self.modes.request(mode, time.monotonic(), (self.position_m[0], self.position_m[1]))
         self._note_mode(before)

@@ -8,6 +8,9 @@
   the last accepted target.
 * HOLD on request holds where the vehicle is; :meth:`ModeMachine.reposition` holds at a new
   point (what MAV_CMD_DO_REPOSITION asks), through the same acceptance.
+* MISSION and RTL are flown by the flight loop, which enters them with
+  :meth:`ModeMachine.enter` once their first target is accepted; HOLD and OFFBOARD requests
+  leave them by the rules above.
 
 The machine decides; applying a target and telling the world are injected
 (``apply(reference_m) -> reason | None`` and ``announce(severity, text, key)``), so the flight
@@ -21,6 +24,7 @@ from collections.abc import Callable
 
 from autopilot.wire.mavlink import mavlink2
 from autopilot.wire.modes import FlightMode
+from autopilot.wire.statustext import OFFBOARD_REFUSED, SETPOINT_REFUSED
 
 __all__ = ["ModeMachine"]
 
@@ -46,20 +50,24 @@ class ModeMachine:
             self.mode = mode
             self._announce(M.MAV_SEVERITY_INFO, f"mode {mode.value} ({why})", None)
 
+    def enter(self, mode: FlightMode, why: str) -> None:
+        """Switch to ``mode`` (MISSION, RTL, or HOLD when a mission ends), its target already accepted."""
+        self._set_mode(mode, why)
+
     def request(self, mode: FlightMode, now_s: float, position_m: Reference | None) -> str | None:
-        """A ground station asks for ``mode``; None when granted, else the reason."""
+        """A ground station asks for HOLD or OFFBOARD; None when granted, else the reason."""
         if mode is FlightMode.HOLD:
             if position_m is not None:
                 self._apply(position_m)
             self._set_mode(FlightMode.HOLD, "hold requested")
             return None
         if self._setpoint_refusal is not None:
-            return f"offboard refused: {self._setpoint_refusal}"
+            return f"{OFFBOARD_REFUSED}: {self._setpoint_refusal}"
         if self.setpoint is None or now_s - self.setpoint_s > self.offboard_timeout_s:
-            return f"offboard refused: stream setpoints first (none in the last {self.offboard_timeout_s:g} s)"
+            return f"{OFFBOARD_REFUSED}: stream setpoints first (none in the last {self.offboard_timeout_s:g} s)"
         reason = self._apply(self.setpoint)
         if reason is not None:
-            return f"offboard refused: {reason}"
+            return f"{OFFBOARD_REFUSED}: {reason}"
         self._set_mode(FlightMode.OFFBOARD, "offboard")
         return None
 
@@ -80,7 +88,7 @@ class ModeMachine:
     def refuse_setpoint(self, reason: str) -> None:
         """A setpoint that could not be decoded: say why; the active target stays."""
         self._setpoint_refusal = reason
-        self._announce(M.MAV_SEVERITY_WARNING, f"setpoint refused: {reason}", "setpoint")
+        self._announce(M.MAV_SEVERITY_WARNING, f"{SETPOINT_REFUSED}: {reason}", "setpoint")
 
     def tick(self, now_s: float) -> None:
         """The offboard timeout: a stream silent for ``offboard_timeout_s`` drops OFFBOARD for HOLD."""
