@@ -79,9 +79,14 @@ def _run(args: argparse.Namespace) -> int:
                            checkpoint_s=args.checkpoint_s, on_row=on_row)
     s = outcome.summary
     if not args.no_figures and s["flights"]:
-        from campaign.figures import write_figures
+        try:
+            import matplotlib  # noqa: F401 - the plot extra
+        except ImportError:
+            print("figures skipped: matplotlib is not installed (the plot extra)", file=sys.stderr)
+        else:
+            from campaign.figures import write_figures
 
-        write_figures(read_rows(args.out), args.out / "figures", spec.name)
+            write_figures(read_rows(args.out), args.out / "figures", spec.name)
     print(f"{s['flights']} of {s['requested']} flights: arrived {s['arrived']}, refused {s['refused']}, "
           f"timed out {s['timed_out']}, limit violations {s['limit_violations']}, left box {s['left_box']}, "
           f"lost {s['lost']}; deadline overruns {s['deadline_overruns']}; {s['flights_per_s']:.2f} flights/s "
