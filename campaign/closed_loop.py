@@ -116,7 +116,7 @@ class Flight:
 
     def __init__(self, spec: FlightSpec, flight_log: Path | None = None, *, wire_bytes: bool = False) -> None:
         """``wire_bytes`` joins the two sides by real MAVLink bytes (:mod:`autopilot.links.memory`), the same
-        flight at about 1.5 times the cost; the default models the wire (:mod:`campaign.memory_link`)."""
+        flight at 1.3 to 1.5 times the cost; the default models the wire (:mod:`campaign.memory_link`)."""
         self.spec = spec
         gust_rng, noise_rng, up_rng, down_rng = (np.random.default_rng(s)
                                                  for s in np.random.SeedSequence(spec.seed).spawn(4))
