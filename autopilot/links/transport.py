@@ -39,16 +39,16 @@ import errno
 import socket
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 from autopilot.errors import TetheredError
 from autopilot.wire.datagram import split_datagram
-from autopilot.wire.mavlink import mavlink2, new_mav
+from autopilot.wire.mavlink import frame, mavlink2, new_mav
 from autopilot.wire.signing import Signing
 
-__all__ = ["Endpoint", "EndpointError", "MavlinkLink", "Received", "open_endpoint", "parse_endpoint"]
+__all__ = ["Endpoint", "EndpointError", "MavlinkLink", "Received", "broadcast", "open_endpoint", "parse_endpoint"]
 
 Address = tuple[str, int]
 _MAX_DATAGRAM = 65535
@@ -379,8 +379,8 @@ class MavlinkLink:
                     self._reject(dropped)
             else:
                 frames = [data]  # a stream: the peer's parser joins and resynchronises it
-            for frame in frames:
-                out.extend(self._parse(frame, addr))
+            for one in frames:
+                out.extend(self._parse(one, addr))
         return out
 
     def _parse(self, data: bytes, addr: Address) -> list[Received]:
@@ -426,6 +426,23 @@ class MavlinkLink:
         """Pack ``msg`` with this link's ids and send it to every current peer."""
         self.endpoint.send(self._pack(msg))
 
+    def send_packed(self, msg: mavlink2.MAVLink_message, payload: bytes) -> None:
+        """Send ``msg`` whose fields another link already packed into ``payload``, in this link's frame.
+
+        The frame carries this link's own sequence number (MAVLink counts per link, so sharing
+        another link's bytes would show gaps to this link's peers) and, with signing, its own
+        signature (packed afresh: the signature covers the sequence and the link id).
+        """
+        if self.signing is not None:
+            self.send(msg)
+            return
+        data = frame(msg, payload, self.mav.seq, self.mav.srcSystem, self.mav.srcComponent)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.sent += 1
+        if self.recorder is not None:
+            self.recorder(data)
+        self.endpoint.send(data)
+
     def send_to(self, msg: mavlink2.MAVLink_message, addr: Address) -> None:
         """Pack ``msg`` and send it to one peer (``udpin`` only; others send to their peer)."""
         data = self._pack(msg)
@@ -445,3 +462,13 @@ class MavlinkLink:
 
     def close(self) -> None:
         self.endpoint.close()
+
+
+def broadcast(links: Sequence[MavlinkLink], msg: mavlink2.MAVLink_message) -> None:
+    """Send ``msg`` on every link, its fields packed once: each link frames the payload with its own sequence."""
+    if not links:
+        return
+    links[0].send(msg)
+    payload = msg.get_payload()
+    for link in links[1:]:
+        link.send_packed(msg, payload)

@@ -9,6 +9,9 @@ Vocabulary (as ArduPilot's scheduler uses it):
   at least one release never happened. Slips are counted apart from overruns.
 * **misses** counts every deadline not met: each overrun, plus each release lost to a
   slip (``misses = overruns + periods_lost``).
+* **receive**, **send** and **after command** are the stages outside the controller: reading
+  and decoding the simulator link before the cycle, encoding and sending the command, and
+  the work done once it is out.
 * **state age** is how old the state used by the cycle was at its release (since it
   arrived); **loop delay** is the whole measurement-to-actuation delay the cycle
   compensated (see :mod:`autopilot.core.delay`).
@@ -32,7 +35,8 @@ __all__ = ["CycleRecord", "HISTOGRAM_EDGES_MS", "TimingMonitor"]
 
 # Response-time histogram bins (ms); the last bin is open-ended.
 HISTOGRAM_EDGES_MS: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0)
-_MEASURES = ("compute", "response", "release_jitter", "state_age", "loop_delay", "estimator", "ots", "mpc")
+_MEASURES = ("compute", "response", "release_jitter", "state_age", "loop_delay", "estimator", "ots", "mpc",
+             "receive", "send", "after_command")
 
 
 @dataclass(frozen=True)
@@ -51,6 +55,8 @@ class CycleRecord:
     source: str  # which path produced the input (see autopilot.core.controller)
     fallback: str | None  # None when the optimal solution was applied
     loop_delay_s: float = 0.0  # measurement-to-actuation delay compensated (autopilot.core.delay)
+    receive_s: float = 0.0  # reading and decoding the simulator link before the cycle
+    send_s: float = 0.0  # encoding and sending the command
 
 
 class TimingMonitor:
@@ -78,7 +84,7 @@ class TimingMonitor:
         self.cycles += 1
         for name, value in (("compute", rec.compute_s), ("response", rec.response_s),
                             ("release_jitter", rec.release_jitter_s), ("state_age", rec.state_age_s),
-                            ("loop_delay", rec.loop_delay_s),
+                            ("loop_delay", rec.loop_delay_s), ("receive", rec.receive_s), ("send", rec.send_s),
                             ("estimator", rec.estimator_s), ("ots", rec.ots_s), ("mpc", rec.mpc_s)):
             self._samples[name].append(value)
         response_ms = rec.response_s * 1e3
@@ -95,6 +101,10 @@ class TimingMonitor:
         self.solver_status[rec.solver_status] += 1
         self.iterations_max = max(self.iterations_max, rec.iterations)
         return overrun
+
+    def record_after_command(self, took_s: float) -> None:
+        """File the time the last cycle's after-command work took (telemetry, log, ground stations)."""
+        self._samples["after_command"].append(took_s)
 
     def record_slip(self, periods_lost: int) -> None:
         """File a slip: the last cycle ended ``periods_lost`` whole releases late."""

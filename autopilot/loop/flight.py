@@ -19,11 +19,21 @@ after ``t0 + k T``, and the command goes back at once; compute is still measured
 controller's timer. A unit received twice (the simulator re-sends when its answer was lost)
 is answered with the same command again, so lockstep runs stay deterministic.
 
-Command first. Within a cycle nothing stands between the state unit and the actuator command
-but the delay compensation, the estimator, target selection and the MPC (the solver gets
-only the time left before the deadline). Everything else (records, events, telemetry, the
-flight log, ground-station streams, housekeeping) runs after the command has gone, and no
-housekeeping starts within ``_CHORE_GUARD_S`` of a release.
+Command first. At a release the loop reads the simulator link alone (the freshest state
+unit), and nothing stands between that unit and the actuator command but the delay
+compensation, the estimator, target selection and the MPC (the solver gets only the time
+left before the deadline). Everything else (records, events, telemetry, the flight log,
+ground-station input and streams, housekeeping) runs after the command has gone, in the
+rest of the period; no ground-station input is read and no housekeeping starts within
+``_CHORE_GUARD_S`` of a release. In real time each after-command task is shed when its
+learned cost would take it past the next release less that guard (:mod:`autopilot.loop.shedding`);
+sheds are counted by task in the report (``shed``), never silent. In lockstep nothing is
+shed: simulated time waits for the loop. The report times each stage outside the controller:
+``receive`` (reading and decoding the simulator link before the cycle), ``send`` (encoding
+and sending the command) and ``after_command``.
+
+Ground-station streams run on the loop's clock in real time and, in lockstep, on simulated
+time (:mod:`autopilot.loop.stream_clock`), as PX4 lockstep does.
 
 Loop delay. In real time the state handed to the controller is the measured one predicted
 to the instant its command will act, through the commands still in flight
@@ -68,7 +78,9 @@ from autopilot.loop.events import EventLimiter
 from autopilot.loop.ground_link import GroundLink
 from autopilot.loop.mode_machine import ModeMachine
 from autopilot.loop.schedule import LockstepSchedule, ReleaseSchedule
+from autopilot.loop.shedding import Shedder
 from autopilot.loop.stale import StaleDetector
+from autopilot.loop.stream_clock import StreamClock
 from autopilot.params import ControllerConfig, VehicleParams
 from autopilot.wire import frames, param_table
 from autopilot.wire.mavlink import mavlink2
@@ -179,6 +191,8 @@ class FlightLoop:
         self._events = EventLimiter(_EVENT_REPEAT_S)
         self.ground = GroundLink(self.gcs_links, self, options.home, clock) if self.gcs_links else None
         self.boot_s = clock()
+        self._streams = StreamClock(self.boot_s, _LOCKSTEP_IDLE_S) if options.lockstep else None
+        self.shedder = Shedder()
         self.latest: StateUnit | None = None
         self._has_reference = False
         self._refused: tuple[tuple[float, float], str] | None = None  # the controller refused it
@@ -308,16 +322,21 @@ class FlightLoop:
             self.event(M.MAV_SEVERITY_NOTICE, "state restored: closed-loop control resumed")
         return True
 
-    def _read_links(self, now_s: float) -> None:
-        """Handle what the links hold (at most ``_POLL_LIMIT`` datagrams each); new units go to ``_new_units``."""
+    def _read_sim(self, now_s: float) -> None:
+        """Handle what the simulator link holds (at most ``_POLL_LIMIT`` datagrams); new units go to ``_new_units``."""
         for rec in self.sim.poll(_POLL_LIMIT):
             unit = self.assembler.add(rec.msg)
             if unit is None:
                 continue
             if self.on_state(unit, now_s):
                 self._new_units.append(unit)
+                if self._streams is not None:
+                    self._streams.on_unit(unit.time_usec, now_s)
             elif self._command.msg is not None and self._command.unit_usec == unit.time_usec:
                 self.sim.send(self._command.msg)  # the answer was lost: send it again
+
+    def _read_ground(self) -> None:
+        """Handle what the ground-station links hold (at most ``_POLL_LIMIT`` datagrams each)."""
         if self.ground is not None:
             for link in self.gcs_links:
                 for rec in link.poll(_POLL_LIMIT):
@@ -350,27 +369,34 @@ class FlightLoop:
     def wake(self) -> None:
         """One iteration: read the links, then run what is due at the clock's now."""
         now = self.clock()
-        self._read_links(now)
         if self._realtime is None:
-            self._wake_lockstep()
+            self._wake_lockstep(now)
             return
         schedule = self._realtime
         if schedule.due(now):
             if self.options.duration_s is not None and now - schedule.t0_s >= self.options.duration_s:
                 self.done = True
                 return
+            self._read_sim(now)  # the freshest unit; ground-station input waits until after the command
             self._new_units.clear()
-            self._check_stale(now)
+            receive_s = self.clock() - now
+            stale_why = self.stale.check(now, self.sim.peer_gone)
             state_age_s = now - self.stale.latest_arrival_s if self.latest is not None else 0.0
-            rec = self._cycle(schedule.next_release_s, state_age_s, now)
-            self._finish_cycle(rec)
-            self._chores(self.clock())
+            release_s = schedule.next_release_s
+            rec = self._cycle(release_s, state_age_s, now, receive_s)
+            self._after_command(rec, stale_why, release_s + self.period_s - _CHORE_GUARD_S)
             self.monitor.record_slip(schedule.after_cycle(self.clock()))
-        elif schedule.next_release_s - now > _CHORE_GUARD_S:  # housekeeping waits until after the command
-            self._new_units.clear()
-            self._chores(now)
+            return
+        self._read_sim(now)
+        self._new_units.clear()
+        if schedule.next_release_s - now > _CHORE_GUARD_S:  # the rest waits until after the command
+            limit_s = schedule.next_release_s - _CHORE_GUARD_S
+            self._shed_or_run("ground_input", limit_s, self._read_ground)
+            self._chores(self.clock(), limit_s)
 
-    def _wake_lockstep(self) -> None:
+    def _wake_lockstep(self, now_s: float) -> None:
+        self._read_sim(now_s)
+        receive_s = self.clock() - now_s
         units, self._new_units = self._new_units, []
         if units:
             unit = units[-1]
@@ -379,8 +405,29 @@ class FlightLoop:
                     self.done = True
                     return
                 # Released by the unit's arrival; its age is zero in simulated time.
-                self._finish_cycle(self._cycle(self.stale.latest_arrival_s, 0.0, self.clock()))
-        self._chores(self.clock())
+                rec = self._cycle(self.stale.latest_arrival_s, 0.0, self.clock(), receive_s)
+                self._after_command(rec, None, math.inf)  # nothing is shed: simulated time waits
+                return
+        self._read_ground()
+        self._chores(self.clock(), math.inf)
+
+    def _after_command(self, rec: CycleRecord | None, stale_why: str | None, limit_s: float) -> None:
+        """Everything a cycle does once its command is out, each task shed if it would end past ``limit_s``."""
+        start_s = self.clock()
+        if stale_why is not None:
+            self._stale_event(stale_why)
+        self._finish_cycle(rec, limit_s)
+        self._shed_or_run("ground_input", limit_s, self._read_ground)
+        self._chores(self.clock(), limit_s)
+        if rec is not None:
+            self.monitor.record_after_command(self.clock() - start_s)
+
+    def _shed_or_run(self, task: str, limit_s: float, work: Callable[[], object]) -> None:
+        """Run ``work`` unless its learned cost would take it past ``limit_s`` (then it is shed and counted)."""
+        start_s = self.clock()
+        if self.shedder.admit(task, start_s, limit_s):
+            work()
+            self.shedder.ran(task, self.clock() - start_s)
 
     def run(self, should_stop: Callable[[], bool]) -> dict[str, Any]:
         """Fly until ``should_stop()`` or the configured duration; returns the report."""
@@ -394,17 +441,21 @@ class FlightLoop:
     def _check_stale(self, now_s: float) -> None:
         why = self.stale.check(now_s, self.sim.peer_gone)
         if why is not None:
-            self.event(M.MAV_SEVERITY_WARNING, f"state stale: {why}; coasting on the last plan")
+            self._stale_event(why)
 
-    def _cycle(self, release_s: float, state_age_s: float, start_s: float) -> CycleRecord | None:
+    def _stale_event(self, why: str) -> None:
+        self.event(M.MAV_SEVERITY_WARNING, f"state stale: {why}; coasting on the last plan")
+
+    def _cycle(self, release_s: float, state_age_s: float, start_s: float, receive_s: float) -> CycleRecord | None:
         """One control cycle, with the garbage collector paused (it runs between cycles instead)."""
         gc.disable()
         try:
-            return self._cycle_body(release_s, state_age_s, start_s)
+            return self._cycle_body(release_s, state_age_s, start_s, receive_s)
         finally:
             gc.enable()
 
-    def _cycle_body(self, release_s: float, state_age_s: float, start_s: float) -> CycleRecord | None:
+    def _cycle_body(self, release_s: float, state_age_s: float, start_s: float,
+                    receive_s: float) -> CycleRecord | None:
         """State to command, nothing else before the send; returns the cycle's record (None: nothing to fly)."""
         if self._pending_config is not None:
             self._reconfigure()
@@ -421,6 +472,7 @@ class FlightLoop:
                 state = self.delay.predict(state, unit.time_usec, loop_delay)
             time_left = self.config.deadline_s - (self.clock() - release_s) - _SEND_MARGIN_S
             result = self.controller.step(state, time_limit_s=max(time_left, 0.0))
+        encode_s = self.clock()
         command = encode_actuator(self.sim.mav, unit.time_usec, result.u_n, self.model.thrust_limit_n,
                                   lockstep=self.options.lockstep)
         self.sim.send(command)
@@ -444,7 +496,7 @@ class FlightLoop:
             estimator_s=result.estimator_s, ots_s=result.ots_s, mpc_s=result.mpc_s,
             compute_s=result.total_s, response_s=sent_s - release_s, iterations=result.iterations,
             solver_status=result.status, source=result.source.value, fallback=result.fallback,
-            loop_delay_s=loop_delay)
+            loop_delay_s=loop_delay, receive_s=receive_s, send_s=sent_s - encode_s)
 
     def _reconfigure(self) -> None:
         new, self._pending_config = self._pending_config, None
@@ -454,7 +506,7 @@ class FlightLoop:
         self.config = new
         self.monitor.deadline_s = new.deadline_s
 
-    def _finish_cycle(self, rec: CycleRecord | None) -> None:
+    def _finish_cycle(self, rec: CycleRecord | None, limit_s: float) -> None:
         unit, result = self.latest, self._last_result
         if rec is None or unit is None or result is None:
             return
@@ -463,18 +515,20 @@ class FlightLoop:
                        f"{self.monitor.deadline_s * 1e3:.0f} ms", key="deadline")
         self._load_fraction = rec.compute_s / self.period_s
         mode, stale = self.mode.value, self.stale.stale
-        if self.telemetry is not None:
-            tel = self.telemetry
-            tel.publish("state", payloads.state_payload(unit, result, mode, stale))
-            tel.publish("d_hat", payloads.d_hat_payload(unit, result))
-            now = self.clock()
-            if self.options.publish_plan and now - self._plan_published_s >= _PLAN_INTERVAL_S:
-                self._plan_published_s = now
-                tel.publish("plan", payloads.plan_payload(unit, result, self.period_s))
-            tel.publish("cycle", payloads.cycle_payload(unit, rec, result))
-        if self.flight_log is not None:
-            self.flight_log.write(payloads.log_row(unit, rec, result, self.controller.reference_m,
-                                                   self.monitor.deadline_s, mode, stale))
+        tel, flight_log = self.telemetry, self.flight_log
+        if tel is not None:
+            def publish() -> None:
+                tel.publish("state", payloads.state_payload(unit, result, mode, stale))
+                tel.publish("d_hat", payloads.d_hat_payload(unit, result))
+                now = self.clock()
+                if self.options.publish_plan and now - self._plan_published_s >= _PLAN_INTERVAL_S:
+                    self._plan_published_s = now
+                    tel.publish("plan", payloads.plan_payload(unit, result, self.period_s))
+                tel.publish("cycle", payloads.cycle_payload(unit, rec, result))
+            self._shed_or_run("telemetry", limit_s, publish)
+        if flight_log is not None:
+            self._shed_or_run("flight_log", limit_s, lambda: flight_log.write(payloads.log_row(
+                unit, rec, result, self.controller.reference_m, self.monitor.deadline_s, mode, stale)))
 
     def _publish_target(self) -> None:
         if self.telemetry is not None:
@@ -482,8 +536,11 @@ class FlightLoop:
                 self.controller.reference_m, self.controller.target, self.controller.gamma, self.mode.value))
 
     # ---- housekeeping -------------------------------------------------------------------
-    def _chores(self, now_s: float) -> None:
-        """Heartbeat to the simulator, the command repeat, streams, timeouts and reports; after the command."""
+    def _chores(self, now_s: float, limit_s: float) -> None:
+        """Heartbeat to the simulator, the command repeat, streams, timeouts and reports; after the command.
+
+        The streams and the timing report are shed when they would end past ``limit_s``.
+        """
         if now_s >= self._next_sim_heartbeat_s:
             self._next_sim_heartbeat_s = now_s + 1.0
             self.sim.send(self.sim.mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0,
@@ -491,12 +548,19 @@ class FlightLoop:
         repeat = self._command.due(now_s)
         if repeat is not None:
             self.sim.send(repeat)  # once more: a lost command then acts 5 ms late, not a period
-        if self.ground is not None:
-            self.ground.tick(now_s)
+        ground = self.ground
+        if ground is not None:
+            stream_s = now_s if self._streams is None else self._streams.on_wall(now_s)
+            if any(stream_s >= s.next_s for s in ground.streams.values()):
+                self._shed_or_run("ground_streams", limit_s, lambda: ground.tick(stream_s))
         self._check_stale(now_s)
         self.modes.tick(now_s)
         if self.telemetry is not None and now_s >= self._next_report_s:
             self._next_report_s = now_s + 1.0
+            self._shed_or_run("timing_report", limit_s, self._publish_report)
+
+    def _publish_report(self) -> None:
+        if self.telemetry is not None:
             self.telemetry.publish("timing", self.report())
             if self._has_reference:
                 self._publish_target()  # also on every change; once a second for late joiners
@@ -505,7 +569,7 @@ class FlightLoop:
         """When the next housekeeping item is due on the loop's clock."""
         due = [self._next_sim_heartbeat_s, self._command.repeat_s, self.stale.next_check_s(),
                self.modes.next_timeout_s()]
-        if self.ground is not None:
+        if self.ground is not None and self._streams is None:  # lockstep: streams are ticked at every wake
             due.extend(s.next_s for s in self.ground.streams.values())
         if self.telemetry is not None:
             due.append(self._next_report_s)
@@ -527,6 +591,7 @@ class FlightLoop:
                                 "ground": dict(self.ground.ignored) if self.ground is not None else {}},
             "setpoint_refusals": self.ground.setpoint_refusals if self.ground is not None else 0,
             "targets_accepted": self.targets_accepted,
+            "shed": dict(self.shedder.shed),
         }
         if self.options.lockstep:
             sim_s = self.sim_elapsed_s()

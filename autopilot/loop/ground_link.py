@@ -1,7 +1,8 @@
 """The ground-station side of the autopilot: what QGroundControl, MAVProxy, MAVSDK and `gcs` see.
 
-Streams (to every ground-station endpoint; rates in wall-clock time, changeable with
-MAV_CMD_SET_MESSAGE_INTERVAL): HEARTBEAT, SYS_STATUS (``load`` = loop compute / period),
+Streams (to every ground-station endpoint; changeable with MAV_CMD_SET_MESSAGE_INTERVAL; rates
+and ``time_boot_ms`` on the stream clock :meth:`GroundLink.tick` is given: the loop's clock in
+real time, simulated time in lockstep, as PX4 lockstep does): HEARTBEAT, SYS_STATUS (``load`` = loop compute / period),
 EXTENDED_SYS_STATE at 1 Hz; ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT (from the
 home point), POSITION_TARGET_LOCAL_NED, DEBUG_VECT ``LOAD`` (theta, theta_dot) at 10 Hz;
 NAMED_VALUE_FLOAT controller health (``SOLVE_MS``, ``MISSES``, ``FALLBACKS``, ``GAMMA``,
@@ -12,6 +13,9 @@ COMMAND_INT (a truthful COMMAND_ACK for each, DENIED for bad parameters, UNSUPPO
 commands this autopilot lacks), PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET (see
 :mod:`autopilot.wire.param_table`). Messages addressed to another system or component are ignored
 and counted.
+
+A message for every link is packed once and framed per link (:func:`autopilot.links.transport.broadcast`):
+each link keeps its own MAVLink sequence, so sharing one link's bytes is not an option.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from typing import Protocol
 
 import numpy as np
 
-from autopilot.links.transport import Address, MavlinkLink, Received
+from autopilot.links.transport import Address, MavlinkLink, Received, broadcast
 from autopilot.wire import frames, modes, param_table, statustext
 from autopilot.wire.mavlink import mavlink2
 from autopilot.wire.modes import FlightMode
@@ -228,8 +232,7 @@ class GroundLink:
 
     # ---- outgoing -------------------------------------------------------------------
     def broadcast(self, msg: mavlink2.MAVLink_message) -> None:
-        for link in self.links:
-            link.send(msg)
+        broadcast(self.links, msg)
 
     def statustext(self, severity: int, text: str) -> None:
         """Broadcast ``text``, in MAVLink 2 chunks when it is longer than 50 bytes."""
@@ -256,7 +259,7 @@ class GroundLink:
                                          M.MAV_STATE_ACTIVE)
 
     def tick(self, now_s: float) -> None:
-        """Send whatever stream is due at wall time ``now_s``."""
+        """Send whatever stream is due at ``now_s`` on the stream clock (which also stamps the messages)."""
         for mid, stream in self.streams.items():
             due = stream.next_s
             if now_s < due:

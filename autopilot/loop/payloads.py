@@ -2,13 +2,17 @@
 
 Zenoh topics (``tethered/<id>/<topic>``, JSON with units in the field names) and the flight
 log's rows are built here, so the process, the tests and an in-process closed loop all
-publish the same thing. Arrays stay numpy arrays; the encoder (:func:`autopilot.wire.zenoh_keys.to_json`,
-the flight log's writer) turns them into lists and non-finite values into null.
+publish the same thing. They are built JSON-ready (arrays as lists, ``tolist`` once per
+array, scalars as Python floats), so the encoder (:func:`autopilot.wire.zenoh_keys.to_json`,
+the flight log's writer) needs one pass and no per-field recursion; it still turns a
+non-finite value into null.
 """
 
 from __future__ import annotations
 
 from typing import Any
+
+import numpy as np
 
 from autopilot.core.controller import StepResult
 from autopilot.loop.deadline import CycleRecord
@@ -21,17 +25,17 @@ def state_payload(unit: StateUnit, result: StepResult, mode: str, stale: bool) -
     s = unit.state
     return {"time_s": unit.time_s, "x_m": float(s[0]), "y_m": float(s[1]), "psi_rad": float(s[2]),
             "theta_rad": float(s[3]), "vx_m_s": float(s[4]), "vy_m_s": float(s[5]),
-            "psi_dot_rad_s": float(s[6]), "theta_dot_rad_s": float(s[7]), "u_n": result.u_n, "mode": mode,
+            "psi_dot_rad_s": float(s[6]), "theta_dot_rad_s": float(s[7]), "u_n": result.u_n.tolist(), "mode": mode,
             "stale": stale}
 
 
 def d_hat_payload(unit: StateUnit, result: StepResult) -> dict[str, Any]:
-    return {"time_s": unit.time_s, "d_hat": result.d_hat}
+    return {"time_s": unit.time_s, "d_hat": result.d_hat.tolist()}
 
 
 def plan_payload(unit: StateUnit, result: StepResult, period_s: float) -> dict[str, Any]:
-    return {"time_s": unit.time_s, "dt_s": period_s, "x_plan": result.x_plan, "u_plan_n": result.u_plan,
-            "cost": result.cost}
+    return {"time_s": unit.time_s, "dt_s": period_s, "x_plan": result.x_plan.tolist(),
+            "u_plan_n": result.u_plan.tolist(), "cost": float(result.cost)}
 
 
 def cycle_payload(unit: StateUnit, rec: CycleRecord, result: StepResult) -> dict[str, Any]:
@@ -40,23 +44,25 @@ def cycle_payload(unit: StateUnit, rec: CycleRecord, result: StepResult) -> dict
             "estimator_ms": rec.estimator_s * 1e3, "ots_ms": rec.ots_s * 1e3, "mpc_ms": rec.mpc_s * 1e3,
             "compute_ms": rec.compute_s * 1e3, "response_ms": rec.response_s * 1e3, "iterations": rec.iterations,
             "status": rec.solver_status, "source": rec.source, "fallback": rec.fallback,
-            "terminal_active": result.terminal_active, "gamma": result.gamma, "target_status": result.target_status}
+            "terminal_active": bool(result.terminal_active), "gamma": float(result.gamma),
+            "target_status": result.target_status}
 
 
-def target_payload(reference_m: tuple[float, float], target: tuple[Any, Any], gamma: float,
+def target_payload(reference_m: tuple[float, float], target: tuple[np.ndarray, np.ndarray], gamma: float,
                    mode: str) -> dict[str, Any]:
     x_ref, u_ref = target
-    return {"reference_x_m": reference_m[0], "reference_y_m": reference_m[1], "x_ref": x_ref, "u_ref_n": u_ref,
-            "gamma": gamma, "mode": mode}
+    return {"reference_x_m": reference_m[0], "reference_y_m": reference_m[1], "x_ref": x_ref.tolist(),
+            "u_ref_n": u_ref.tolist(), "gamma": float(gamma), "mode": mode}
 
 
 def log_row(unit: StateUnit, rec: CycleRecord, result: StepResult, reference_m: tuple[float, float],
             deadline_s: float, mode: str, stale: bool) -> dict[str, Any]:
     """One flight-log row (:mod:`autopilot.links.flight_log`)."""
     return {
-        "time_s": unit.time_s, "state": unit.state, "reference_m": reference_m,
-        "x_ref": result.x_ref, "u_ref_n": result.u_ref, "d_hat": result.d_hat, "u_n": result.u_n,
-        "cost": result.cost, "gamma": result.gamma, "terminal_active": result.terminal_active,
+        "time_s": unit.time_s, "state": unit.state.tolist(), "reference_m": list(reference_m),
+        "x_ref": result.x_ref.tolist(), "u_ref_n": result.u_ref.tolist(), "d_hat": result.d_hat.tolist(),
+        "u_n": result.u_n.tolist(), "cost": float(result.cost), "gamma": float(result.gamma),
+        "terminal_active": bool(result.terminal_active),
         "estimator_ms": rec.estimator_s * 1e3, "ots_ms": rec.ots_s * 1e3, "mpc_ms": rec.mpc_s * 1e3,
         "compute_ms": rec.compute_s * 1e3, "response_ms": rec.response_s * 1e3,
         "loop_delay_ms": rec.loop_delay_s * 1e3, "deadline_ms": deadline_s * 1e3,

@@ -11,7 +11,9 @@ __all__ = ["render_report", "print_report"]
 
 _ROWS = (("compute", "compute (estimator + OTS + MPC)"), ("estimator", "  estimator"), ("ots", "  OTS"),
          ("mpc", "  MPC"), ("response", "response (release to command)"), ("release_jitter", "release jitter"),
-         ("state_age", "state age"), ("loop_delay", "loop delay compensated"))
+         ("state_age", "state age"), ("loop_delay", "loop delay compensated"),
+         ("receive", "receive (simulator link, before the cycle)"), ("send", "send (encode the command)"),
+         ("after_command", "after-command work"))
 _BAR_WIDTH = 40
 
 
@@ -36,6 +38,8 @@ def render_report(rep: dict[str, Any]) -> Group:
     if "stale_episodes" in rep:  # the autopilot's own counts (a bare TimingMonitor report has none)
         summary.append(("simulator link", f"stale {rep['stale_episodes']}x, restarts {rep.get('sim_restarts', 0)}, "
                                           f"loop delay over the compensation {rep.get('delay_capped_cycles', 0)}x"))
+    if "shed" in rep:
+        summary.append(("after-command work shed", ", ".join(f"{k} {v}" for k, v in rep["shed"].items()) or "none"))
     if rep.get("realtime_factor") is not None:
         summary.append(("real-time factor", f"{rep['realtime_factor']:.1f}x ({rep['sim_s']:.1f} s simulated)"))
     for label, value in summary:

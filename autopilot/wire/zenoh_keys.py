@@ -67,6 +67,20 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def _encode_numpy(value: Any) -> Any:
+    """``json``'s hook for what it cannot encode itself: numpy arrays and scalars."""
+    if isinstance(value, (np.ndarray, np.generic)):
+        return _clean(value)
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
 def to_json(payload: Mapping[str, Any]) -> str:
-    """Strict JSON (no NaN) of a payload that may hold numpy arrays."""
-    return json.dumps(_clean(payload), allow_nan=False, separators=(",", ":"))
+    """Strict JSON (no NaN: non-finite numbers become null) of a payload that may hold numpy arrays.
+
+    A payload already JSON-ready (finite floats, lists: what :mod:`autopilot.loop.payloads`
+    builds) is encoded in one pass; only one holding a non-finite float is walked and cleaned.
+    """
+    try:
+        return json.dumps(payload, allow_nan=False, separators=(",", ":"), default=_encode_numpy)
+    except ValueError:  # a non-finite float somewhere
+        return json.dumps(_clean(payload), allow_nan=False, separators=(",", ":"))
