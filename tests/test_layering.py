@@ -45,7 +45,7 @@ EDGE = CONTRACT + ("autopilot.wire", "autopilot.links", "autopilot.ui")
 RULES: dict[str, Rule] = {
     "contract": Rule(CONTRACT, None, IO_MODULES),
     "core": Rule(CONTRACT + ("autopilot.core",), SOLVERS, IO_MODULES),
-    "wire": Rule(CONTRACT + ("autopilot.wire",), ("numpy", "pymavlink"),
+    "wire": Rule(CONTRACT + ("autopilot.wire",), ("numpy", "orjson", "pymavlink"),  # orjson: pure JSON encoding
                  tuple(m for m in IO_MODULES if m != "pymavlink")),
     "links": Rule(CONTRACT + ("autopilot.wire", "autopilot.links"), None),
     "ui": Rule(EDGE, None),

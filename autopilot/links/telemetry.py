@@ -21,7 +21,7 @@ from typing import Any
 import zenoh
 
 from autopilot.errors import TetheredError
-from autopilot.wire.zenoh_keys import key, to_json
+from autopilot.wire.zenoh_keys import key, to_json_bytes
 
 __all__ = ["Telemetry", "TelemetryError", "make_config"]
 
@@ -74,7 +74,7 @@ class Telemetry:
             pub = self._publishers.get(topic)
             if pub is None:
                 pub = self._publishers[topic] = self.session.declare_publisher(key(self.system_id, topic))
-            pub.put(to_json(payload))
+            pub.put(to_json_bytes(payload))
         except Exception:  # noqa: BLE001 - any Zenoh or encoding fault is counted, not raised
             self.errors += 1
 

@@ -211,6 +211,7 @@ class FlightLoop:
         self.sim_restarts = 0
         self.delay_capped_cycles = 0  # real time: cycles whose loop delay exceeded what is compensated
         self.sim_time_start_usec: int | None = None
+        self._units_wall_s = (math.nan, math.nan)  # loop-clock arrival of the first (since a restart) and latest unit
         self.wall_start_s = self.boot_s
         self.done = False
 
@@ -309,10 +310,13 @@ class FlightLoop:
         if self.latest is not None and unit.time_usec < self.latest.time_usec:
             self.sim_restarts += 1
             self.sim_time_start_usec = unit.time_usec
+            self._units_wall_s = (now_s, now_s)
             self.controller.forget_last_state()  # the estimator must not bridge two simulator runs
             self.event(M.MAV_SEVERITY_WARNING, "simulator restarted (its clock went back)")
         if self.sim_time_start_usec is None:
             self.sim_time_start_usec = unit.time_usec
+            self._units_wall_s = (now_s, now_s)
+        self._units_wall_s = (self._units_wall_s[0], now_s)
         self.latest = unit
         self.state_units += 1
         self.delay.observe_unit(unit.actuation_latency_s)
@@ -593,10 +597,11 @@ class FlightLoop:
             "targets_accepted": self.targets_accepted,
             "shed": dict(self.shedder.shed),
         }
-        if self.options.lockstep:
+        if self.options.lockstep:  # simulated over wall time between the first and the latest unit
             sim_s = self.sim_elapsed_s()
+            units_wall_s = self._units_wall_s[1] - self._units_wall_s[0]
             extra["sim_s"] = sim_s
-            extra["realtime_factor"] = sim_s / extra["wall_s"] if extra["wall_s"] > 0 else None
+            extra["realtime_factor"] = sim_s / units_wall_s if units_wall_s > 0 else None
         return self.monitor.report(**extra)
 
     def sim_elapsed_s(self) -> float:
