@@ -331,3 +331,103 @@ def test_offboard_over_an_in_memory_ground_link_times_out_to_hold() -> None:
     beats = [r.msg for r in station.poll() if r.msg.get_type() == "HEARTBEAT"]
     assert beats and beats[-1].custom_mode == custom_mode(FlightMode.HOLD)
     assert loop.report()["cycles"] >= 15
+
+
+# ---- command first: after-command work, shed when it would push the next release late ---------
+
+class SlowPublisher:
+    """Telemetry whose per-cycle topics "take" ``cost_s`` of the virtual clock each from ``slow_from_s``."""
+
+    CYCLE_TOPICS = ("state", "d_hat", "plan", "cycle")
+
+    def __init__(self, clock: VirtualClock, cost_s: float, slow_from_s: float) -> None:
+        self.clock, self.cost_s, self.slow_from_s, self.slow_until_s = clock, cost_s, slow_from_s, math.inf
+        self.topics: list[tuple[float, str]] = []
+
+    def publish(self, topic: str, payload: object) -> None:
+        del payload
+        now = self.clock.now_s
+        self.topics.append((now, topic))
+        if topic in self.CYCLE_TOPICS and self.slow_from_s <= now < self.slow_until_s:
+            self.clock.advance_to(now + self.cost_s)
+
+
+def test_slow_telemetry_is_shed_and_counted_and_never_delays_a_command() -> None:
+    clock = VirtualClock()
+    ours, theirs = memory_pair()
+    tel = SlowPublisher(clock, 0.03, slow_from_s=1.0)  # four topics a cycle: 120 ms, more than a period
+    link = MavlinkLink(ours, 1, 1)
+    sent: dict[int, float] = {}  # unit stamp -> when its command was first sent
+    plain = link.send
+
+    def send(msg: M.MAVLink_message) -> None:
+        if msg.get_type() == "HIL_ACTUATOR_CONTROLS":
+            sent.setdefault(msg.time_usec, clock.now_s)
+        plain(msg)
+    link.send = send  # type: ignore[method-assign]
+    loop = FlightLoop(FlightOptions(), P, C, sim_link=link, clock=clock, wait=lambda _s: None,
+                      log=lambda _line: None, telemetry=tel)
+    sim = ScriptedSim(theirs)
+    loop.start()
+    _fly_scripted(clock, loop, sim, 4.05)
+    rep = loop.report()
+    # The first slow run (at 1.0 s) cannot be foreseen: it ends after the next release, a slip.
+    # From then telemetry is shed (counted) rather than run into the next release, until its
+    # estimate has decayed enough for a retry (after 1.5 s at a 5 s half-life): one slip more.
+    assert rep["slips"] == 2 and rep["periods_lost"] == 2 and rep["shed"]["telemetry"] >= 25
+    others = {k: v for k, v in rep["shed"].items() if k != "telemetry"}  # what the two slow runs left no time for
+    assert sum(others.values()) <= 2 * rep["slips"], others
+    off = [t for t in sent.values() if abs(t * 10.0 - round(t * 10.0)) > 1e-6]
+    assert off == [], off  # every command left at its release
+    assert rep["cycles"] == len(sent) == 39 and rep["response"]["max"] == 0.0 and rep["overruns"] == 0
+    tel.slow_until_s = clock.now_s  # telemetry recovers: it is tried again within 1.5 s, then runs every cycle
+    _fly_scripted(clock, loop, sim, 7.05)
+    late = [t for t, topic in tel.topics if topic == "state" and t > 6.0]
+    assert len(late) == 10 and loop.report()["slips"] == 2
+
+
+def test_ground_station_input_is_read_after_the_command() -> None:
+    """A ground-station link that holds input at a release is read only once the command is out."""
+    clock = VirtualClock()
+    g_ours, g_theirs = memory_pair(("memory", 10), ("memory", 11))
+    gcs = MavlinkLink(g_ours, 1, 1)
+    station = MavlinkLink(g_theirs, 255, 190)
+    plain = gcs.poll
+    polls: list[float] = []
+
+    def slow_poll(limit: int | None = None) -> list:  # decoding this link "takes" 4 ms
+        got = plain(limit)
+        if got:
+            polls.append(clock.now_s)
+            clock.advance_to(clock.now_s + 0.004)
+        return got
+    gcs.poll = slow_poll  # type: ignore[method-assign]
+    loop, sim, _ = _loop(clock, gcs=[gcs])
+    loop.start()
+    for k in range(10):  # a parameter read pending at every release
+        _fly_scripted(clock, loop, sim, 0.1 * k - 1e-4 if k else 0.0)
+        station.send(station.mav.param_request_read_encode(1, 1, b"MPC_HORIZON", -1))
+        _fly_scripted(clock, loop, sim, 0.1 * k + 0.05)
+    rep = loop.report()
+    assert rep["cycles"] == 10 and rep["response"]["max"] == 0.0  # the command left at its release
+    assert len(polls) == 10 and rep["after_command"]["p50"] == pytest.approx(4.0)  # ms: the input, after
+    assert len([r for r in station.poll() if r.msg.get_type() == "PARAM_VALUE"]) == 10
+
+
+def test_lockstep_streams_follow_simulated_time() -> None:
+    loop, runner, clock, endpoints = _closed_loop(lockstep=True)
+    g_ours, g_theirs = memory_pair(("memory", 10), ("memory", 11))
+    loop = FlightLoop(FlightOptions(lockstep=True), P, C, sim_link=loop.sim, gcs_links=[MavlinkLink(g_ours, 1, 1)],
+                      clock=clock, wait=lambda _s: None, log=lambda _line: None)
+    station = MavlinkLink(g_theirs, 255, 190)
+    runner.start()
+    loop.start()
+    run_virtual(clock, [runner, loop], [*endpoints, g_ours, g_theirs], until=lambda: runner.sim.time_s >= 10.0,
+                max_s=60.0)
+    assert clock.now_s == 0.0  # the whole lockstep flight passed at one instant of the loop's clock
+    got = [r.msg for r in station.poll()]
+    attitude = [m.time_boot_ms for m in got if m.get_type() == "ATTITUDE"]
+    beats = [m for m in got if m.get_type() == "HEARTBEAT"]
+    assert 99 <= len(attitude) <= 101 and 10 <= len(beats) <= 11  # 10 Hz and 1 Hz of the 10 simulated seconds
+    steps_ms = np.diff(attitude)[1:]  # (the first waits for the first state)
+    assert np.median(steps_ms) == 100 and np.abs(steps_ms - 100).max() <= 1  # stamped in simulated ms

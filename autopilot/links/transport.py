@@ -45,7 +45,7 @@ from typing import Protocol
 
 from autopilot.errors import TetheredError
 from autopilot.wire.datagram import split_datagram
-from autopilot.wire.mavlink import frame, mavlink2, new_mav
+from autopilot.wire.mavlink import frame, mavlink2, new_mav, payload_of
 from autopilot.wire.signing import Signing
 
 __all__ = ["Endpoint", "EndpointError", "MavlinkLink", "Received", "broadcast", "open_endpoint", "parse_endpoint"]
@@ -412,10 +412,14 @@ class MavlinkLink:
                 out.append(Received(msg, addr))
         return out
 
-    def _pack(self, msg: mavlink2.MAVLink_message) -> bytes:
+    def _pack(self, msg: mavlink2.MAVLink_message, payload: bytes | None = None) -> bytes:
+        """This link's frame of ``msg`` (its sequence, and with signing its signature); ``payload`` if packed."""
         if self.signing is not None:
             self.signing.before_pack(self.mav)
-        data = msg.pack(self.mav)  # signed when signing is attached to self.mav
+            data = msg.pack(self.mav)  # signed: the signature covers this link's sequence and id
+        else:
+            data = frame(msg, payload_of(msg) if payload is None else payload, self.mav.seq, self.mav.srcSystem,
+                         self.mav.srcComponent)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.sent += 1
         if self.recorder is not None:
@@ -427,21 +431,12 @@ class MavlinkLink:
         self.endpoint.send(self._pack(msg))
 
     def send_packed(self, msg: mavlink2.MAVLink_message, payload: bytes) -> None:
-        """Send ``msg`` whose fields another link already packed into ``payload``, in this link's frame.
+        """Send ``msg`` whose fields were already packed into ``payload`` (:func:`broadcast`), in this link's frame.
 
-        The frame carries this link's own sequence number (MAVLink counts per link, so sharing
-        another link's bytes would show gaps to this link's peers) and, with signing, its own
-        signature (packed afresh: the signature covers the sequence and the link id).
+        The frame carries this link's own sequence number: MAVLink counts per link, so sharing
+        another link's bytes would show gaps to this link's peers.
         """
-        if self.signing is not None:
-            self.send(msg)
-            return
-        data = frame(msg, payload, self.mav.seq, self.mav.srcSystem, self.mav.srcComponent)
-        self.mav.seq = (self.mav.seq + 1) % 256
-        self.sent += 1
-        if self.recorder is not None:
-            self.recorder(data)
-        self.endpoint.send(data)
+        self.endpoint.send(self._pack(msg, payload))
 
     def send_to(self, msg: mavlink2.MAVLink_message, addr: Address) -> None:
         """Pack ``msg`` and send it to one peer (``udpin`` only; others send to their peer)."""
@@ -466,9 +461,6 @@ class MavlinkLink:
 
 def broadcast(links: Sequence[MavlinkLink], msg: mavlink2.MAVLink_message) -> None:
     """Send ``msg`` on every link, its fields packed once: each link frames the payload with its own sequence."""
-    if not links:
-        return
-    links[0].send(msg)
-    payload = msg.get_payload()
-    for link in links[1:]:
+    payload = payload_of(msg)
+    for link in links:
         link.send_packed(msg, payload)

@@ -431,7 +431,7 @@ class FlightLoop:
         start_s = self.clock()
         if self.shedder.admit(task, start_s, limit_s):
             work()
-            self.shedder.ran(task, self.clock() - start_s)
+            self.shedder.ran(task, start_s, self.clock())
 
     def run(self, should_stop: Callable[[], bool]) -> dict[str, Any]:
         """Fly until ``should_stop()`` or the configured duration; returns the report."""
@@ -555,7 +555,7 @@ class FlightLoop:
         ground = self.ground
         if ground is not None:
             stream_s = now_s if self._streams is None else self._streams.on_wall(now_s)
-            if any(stream_s >= s.next_s for s in ground.streams.values()):
+            if ground.due(stream_s):
                 self._shed_or_run("ground_streams", limit_s, lambda: ground.tick(stream_s))
         self._check_stale(now_s)
         self.modes.tick(now_s)

@@ -43,6 +43,8 @@ _BASE_MODE = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_SAFETY_ARMED 
 _POSITION_ONLY_MASK = 0b0000_1101_1111_1000  # what POSITION_TARGET_LOCAL_NED reports: position used
 _SENSORS = M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_GPS
 
+_DUE_TOLERANCE_S = 1e-6  # a stream is due this close before its time (sums of simulated microseconds round)
+
 # Default stream intervals (s), by message id.
 _DEFAULT_INTERVALS_S = {
     M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -258,11 +260,15 @@ class GroundLink:
         return link.mav.heartbeat_encode(_TYPE, _AUTOPILOT, _BASE_MODE, modes.custom_mode(self.vehicle.mode),
                                          M.MAV_STATE_ACTIVE)
 
+    def due(self, now_s: float) -> bool:
+        """True if a stream is due at ``now_s`` on the stream clock."""
+        return any(now_s >= stream.next_s - _DUE_TOLERANCE_S for stream in self.streams.values())
+
     def tick(self, now_s: float) -> None:
         """Send whatever stream is due at ``now_s`` on the stream clock (which also stamps the messages)."""
         for mid, stream in self.streams.items():
             due = stream.next_s
-            if now_s < due:
+            if now_s < due - _DUE_TOLERANCE_S:
                 continue
             # Keep an absolute schedule; after a long pause restart it rather than burst.
             stream.next_s = due + stream.interval_s if now_s - due < stream.interval_s else now_s + stream.interval_s

@@ -6,16 +6,21 @@ so pymavlink frames everything as MAVLink 2 whichever module is loaded first.
 
 from __future__ import annotations
 
+import functools
+import operator
 import os
 import struct
+from collections.abc import Callable
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-__all__ = ["frame", "mavlink2", "new_mav"]
+__all__ = ["frame", "mavlink2", "new_mav", "payload_of"]
 
 _HEADER = struct.Struct("<BBBBBBBHB")  # magic, length, incompat, compat, seq, system, component, id (24 bits)
 _CRC = struct.Struct("<H")
+_SCRATCH = mavlink2.MAVLink(None)  # packs the messages whose payload is not packed here
 
 
 def new_mav(system_id: int, component_id: int) -> mavlink2.MAVLink:
@@ -36,3 +41,29 @@ def frame(msg: mavlink2.MAVLink_message, payload: bytes, seq: int, system_id: in
                           msg_id & 0xFFFF, msg_id >> 16)
     crc = mavlink2.x25crc(header[1:] + payload + bytes((msg.crc_extra,))).crc
     return header + payload + _CRC.pack(crc)
+
+
+@functools.cache
+def _field_getter(cls: type) -> Callable[[Any], tuple[Any, ...]] | None:
+    """The wire-order field values of a message class with scalar fields only (None: it has arrays)."""
+    if any(cls.array_lengths):
+        return None
+    getter = operator.attrgetter(*cls.ordered_fieldnames)
+    if len(cls.ordered_fieldnames) == 1:
+        return lambda msg: (getter(msg),)
+    return getter
+
+
+def payload_of(msg: mavlink2.MAVLink_message) -> bytes:
+    """The MAVLink 2 payload of ``msg`` (trailing zeros stripped), as ``msg.pack`` would frame it.
+
+    A message of scalar fields (the ground-station streams) is packed straight from its
+    fields, without pymavlink's framing objects; one with arrays or strings goes through
+    ``msg.pack``.
+    """
+    getter = _field_getter(type(msg))
+    if getter is None:
+        msg.pack(_SCRATCH)
+        return bytes(msg.get_payload())
+    payload = msg.unpacker.pack(*getter(msg))
+    return payload[:max(1, len(payload.rstrip(b"\0")))]
