@@ -61,15 +61,16 @@ def test_each_link_keeps_its_own_sequence_and_signs_with_its_own_id() -> None:
              for i, (_, theirs) in enumerate(ends)]
     rng = np.random.default_rng(1)
     for round_ in range(40):
-        for msg in _messages(links[0].mav, rng)[:8]:
-            broadcast(links, msg)
+        msgs = _messages(links[0].mav, rng)[:8]
+        broadcast(links, msgs[:3])  # one datagram per link
+        broadcast(links, msgs[3:] * 40)  # 200 frames: several datagrams
         if round_ % 3 == 0:
             links[1].send(links[1].mav.param_value_encode(b"MPC_HORIZON", 40.0, M.MAV_PARAM_TYPE_REAL32, 9, 3))
     for i, peer in enumerate(peers):
         got = peer.poll()
         seqs = [r.msg.get_seq() for r in got]
         # Every frame arrived and passed its checks (on link 2, the signature with that link's id).
-        assert len(got) == 320 + (14 if i == 1 else 0) and peer.rejected == {}, (i, peer.rejected)
+        assert len(got) == 40 * 203 + (14 if i == 1 else 0) and peer.rejected == {}, (i, peer.rejected)
         assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:], strict=False)), i  # no gap, no repeat
 
 

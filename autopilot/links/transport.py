@@ -430,13 +430,15 @@ class MavlinkLink:
         """Pack ``msg`` with this link's ids and send it to every current peer."""
         self.endpoint.send(self._pack(msg))
 
-    def send_packed(self, msg: mavlink2.MAVLink_message, payload: bytes) -> None:
-        """Send ``msg`` whose fields were already packed into ``payload`` (:func:`broadcast`), in this link's frame.
+    def send_packed(self, packed: Sequence[tuple[mavlink2.MAVLink_message, bytes]]) -> None:
+        """Send messages whose fields were already packed (:func:`broadcast`), in one datagram, in this link's frames.
 
-        The frame carries this link's own sequence number: MAVLink counts per link, so sharing
+        Each frame carries this link's own sequence number: MAVLink counts per link, so sharing
         another link's bytes would show gaps to this link's peers.
         """
-        self.endpoint.send(self._pack(msg, payload))
+        data = b"".join(self._pack(msg, payload) for msg, payload in packed)
+        if data:
+            self.endpoint.send(data)
 
     def send_to(self, msg: mavlink2.MAVLink_message, addr: Address) -> None:
         """Pack ``msg`` and send it to one peer (``udpin`` only; others send to their peer)."""
@@ -459,8 +461,25 @@ class MavlinkLink:
         self.endpoint.close()
 
 
-def broadcast(links: Sequence[MavlinkLink], msg: mavlink2.MAVLink_message) -> None:
-    """Send ``msg`` on every link, its fields packed once: each link frames the payload with its own sequence."""
-    payload = payload_of(msg)
+_DATAGRAM_BYTES = 1200  # frames sent together in one datagram up to this size (a loopback or LAN MTU holds it)
+
+
+def broadcast(links: Sequence[MavlinkLink], msgs: Sequence[mavlink2.MAVLink_message]) -> None:
+    """Send ``msgs`` on every link, each packed once; a link frames them with its own sequence.
+
+    Frames go out several to a datagram, as PX4 sends them (whole frames only, so every
+    MAVLink parser reads them), which saves a system call per message and per link.
+    """
+    batches: list[list[tuple[mavlink2.MAVLink_message, bytes]]] = [[]]
+    size = 0
+    for msg in msgs:
+        payload = payload_of(msg)
+        frame_bytes = len(payload) + 12 + 13  # header and CRC, and a signature if signing
+        if batches[-1] and size + frame_bytes > _DATAGRAM_BYTES:
+            batches.append([])
+            size = 0
+        batches[-1].append((msg, payload))
+        size += frame_bytes
     for link in links:
-        link.send_packed(msg, payload)
+        for batch in batches:
+            link.send_packed(batch)

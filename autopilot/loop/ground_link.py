@@ -15,7 +15,8 @@ commands this autopilot lacks), PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_
 and counted.
 
 A message for every link is packed once and framed per link (:func:`autopilot.links.transport.broadcast`):
-each link keeps its own MAVLink sequence, so sharing one link's bytes is not an option.
+each link keeps its own MAVLink sequence, so sharing one link's bytes is not an option. The
+streams due at one instant leave together, whole frames in one datagram per link, as PX4 sends.
 """
 
 from __future__ import annotations
@@ -233,14 +234,14 @@ class GroundLink:
         link.send_to(self._param_value(index), addr)
 
     # ---- outgoing -------------------------------------------------------------------
-    def broadcast(self, msg: mavlink2.MAVLink_message) -> None:
-        broadcast(self.links, msg)
+    def broadcast(self, msgs: list[mavlink2.MAVLink_message]) -> None:
+        broadcast(self.links, msgs)
 
     def statustext(self, severity: int, text: str) -> None:
         """Broadcast ``text``, in MAVLink 2 chunks when it is longer than 50 bytes."""
         self._text_id = self._text_id % 65535 + 1
-        for chunk, text_id, seq in statustext.split(text, self._text_id):
-            self.broadcast(self.links[0].mav.statustext_encode(severity, chunk, text_id, seq))
+        self.broadcast([self.links[0].mav.statustext_encode(severity, chunk, text_id, seq)
+                        for chunk, text_id, seq in statustext.split(text, self._text_id)])
 
     def _one_shot(self, link: MavlinkLink, msg_id: int) -> mavlink2.MAVLink_message | None:
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
@@ -266,14 +267,15 @@ class GroundLink:
 
     def tick(self, now_s: float) -> None:
         """Send whatever stream is due at ``now_s`` on the stream clock (which also stamps the messages)."""
+        due_msgs: list[mavlink2.MAVLink_message] = []
         for mid, stream in self.streams.items():
             due = stream.next_s
             if now_s < due - _DUE_TOLERANCE_S:
                 continue
             # Keep an absolute schedule; after a long pause restart it rather than burst.
             stream.next_s = due + stream.interval_s if now_s - due < stream.interval_s else now_s + stream.interval_s
-            for msg in self._stream_messages(mid, now_s):
-                self.broadcast(msg)
+            due_msgs.extend(self._stream_messages(mid, now_s))
+        self.broadcast(due_msgs)  # together: one datagram per link
 
     def _stream_messages(self, mid: int, now_s: float) -> list[mavlink2.MAVLink_message]:
         mav = self.links[0].mav
