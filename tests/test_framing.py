@@ -12,7 +12,7 @@ from autopilot.wire import frames
 from autopilot.wire.mavlink import frame, new_mav, payload_of
 from autopilot.wire.mavlink import mavlink2 as M
 from autopilot.wire.signing import Signing
-from autopilot.wire.sim_link import encode_actuator
+from autopilot.wire.sim_link import encode_actuator, encode_state
 from tests.fake_autopilot import FakeVehicle
 
 
@@ -34,6 +34,7 @@ def _messages(mav: M.MAVLink, rng: np.random.Generator) -> list[M.MAVLink_messag
         mav.command_ack_encode(M.MAV_CMD_DO_SET_MODE, M.MAV_RESULT_ACCEPTED, 0, 0, 255, 190),
         mav.param_value_encode(b"MPC_HORIZON", 40.0, M.MAV_PARAM_TYPE_REAL32, 9, 3),
         encode_actuator(mav, 10**6, np.array(f[:2]), 20.0, lockstep=True),  # an array field
+        *encode_state(mav, 2 * 10**6, np.array(f), 0.012),  # the state unit: a quaternion array, a string
     ]
 
 
@@ -61,7 +62,7 @@ def test_each_link_keeps_its_own_sequence_and_signs_with_its_own_id() -> None:
              for i, (_, theirs) in enumerate(ends)]
     rng = np.random.default_rng(1)
     for round_ in range(40):
-        msgs = _messages(links[0].mav, rng)[:8]
+        msgs = _messages(links[0].mav, rng)[:8]  # the streams' kinds
         broadcast(links, msgs[:3])  # one datagram per link
         broadcast(links, msgs[3:] * 40)  # 200 frames: several datagrams
         if round_ % 3 == 0:

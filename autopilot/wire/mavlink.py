@@ -10,7 +10,7 @@ import functools
 import operator
 import os
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -44,22 +44,33 @@ def frame(msg: mavlink2.MAVLink_message, payload: bytes, seq: int, system_id: in
 
 
 @functools.cache
-def _field_getter(cls: type) -> Callable[[Any], tuple[Any, ...]] | None:
-    """The wire-order field values of a message class with scalar fields only (None: it has arrays)."""
-    if any(cls.array_lengths):
+def _field_getter(cls: type) -> Callable[[Any], Sequence[Any]] | None:
+    """The wire-order values of a message class's fields, arrays spread (None: it has a string field)."""
+    types = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
+    arrays = {name for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True) if n}
+    if any(types[name] == "char" for name in arrays):
         return None
-    getter = operator.attrgetter(*cls.ordered_fieldnames)
-    if len(cls.ordered_fieldnames) == 1:
-        return lambda msg: (getter(msg),)
-    return getter
+    names = tuple(cls.ordered_fieldnames)
+    if not arrays:
+        getter = operator.attrgetter(*names)
+        return (lambda msg: (getter(msg),)) if len(names) == 1 else getter
+
+    def values(msg: Any) -> list[Any]:
+        out: list[Any] = []
+        for name in names:
+            if name in arrays:
+                out.extend(getattr(msg, name))
+            else:
+                out.append(getattr(msg, name))
+        return out
+    return values
 
 
 def payload_of(msg: mavlink2.MAVLink_message) -> bytes:
     """The MAVLink 2 payload of ``msg`` (trailing zeros stripped), as ``msg.pack`` would frame it.
 
-    A message of scalar fields (the ground-station streams) is packed straight from its
-    fields, without pymavlink's framing objects; one with arrays or strings goes through
-    ``msg.pack``.
+    Packed straight from the fields, without pymavlink's framing objects; a message with a
+    string field (DEBUG_VECT, STATUSTEXT, PARAM_VALUE) goes through ``msg.pack``.
     """
     getter = _field_getter(type(msg))
     if getter is None:
