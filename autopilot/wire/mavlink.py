@@ -6,7 +6,6 @@ so pymavlink frames everything as MAVLink 2 whichever module is loaded first.
 
 from __future__ import annotations
 
-import functools
 import operator
 import os
 import struct
@@ -43,9 +42,18 @@ def frame(msg: mavlink2.MAVLink_message, payload: bytes, seq: int, system_id: in
     return header + payload + _CRC.pack(crc)
 
 
-@functools.cache
-def _field_getter(cls: type) -> Callable[[Any], Sequence[Any]] | None:
+_Getter = Callable[[Any], Sequence[Any]]
+_GETTERS: dict[type, _Getter | None] = {}
+
+
+def _field_getter(cls: type) -> _Getter | None:
     """The wire-order values of a message class's fields, arrays spread (None: it has a string field)."""
+    if cls not in _GETTERS:
+        _GETTERS[cls] = _make_getter(cls)
+    return _GETTERS[cls]
+
+
+def _make_getter(cls: Any) -> _Getter | None:
     types = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
     arrays = {name for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True) if n}
     if any(types[name] == "char" for name in arrays):
@@ -76,5 +84,5 @@ def payload_of(msg: mavlink2.MAVLink_message) -> bytes:
     if getter is None:
         msg.pack(_SCRATCH)
         return bytes(msg.get_payload())
-    payload = msg.unpacker.pack(*getter(msg))
+    payload: bytes = msg.unpacker.pack(*getter(msg))
     return payload[:max(1, len(payload.rstrip(b"\0")))]

@@ -1,0 +1,143 @@
+"""Render ``docs/benchmarks.md`` from the benchmarks' own JSON in ``docs/data/``.
+
+Usage: ``python benchmarks/render_docs.py [--check]``. Each benchmark writes its figures with
+``--json docs/data/NAME.json`` (the command is in :data:`BENCHMARKS`); this script turns them into
+the one table readers see, so a figure is written down in exactly one place and cannot drift
+from its measurement. ``--check`` exits 1 when ``docs/benchmarks.md`` is not what the data
+renders to (the test suite runs it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "docs" / "data"
+OUT = ROOT / "docs" / "benchmarks.md"
+
+Data = dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Row:
+    figure: str
+    value: Callable[[Data], str]
+    target: str = ""
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    name: str  # docs/data/NAME.json
+    command: str
+    what: str
+    rows: tuple[Row, ...]
+
+
+def _step(scenario: str) -> tuple[Row, ...]:
+    def s(d: Data) -> Data:
+        return d[scenario]  # type: ignore[no-any-return]
+    return (
+        Row(f"{scenario}: ours p50 / p99 / max",
+            lambda d: f"{s(d)['ours']['p50_ms']:.3f} / {s(d)['ours']['p99_ms']:.3f} / {s(d)['ours']['max_ms']:.2f} ms",
+            "p99 <= 0.2 ms" if scenario == "nominal" else "p99 <= 1.0 ms"),
+        Row(f"{scenario}: baseline p99, ratio p99",
+            lambda d: f"{s(d)['baseline']['p99_ms']:.0f} ms, x{s(d)['ratio_p99']:.0f}", ">= 100"),
+        Row(f"{scenario}: fallbacks, max abs(psi - theta), settle (5 cm)",
+            lambda d: f"{sum(s(d)['fallbacks'].values())}, {s(d)['max_abs_psi_minus_theta_rad']:.2f} rad, "
+                      f"{s(d)['settle_s']} s"),
+    )
+
+
+def _p(row: Data | None) -> str:
+    return "-" if row is None else f"{row['p50']:.2f} / {row['p99']:.2f} / {row['max']:.1f} ms"
+
+
+def _both(get: Callable[[Data], str]) -> Callable[[Data], str]:
+    """Ours, and the baseline's when the run flew one."""
+    return lambda d: get(d) + (f" (baseline {get(d['baseline'])})" if "baseline" in d else "")
+
+
+_SITL_ROWS = (
+    Row("lockstep 60 s, a ground station attached, Zenoh on: real-time factor",
+        _both(lambda d: f"{d['lockstep']['realtime_factor']:.1f}"), ">= 100"),
+    Row("lockstep, no ground station, Zenoh on: real-time factor",
+        _both(lambda d: f"{d['lockstep_no_gcs']['realtime_factor']:.1f}")),
+    Row("lockstep: state to command p50 / p99 / max", _both(lambda d: _p(d["lockstep"]["state_to_command_ms"]))),
+    Row("real time 60 s, three ground-station links: response p50 / p99 / max",
+        _both(lambda d: _p(d["realtime"]["response_ms"])), "p99 <= 1 ms, max <= 5 ms"),
+    Row("real time: misses (slips)", _both(lambda d: f"{d['realtime']['misses']} ({d['realtime']['slips']})"), "0"),
+    Row("real time: release jitter p50 / p99 / max", _both(lambda d: _p(d["realtime"]["release_jitter_ms"]))),
+    *(Row(f"real time: {stage} p50 / p99 / max", lambda d, s=stage: _p(d["realtime"]["stages_ms"][s]))
+      for stage in ("receive", "compute", "send", "after_command")),
+    Row("real time: after-command work shed, by task",
+        lambda d: ", ".join(f"{k} {v}" for k, v in (d["realtime"]["shed"] or {}).items()) or "none"),
+)
+
+BENCHMARKS: tuple[Benchmark, ...] = (
+    Benchmark("controller_step", "python benchmarks/controller_step.py --json docs/data/controller_step.json",
+              "the full cycle (estimator, OTS, gamma, MPC) over 150 closed-loop steps on the nonlinear model; the "
+              "baseline rebuilds a cvxpy problem every step and solves it with Clarabel, as the paper's code does; "
+              "median of 3 repeats",
+              _step("nominal") + _step("stress")),
+    Benchmark("sim_speed", "python benchmarks/sim_speed.py --json docs/data/sim_speed.json",
+              "the simulator alone",
+              (Row("dynamics alone (1 ms RK4): simulated s per wall s", lambda d: f"{d['dynamics_rtf']:.0f}", ">= 500"),
+               Row("lockstep over UDP, scripted peer answering at once", lambda d: f"{d['lockstep_rtf']:.0f}",
+                   ">= 100"))),
+    Benchmark("sitl_flight", "python benchmarks/sitl_flight.py --baseline /tmp/speed-base --json "
+              "docs/data/sitl_flight.json",
+              "the three programs as processes, flying (5, 5), (-5, 8), (0, 0); the baseline is the tree before "
+              "command-first (`git worktree add /tmp/speed-base 870ef0d`), flown interleaved with ours; both "
+              "autopilots under SCHED_FIFO 20; lockstep factors are the median of 3 flights",
+              _SITL_ROWS),
+)
+
+
+def render(data_dir: Path = DATA) -> str:
+    """The Markdown of every benchmark whose data file exists, and the commands of those that do not."""
+    lines = ["# Benchmark figures", "",
+             "Generated by `python benchmarks/render_docs.py` from the JSON in `docs/data/`, which each command "
+             "below writes; do not edit by hand. Figures are medians on the 2-core development machine, which is "
+             "shared and noisy; each benchmark runs its baseline in the same run, side by side.", ""]
+    missing = []
+    for bench in BENCHMARKS:
+        path = data_dir / f"{bench.name}.json"
+        if not path.exists():
+            missing.append(bench)
+            continue
+        data = json.loads(path.read_text())
+        lines += [f"## {bench.name}", "", f"`{bench.command}`: {bench.what}.", "",
+                  "| figure | value | target |", "| --- | --- | --- |"]
+        lines += [f"| {row.figure} | {row.value(data)} | {row.target} |" for row in bench.rows]
+        lines.append("")
+    if missing:
+        lines += ["## Not measured in this revision", ""]
+        lines += [f"- {b.name}: `{b.command}`" for b in missing]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="exit 1 if docs/benchmarks.md is out of date")
+    args = parser.parse_args(argv)
+    text = render()
+    if args.check:
+        if not OUT.exists() or OUT.read_text() != text:
+            print(f"{OUT.relative_to(ROOT)} is out of date: run python benchmarks/render_docs.py", file=sys.stderr)
+            return 1
+        return 0
+    OUT.parent.mkdir(exist_ok=True)
+    OUT.write_text(text)
+    print(f"wrote {OUT.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
