@@ -60,6 +60,31 @@ def _campaign_where(d: Data) -> str:
             f"{w['set_up_s']:.2f}, {w['integration_s']:.2f}, {w['controller_s']:.2f} s")
 
 
+def _p(row: Data | None) -> str:
+    return "-" if row is None else f"{row['p50']:.2f} / {row['p99']:.2f} / {row['max']:.1f} ms"
+
+
+def _both(get: Callable[[Data], str]) -> Callable[[Data], str]:
+    """Ours, and the baseline's when the run flew one."""
+    return lambda d: get(d) + (f" (baseline {get(d['baseline'])})" if "baseline" in d else "")
+
+
+_SITL_ROWS = (
+    Row("lockstep 60 s, a ground station attached, Zenoh on: real-time factor",
+        _both(lambda d: f"{d['lockstep']['realtime_factor']:.1f}"), ">= 100"),
+    Row("lockstep, no ground station, Zenoh on: real-time factor",
+        _both(lambda d: f"{d['lockstep_no_gcs']['realtime_factor']:.1f}")),
+    Row("lockstep: state to command p50 / p99 / max", _both(lambda d: _p(d["lockstep"]["state_to_command_ms"]))),
+    Row("real time 60 s, three ground-station links: response p50 / p99 / max",
+        _both(lambda d: _p(d["realtime"]["response_ms"])), "p99 <= 1 ms, max <= 5 ms"),
+    Row("real time: misses (slips)", _both(lambda d: f"{d['realtime']['misses']} ({d['realtime']['slips']})"), "0"),
+    Row("real time: release jitter p50 / p99 / max", _both(lambda d: _p(d["realtime"]["release_jitter_ms"]))),
+    *(Row(f"real time: {stage} p50 / p99 / max", lambda d, s=stage: _p(d["realtime"]["stages_ms"][s]))
+      for stage in ("receive", "compute", "send", "after_command")),
+    Row("real time: after-command work shed, by task",
+        lambda d: ", ".join(f"{k} {v}" for k, v in (d["realtime"]["shed"] or {}).items()) or "none"),
+)
+
 BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark("controller_step", "python benchmarks/controller_step.py --json docs/data/controller_step.json",
               "the full cycle (estimator, OTS, gamma, MPC) over 150 closed-loop steps on the nonlinear model; the "
@@ -95,6 +120,12 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                    lambda d: " / ".join(f"{d['formats'][k]['bytes'] / 1e3:.0f} ({d['formats'][k]['write_s'] * 1e3:.0f}"
                                         f" / {d['formats'][k]['read_s'] * 1e3:.0f})"
                                         for k in ("parquet", "feather", "csv", "jsonl"))))),
+    Benchmark("sitl_flight", "python benchmarks/sitl_flight.py --baseline /tmp/speed-base --json "
+              "docs/data/sitl_flight.json",
+              "the three programs as processes, flying (5, 5), (-5, 8), (0, 0); the baseline is the tree before "
+              "command-first (`git worktree add /tmp/speed-base 870ef0d`), flown interleaved with ours; both "
+              "autopilots under SCHED_FIFO 20; lockstep factors are the median of 3 flights",
+              _SITL_ROWS),
 )
 
 

@@ -39,16 +39,16 @@ import errno
 import socket
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 from autopilot.errors import TetheredError
 from autopilot.wire.datagram import split_datagram
-from autopilot.wire.mavlink import mavlink2, new_mav
+from autopilot.wire.mavlink import frame, mavlink2, new_mav, payload_of
 from autopilot.wire.signing import Signing
 
-__all__ = ["Endpoint", "EndpointError", "MavlinkLink", "Received", "open_endpoint", "parse_endpoint"]
+__all__ = ["Endpoint", "EndpointError", "MavlinkLink", "Received", "broadcast", "open_endpoint", "parse_endpoint"]
 
 Address = tuple[str, int]
 _MAX_DATAGRAM = 65535
@@ -379,8 +379,8 @@ class MavlinkLink:
                     self._reject(dropped)
             else:
                 frames = [data]  # a stream: the peer's parser joins and resynchronises it
-            for frame in frames:
-                out.extend(self._parse(frame, addr))
+            for one in frames:
+                out.extend(self._parse(one, addr))
         return out
 
     def _parse(self, data: bytes, addr: Address) -> list[Received]:
@@ -412,10 +412,14 @@ class MavlinkLink:
                 out.append(Received(msg, addr))
         return out
 
-    def _pack(self, msg: mavlink2.MAVLink_message) -> bytes:
+    def _pack(self, msg: mavlink2.MAVLink_message, payload: bytes | None = None) -> bytes:
+        """This link's frame of ``msg`` (its sequence, and with signing its signature); ``payload`` if packed."""
         if self.signing is not None:
             self.signing.before_pack(self.mav)
-        data = msg.pack(self.mav)  # signed when signing is attached to self.mav
+            data = msg.pack(self.mav)  # signed: the signature covers this link's sequence and id
+        else:
+            data = frame(msg, payload_of(msg) if payload is None else payload, self.mav.seq, self.mav.srcSystem,
+                         self.mav.srcComponent)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.sent += 1
         if self.recorder is not None:
@@ -425,6 +429,16 @@ class MavlinkLink:
     def send(self, msg: mavlink2.MAVLink_message) -> None:
         """Pack ``msg`` with this link's ids and send it to every current peer."""
         self.endpoint.send(self._pack(msg))
+
+    def send_packed(self, packed: Sequence[tuple[mavlink2.MAVLink_message, bytes]]) -> None:
+        """Send messages whose fields were already packed (:func:`broadcast`), in one datagram, in this link's frames.
+
+        Each frame carries this link's own sequence number: MAVLink counts per link, so sharing
+        another link's bytes would show gaps to this link's peers.
+        """
+        data = b"".join(self._pack(msg, payload) for msg, payload in packed)
+        if data:
+            self.endpoint.send(data)
 
     def send_to(self, msg: mavlink2.MAVLink_message, addr: Address) -> None:
         """Pack ``msg`` and send it to one peer (``udpin`` only; others send to their peer)."""
@@ -445,3 +459,27 @@ class MavlinkLink:
 
     def close(self) -> None:
         self.endpoint.close()
+
+
+_DATAGRAM_BYTES = 1200  # frames sent together in one datagram up to this size (a loopback or LAN MTU holds it)
+
+
+def broadcast(links: Sequence[MavlinkLink], msgs: Sequence[mavlink2.MAVLink_message]) -> None:
+    """Send ``msgs`` on every link, each packed once; a link frames them with its own sequence.
+
+    Frames go out several to a datagram, as PX4 sends them (whole frames only, so every
+    MAVLink parser reads them), which saves a system call per message and per link.
+    """
+    batches: list[list[tuple[mavlink2.MAVLink_message, bytes]]] = [[]]
+    size = 0
+    for msg in msgs:
+        payload = payload_of(msg)
+        frame_bytes = len(payload) + 12 + 13  # header and CRC, and a signature if signing
+        if batches[-1] and size + frame_bytes > _DATAGRAM_BYTES:
+            batches.append([])
+            size = 0
+        batches[-1].append((msg, payload))
+        size += frame_bytes
+    for link in links:
+        for batch in batches:
+            link.send_packed(batch)

@@ -1,7 +1,8 @@
 """The ground-station side of the autopilot: what QGroundControl, MAVProxy, MAVSDK and `gcs` see.
 
-Streams (to every ground-station endpoint; rates in wall-clock time, changeable with
-MAV_CMD_SET_MESSAGE_INTERVAL): HEARTBEAT, SYS_STATUS (``load`` = loop compute / period),
+Streams (to every ground-station endpoint; changeable with MAV_CMD_SET_MESSAGE_INTERVAL; rates
+and ``time_boot_ms`` on the stream clock :meth:`GroundLink.tick` is given: the loop's clock in
+real time, simulated time in lockstep, as PX4 lockstep does): HEARTBEAT, SYS_STATUS (``load`` = loop compute / period),
 EXTENDED_SYS_STATE at 1 Hz; ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT (from the
 home point), POSITION_TARGET_LOCAL_NED, DEBUG_VECT ``LOAD`` (theta, theta_dot) at 10 Hz;
 NAMED_VALUE_FLOAT controller health (``SOLVE_MS``, ``MISSES``, ``FALLBACKS``, ``GAMMA``,
@@ -17,6 +18,10 @@ global frames or, in COMMAND_INT, MAV_FRAME_LOCAL_NED; COMMAND_LONG's altitude i
 MSL, as PX4 reads it; NaN keeps that coordinate of the active target),
 ``MAV_CMD_MISSION_START`` (param1 = first item) and ``MAV_CMD_NAV_RETURN_TO_LAUNCH``.
 Messages addressed to another system or component are ignored and counted.
+
+A message for every link is packed once and framed per link (:func:`autopilot.links.transport.broadcast`):
+each link keeps its own MAVLink sequence, so sharing one link's bytes is not an option. The
+streams due at one instant leave together, whole frames in one datagram per link, as PX4 sends.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from typing import Protocol
 
 import numpy as np
 
-from autopilot.links.transport import Address, MavlinkLink, Received
+from autopilot.links.transport import Address, MavlinkLink, Received, broadcast
 from autopilot.loop.mission import INT32_MAX, MissionProtocol, ProtocolReply, Refused, planar_point
 from autopilot.wire import frames, modes, param_table, statustext
 from autopilot.wire.mavlink import mavlink2, new_mav
@@ -43,6 +48,8 @@ _TYPE = M.MAV_TYPE_QUADROTOR  # ground stations treat it as a multicopter; the p
 _AUTOPILOT = M.MAV_AUTOPILOT_PX4  # so MAVSDK and QGC decode custom_mode as PX4 does
 _BASE_MODE = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_SAFETY_ARMED | M.MAV_MODE_FLAG_GUIDED_ENABLED
 _SENSORS = M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_GPS
+
+_DUE_TOLERANCE_S = 1e-6  # a stream is due this close before its time (sums of simulated microseconds round)
 
 # Default stream intervals (s), by message id.
 _DEFAULT_INTERVALS_S = {
@@ -248,14 +255,14 @@ class GroundLink:
         if reply.set_current is not None:
             self.vehicle.set_mission_current(reply.set_current)
         if reply.mission_changed or reply.set_current is not None:
-            self.broadcast(self._mission_current())
+            self.broadcast([self._mission_current()])
 
     def mission_progress(self, reached: tuple[int, ...]) -> None:
         """Items just reached (if any): MISSION_ITEM_REACHED for each, then MISSION_CURRENT."""
         for seq in reached:
-            self.broadcast(self.links[0].mav.mission_item_reached_encode(seq))
+            self.broadcast([self.links[0].mav.mission_item_reached_encode(seq)])
             self.vehicle.event(M.MAV_SEVERITY_INFO, f"mission item {seq} reached")
-        self.broadcast(self._mission_current())
+        self.broadcast([self._mission_current()])
 
     def _mission_current(self) -> mavlink2.MAVLink_message:
         seq, total, state = self.vehicle.mission_status()
@@ -301,10 +308,11 @@ class GroundLink:
         self._send_to(link, self._param_value(index), addr)
 
     # ---- outgoing -------------------------------------------------------------------
-    def broadcast(self, msg: mavlink2.MAVLink_message) -> None:
-        for link in self.links:
-            link.send(msg)
-        self._record(msg)
+    def broadcast(self, msgs: list[mavlink2.MAVLink_message]) -> None:
+        """Send ``msgs`` to every link (packed once, framed per link); the recorder gets each once."""
+        broadcast(self.links, msgs)
+        for msg in msgs:
+            self._record(msg)
 
     def _send_to(self, link: MavlinkLink, msg: mavlink2.MAVLink_message, addr: Address) -> None:
         link.send_to(msg, addr)
@@ -319,8 +327,8 @@ class GroundLink:
     def statustext(self, severity: int, text: str) -> None:
         """Broadcast ``text``, in MAVLink 2 chunks when it is longer than 50 bytes."""
         self._text_id = self._text_id % 65535 + 1
-        for chunk, text_id, seq in statustext.split(text, self._text_id):
-            self.broadcast(self.links[0].mav.statustext_encode(severity, chunk, text_id, seq))
+        self.broadcast([self.links[0].mav.statustext_encode(severity, chunk, text_id, seq)
+                        for chunk, text_id, seq in statustext.split(text, self._text_id)])
 
     def _one_shot(self, link: MavlinkLink, msg_id: int) -> mavlink2.MAVLink_message | None:
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
@@ -341,18 +349,24 @@ class GroundLink:
         return link.mav.heartbeat_encode(_TYPE, _AUTOPILOT, _BASE_MODE, modes.custom_mode(self.vehicle.mode),
                                          M.MAV_STATE_ACTIVE)
 
+    def due(self, now_s: float) -> bool:
+        """True if a stream is due at ``now_s`` on the stream clock."""
+        return any(now_s >= stream.next_s - _DUE_TOLERANCE_S for stream in self.streams.values())
+
     def tick(self, now_s: float) -> None:
-        """Send whatever stream is due at wall time ``now_s``; re-request a mission item that did not come."""
+        """Send whatever stream is due at ``now_s`` on the stream clock (which also stamps the messages);
+        re-request a mission item that did not come."""
         if self.mission.uploading:
             self._mission_reply(self.mission.tick(now_s))
+        due_msgs: list[mavlink2.MAVLink_message] = []
         for mid, stream in self.streams.items():
             due = stream.next_s
-            if now_s < due:
+            if now_s < due - _DUE_TOLERANCE_S:
                 continue
             # Keep an absolute schedule; after a long pause restart it rather than burst.
             stream.next_s = due + stream.interval_s if now_s - due < stream.interval_s else now_s + stream.interval_s
-            for msg in self._stream_messages(mid, now_s):
-                self.broadcast(msg)
+            due_msgs.extend(self._stream_messages(mid, now_s))
+        self.broadcast(due_msgs)  # together: one datagram per link
 
     def _stream_messages(self, mid: int, now_s: float) -> list[mavlink2.MAVLink_message]:
         mav = self.links[0].mav
