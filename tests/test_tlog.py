@@ -46,13 +46,14 @@ def test_a_60_s_flight_tlog_has_each_stream_once_at_its_rate(tmp_path: Path) -> 
         ap.signal(signal.SIGKILL)  # no clean close: what was flushed must read
         ap.wait(timeout_s=10)
     msgs = dump(tlog, "ATTITUDE,HEARTBEAT", 1)
-    att = [m["meta"]["timestamp"] for m in msgs if m["meta"]["type"] == "ATTITUDE"]
-    hb = [m["meta"]["timestamp"] for m in msgs if m["meta"]["type"] == "HEARTBEAT"]
-    span_s = att[-1] - att[0]
-    assert span_s > 1.0 and len(att) == pytest.approx(10 * span_s, abs=2)  # 10 Hz of wall time, not 30
-    att_gaps, hb_gaps = np.diff(att), np.diff(hb)
+    # Streams follow the vehicle's clock: simulated time in lockstep, which ATTITUDE carries in time_boot_ms.
+    att_s = np.array([m["data"]["time_boot_ms"] for m in msgs if m["meta"]["type"] == "ATTITUDE"]) * 1e-3
+    beats = sum(1 for m in msgs if m["meta"]["type"] == "HEARTBEAT")
+    span_s = att_s[-1] - att_s[0]
+    assert span_s > 50.0 and len(att_s) == pytest.approx(10 * span_s, abs=2)  # 10 Hz, each once (not 30)
+    att_gaps = np.diff(att_s)
     assert np.median(att_gaps) == pytest.approx(0.1, abs=0.01) and att_gaps.min() > 0.05  # no copies
-    assert np.median(hb_gaps) == pytest.approx(1.0, abs=0.1)  # 1 Hz (a mode change sends one at once)
+    assert beats == pytest.approx(span_s, abs=4)  # 1 Hz (a mode change sends one at once)
     reader = mavutil.mavlink_connection(str(tlog))
     seqs = []
     while (msg := reader.recv_match(blocking=False)) is not None:
