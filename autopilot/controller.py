@@ -27,12 +27,12 @@ from typing import Callable
 import numpy as np
 
 from autopilot.errors import ControllerError
-from autopilot.estimator import DisturbanceEstimator
+from autopilot.estimator import DisturbanceEstimator, ForceEstimator
 from autopilot.fault_injection import FaultPlan
 from autopilot.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
 from autopilot.mpc import MpcSolution, MpcSolver
 from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.targets import Target, TargetSelector
+from autopilot.targets import Target, TargetSelector, TrimTargetSelector
 from autopilot.terminal_set import TerminalSet, terminal_set
 
 __all__ = ["INJECTED_FAULT_STATUS", "Controller", "ControllerError", "Source", "StepResult",
@@ -101,16 +101,21 @@ class Controller:
         self._model = discretise(linearise(model_params), config.dt_s)
         self._limits = constraint_set(config)
         self._terminal = terminal_set(self._model, self._limits, config)
-        self._selector = TargetSelector(self._model, self._limits)
+        self._selector: TargetSelector | TrimTargetSelector
+        if config.disturbance_model == "force":
+            self._selector = TrimTargetSelector(model_params, self._model, self._limits)
+        else:
+            self._selector = TargetSelector(self._model, self._limits)
         self._mpc = MpcSolver(self._model, self._limits, self._terminal, config, timer)
         self._checker: MpcSolver | None = None  # own instance, so checks never disturb step()
-        self._estimator = DisturbanceEstimator(self._model, config.filter_coefficient)
+        self._estimator = self._new_estimator(None)
         self._u_limit_n = config.input_limit_n
         self._reference_m = (0.0, 0.0)
-        solution = self._selector.solve(self._reference_m, self._estimator.d_hat)
+        solution = self._selector.solve(self._reference_m, self._estimator.estimate)
         if not solution.admissible or solution.target is None:
             raise ControllerError(f"the initial reference (0, 0) m is not admissible: {solution.reason}")
         self._target = solution.target
+        self._d_hat = self._selector.equivalent_disturbance(self._target, self._estimator.estimate)
         self._gamma = self._terminal.gamma(self._target.x_ref, self._target.u_ref)
         self._plan_x: np.ndarray | None = None  # last applied plan, absolute
         self._plan_u: np.ndarray | None = None
@@ -144,8 +149,14 @@ class Controller:
 
     @property
     def d_hat(self) -> np.ndarray:
-        """Disturbance estimate, state units per period."""
-        return self._estimator.d_hat
+        """Disturbance of the linear model that the target is solved for, state units per period
+        (with ``disturbance_model = "force"``, the one that makes the exact trim a steady state)."""
+        return self._d_hat.copy()
+
+    @property
+    def disturbance_estimate(self) -> np.ndarray:
+        """The estimator's own estimate: the force (2,), N, or ``d_hat`` (8,) for ``"state"``."""
+        return self._estimator.estimate
 
     @property
     def gamma(self) -> float:
@@ -160,7 +171,7 @@ class Controller:
         except (TypeError, ValueError, IndexError) as exc:
             return TargetDecision(False, f"reference {y_ref_m!r} is not a pair of numbers: {exc}",
                                   self._reference_m)
-        solution = self._selector.solve(ref, self._estimator.d_hat)
+        solution = self._selector.solve(ref, self._estimator.estimate)
         if not solution.admissible or solution.target is None:
             return TargetDecision(False, solution.reason, self._reference_m)
         self._reference_m = ref
@@ -179,9 +190,11 @@ class Controller:
             self._estimator.invalidate()
             return self._without_state("non_finite_state", t0)
 
-        d_hat = self._estimator.update(x0)
+        estimate = self._estimator.update(x0)
         t1 = self._timer()
-        solution = self._selector.solve(self._reference_m, d_hat)
+        solution = self._selector.solve(self._reference_m, estimate)
+        if solution.target is not None:
+            self._d_hat = self._selector.equivalent_disturbance(solution.target, estimate)
         if solution.admissible and solution.target is not None:
             self._set_target(solution.target)
             target_status = "ok"
@@ -206,7 +219,7 @@ class Controller:
         t4 = self._timer()
         return StepResult(
             u_n=u_n, source=source, status=mpc.status, fallback=fallback, x_plan=x_plan,
-            u_plan=u_plan, x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=d_hat.copy(),
+            u_plan=u_plan, x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=self._d_hat.copy(),
             gamma=self._gamma, target_status=target_status, terminal_active=mpc.terminal_active,
             iterations=mpc.iterations, cost=mpc.cost, estimator_s=t1 - t0, ots_s=t2 - t1,
             mpc_s=t3 - t2, total_s=t4 - t0,
@@ -248,8 +261,8 @@ class Controller:
         """
         new = Controller(self._params, config, self._timer, self._fault_plan)
         new._cycle = self._cycle
-        new._estimator = DisturbanceEstimator(new._model, config.filter_coefficient,
-                                              self._estimator.d_hat)
+        if config.disturbance_model == self._config.disturbance_model:
+            new._estimator = new._new_estimator(self._estimator.estimate)
         decision = new.set_reference(self._reference_m)
         if not decision.accepted:
             raise ControllerError(f"reference {self._reference_m} m under the new configuration: "
@@ -259,6 +272,13 @@ class Controller:
         return new
 
     # --- internals --------------------------------------------------------------------
+    def _new_estimator(self, estimate: np.ndarray | None) -> DisturbanceEstimator | ForceEstimator:
+        """The estimator ``disturbance_model`` names, starting from ``estimate`` (None: zero)."""
+        cfg = self._config
+        if cfg.disturbance_model == "force":
+            return ForceEstimator(self._params, cfg.dt_s, cfg.filter_coefficient, estimate)
+        return DisturbanceEstimator(self._model, cfg.filter_coefficient, estimate)
+
     def _injected_fault(self, x0: np.ndarray) -> MpcSolution:
         """A failed solve, as the MPC reports one (plans for inspection only)."""
         horizon = self._config.horizon
@@ -314,7 +334,7 @@ class Controller:
         total_s = self._timer() - t0
         return StepResult(
             u_n=u_n, source=source, status=status, fallback=status, x_plan=x_plan, u_plan=u_plan,
-            x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=self._estimator.d_hat,
+            x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=self._d_hat.copy(),
             gamma=self._gamma, target_status="ok", terminal_active=False, iterations=0,
             cost=math.nan, estimator_s=0.0, ots_s=0.0, mpc_s=0.0, total_s=total_s,
         )

@@ -12,11 +12,19 @@ period (``y`` too, by ``-g dt^2 / 2``), not only ``vy``.
 
 State order ``[x_m, y_m, psi_rad, theta_rad, vx_m_s, vy_m_s, psi_dot_rad_s,
 theta_dot_rad_s]``; input order ``[u1_n, u2_n]`` (left, right thruster).
+
+The belief's nonlinear dynamics (appendix VI-A, the simplified form) are here too, for the
+force estimator's one-period prediction (:func:`predict`) and the exact steady state under
+an external force (:func:`trim`). An external force ``(fx_n, fy_n)`` acts on the vehicle
+as a whole: it adds ``f / (m_d + m_l)`` to ``(vx, vy)``'s rates and to nothing else, so
+over a period its effect is exactly the linear :func:`force_response`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import math
 
 import numpy as np
 import scipy.linalg
@@ -33,7 +41,10 @@ __all__ = [
     "LinearModel",
     "constraint_set",
     "discretise",
+    "force_response",
     "linearise",
+    "predict",
+    "trim",
 ]
 
 N_STATES = 8
@@ -121,3 +132,92 @@ def constraint_set(config: ControllerConfig) -> ConstraintSet:
     h_limit[8] = config.relative_angle_limit_rad
     return ConstraintSet(h=h, h_limit=h_limit, u_limit_n=config.input_limit_n,
                          names=STATE_NAMES + ("psi - theta",), units=_STATE_UNITS + ("rad",))
+
+
+def predict(params: VehicleParams, x: np.ndarray, u_n: np.ndarray, duration_s: float,
+            steps: int) -> np.ndarray:
+    """The belief's nonlinear state after ``duration_s`` (s) from ``x`` under the held thrusts
+    ``u_n`` (N) and no external force: ``steps`` classical RK4 steps.
+
+    The tilt has a constant second derivative while the thrusts are held, so ``psi`` and
+    ``psi_dot`` are exact; only the load angle is integrated, and the velocities and
+    positions accumulate its stages.
+    """
+    md, ml = params.drone_mass_kg, params.load_mass_kg
+    m, lr = md + ml, params.tether_length_m
+    f1, f2 = float(u_n[0]), float(u_n[1])
+    ft = f1 + f2
+    a, b, k, c = ft / m, ft * ml / (md * m), lr * ml / m, ft / (lr * md)
+    g = params.gravity_m_s2
+    ap = (f2 - f1) * params.arm_length_m / params.inertia_kg_m2
+    px, py, psi, th, vx, vy, pd, td = (float(v) for v in x)
+    sin, cos = math.sin, math.cos
+    h = duration_s / steps
+    half = 0.5 * h
+
+    def accel(psi_s: float, th_s: float, td_s: float) -> tuple[float, float, float]:
+        """(ax, ay, theta_ddot) of the drone and the load at one stage."""
+        sp, cp, st, ct = sin(psi_s), cos(psi_s), sin(th_s), cos(th_s)
+        rel, q = sp * ct - cp * st, td_s * td_s
+        return (-a * sp - b * ct * rel + k * st * q,
+                a * cp + b * st * (sp * ct + cp * st) - k * ct * q - g, c * rel)
+
+    for _ in range(steps):
+        psi_mid = psi + half * pd + 0.5 * half * half * ap
+        psi_end = psi + h * pd + 0.5 * h * h * ap
+        ax1, ay1, tdd1 = accel(psi, th, td)
+        td2 = td + half * tdd1
+        ax2, ay2, tdd2 = accel(psi_mid, th + half * td, td2)
+        td3 = td + half * tdd2
+        ax3, ay3, tdd3 = accel(psi_mid, th + half * td2, td3)
+        td4 = td + h * tdd3
+        ax4, ay4, tdd4 = accel(psi_end, th + h * td3, td4)
+        # Positions integrate the velocity stages v, v + h/2 a1, v + h/2 a2, v + h a3.
+        px += h * vx + h * h / 6.0 * (ax1 + ax2 + ax3)
+        py += h * vy + h * h / 6.0 * (ay1 + ay2 + ay3)
+        th += h / 6.0 * (td + 2.0 * (td2 + td3) + td4)
+        vx += h / 6.0 * (ax1 + 2.0 * (ax2 + ax3) + ax4)
+        vy += h / 6.0 * (ay1 + 2.0 * (ay2 + ay3) + ay4)
+        td += h / 6.0 * (tdd1 + 2.0 * (tdd2 + tdd3) + tdd4)
+        psi, pd = psi_end, pd + h * ap
+    return np.array([px, py, psi, th, vx, vy, pd, td])
+
+
+def force_response(params: VehicleParams, dt_s: float) -> np.ndarray:
+    """(8, 2): the state change over ``dt_s`` (s) per N of constant external force (exact)."""
+    m = params.total_mass_kg
+    out = np.zeros((N_STATES, 2))
+    out[0, 0] = out[1, 1] = 0.5 * dt_s * dt_s / m
+    out[4, 0] = out[5, 1] = dt_s / m
+    return out
+
+
+def trim(params: VehicleParams, force_n: np.ndarray, position_m: tuple[float, float]
+         ) -> tuple[np.ndarray, np.ndarray]:
+    """The belief's exact steady state at ``position_m`` under the external ``force_n`` (N).
+
+    Still, with the load in line with the body (``theta = psi``) and equal thrusts ``ft / 2``:
+    ``ft sin psi = fx`` and ``ft (cos psi + (m_l / m_d) sin psi sin 2 psi) = m g - fy``,
+    solved by Newton's method in ``psi`` from ``atan2(fx, m g - fy)``. Returns ``x_ref`` (8,)
+    and ``u_ref`` (2,), N; the tilt lies in (-pi/2, pi/2).
+    """
+    fx, fy = float(force_n[0]), float(force_n[1])
+    vertical = params.total_mass_kg * params.gravity_m_s2 - fy
+    r = params.load_mass_kg / params.drone_mass_kg
+    psi = math.atan2(fx, vertical) if vertical > 0.0 else math.atan(fx / vertical) if vertical else 0.0
+    for _ in range(8):  # f(psi) = fx (cos psi + r sin psi sin 2psi) - vertical sin psi
+        sp, cp = math.sin(psi), math.cos(psi)
+        f = fx * (cp + 2.0 * r * sp * sp * cp) - vertical * sp
+        df = fx * (-sp + 2.0 * r * (2.0 * sp * cp * cp - sp * sp * sp)) - vertical * cp
+        if df == 0.0:
+            break
+        step = f / df
+        psi = min(max(psi - step, -1.5), 1.5)
+        if abs(step) < 1e-13:
+            break
+    sp, cp = math.sin(psi), math.cos(psi)
+    ft = vertical / (cp + 2.0 * r * sp * sp * cp)
+    x_ref = np.zeros(N_STATES)
+    x_ref[0], x_ref[1] = position_m
+    x_ref[2] = x_ref[3] = psi
+    return x_ref, np.full(N_INPUTS, 0.5 * ft)

@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any, Mapping, TypeVar
 
 __all__ = [
+    "DISTURBANCE_MODELS",
+    "PRESETS",
     "ControllerConfig",
     "ParameterError",
     "VehicleParams",
@@ -94,6 +96,9 @@ class ControllerConfig:
     input_limit_n: float = 20.0  # |u_i| <= input_limit_n
     filter_coefficient: float = 0.4  # disturbance filter alpha_d in [0, 1)
     deadline_s: float = 0.020  # release-to-command bound of the 10 Hz loop
+    # "force": the external force (N) from the nonlinear prediction, exact trim target;
+    # "state": the paper's 8-dimensional residual of the linear model, linear target.
+    disturbance_model: str = "force"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 500):
@@ -107,6 +112,9 @@ class ControllerConfig:
             raise ParameterError(
                 f"deadline_s = {self.deadline_s} must be below the period dt_s = {self.dt_s}"
             )
+        if self.disturbance_model not in DISTURBANCE_MODELS:
+            raise ParameterError(f"disturbance_model = {self.disturbance_model!r} must be one of "
+                                 f"{', '.join(DISTURBANCE_MODELS)}")
         if not (0.0 <= self.filter_coefficient < 1.0):
             raise ParameterError(
                 f"filter_coefficient = {self.filter_coefficient!r} must lie in [0, 1)"
@@ -121,6 +129,22 @@ class ControllerConfig:
     def with_changes(self, **changes: Any) -> "ControllerConfig":
         """A validated copy with some fields replaced (unknown names rejected)."""
         return from_mapping(ControllerConfig, {**dataclasses.asdict(self), **changes})
+
+    @classmethod
+    def preset(cls, name: str, **changes: Any) -> "ControllerConfig":
+        """The named tuning (see ``PRESETS``) with some fields replaced."""
+        if name not in PRESETS:
+            raise ParameterError(f"unknown controller preset {name!r}; known: {', '.join(sorted(PRESETS))}")
+        return from_mapping(cls, {**PRESETS[name], **changes})
+
+
+DISTURBANCE_MODELS = ("force", "state")
+
+# Named tunings: "robust" is the default (ControllerConfig()), "paper" the paper's own.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {"disturbance_model": "state", "filter_coefficient": 0.4},
+    "robust": {},
+}
 
 
 T = TypeVar("T")

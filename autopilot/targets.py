@@ -11,7 +11,17 @@ objective plays no part: the target is one LU solve (factored once; LAPACK ``get
 called directly, as ``scipy.linalg.lu_solve`` does after its input checks), then a limit
 check.
 :class:`TargetSelector` verifies that structure when it is built and raises
-:class:`~autopilot.errors.ModelStructureError` otherwise.
+:class:`~autopilot.errors.ModelStructureError` otherwise. That is the paper's target, fed
+by the 8-dimensional estimate (preset ``"paper"``).
+
+:class:`TrimTargetSelector` (the default) takes the estimated external force instead and
+returns the belief's *exact* nonlinear steady state under it (:func:`~autopilot.model.trim`:
+tilted into the wind, the load in line, the thrust that holds it), with the same limit
+check. Against the hover linearisation that trim is a steady state of
+``x+ = Ad x + Bd u + cd + d`` for one ``d`` (:meth:`TrimTargetSelector.equivalent_disturbance`),
+so the MPC's deviation model is exact at the target; the linear target under 4.4 N of
+wind is 1.2 degrees and 0.9 N of thrust away from the true one, which a tracking loop
+would hold as an offset.
 """
 
 from __future__ import annotations
@@ -22,9 +32,10 @@ import numpy as np
 import scipy.linalg
 
 from autopilot.errors import ModelStructureError
-from autopilot.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel
+from autopilot.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel, trim
+from autopilot.params import VehicleParams
 
-__all__ = ["Target", "TargetSelector", "TargetSolution"]
+__all__ = ["Target", "TargetSelector", "TargetSolution", "TrimTargetSelector", "check_limits"]
 
 _MAX_CONDITION = 1e10
 
@@ -71,6 +82,10 @@ class TargetSelector:
         self._cd = model.cd.copy()
         self._limits = limits
 
+    def equivalent_disturbance(self, target: Target, d_hat: np.ndarray) -> np.ndarray:
+        """The model's disturbance (state units per period) that the target was solved for."""
+        return d_hat
+
     def solve(self, y_ref_m: tuple[float, float], d_hat: np.ndarray) -> TargetSolution:
         """The target for output ``y_ref_m`` (m) under disturbance ``d_hat`` (state units per period)."""
         y0, y1 = float(y_ref_m[0]), float(y_ref_m[1])
@@ -84,22 +99,46 @@ class TargetSelector:
         if info != 0:
             raise ModelStructureError(f"LAPACK getrs failed (info {info})")
         target = Target(x_ref=z[:N_STATES], u_ref=z[N_STATES:], y_ref_m=(y0, y1))
-        return TargetSolution(*self._check(target), target)
+        return TargetSolution(*check_limits(self._limits, target), target)
 
-    def _check(self, target: Target) -> tuple[bool, str]:
-        lim = self._limits
-        rows = lim.h @ target.x_ref
-        if (np.abs(rows) <= lim.h_limit).all() and (np.abs(target.u_ref) <= lim.u_limit_n).all():
-            return True, ""
-        bad = np.flatnonzero(np.abs(rows) > lim.h_limit)
-        if bad.size:
-            i = int(bad[0])
-            name, unit = lim.names[i], lim.units[i]
-            return False, (f"{name} = {rows[i]:.4g} {unit} at the target is outside "
-                           f"|{name}| <= {lim.h_limit[i]:g} {unit}")
-        bad = np.flatnonzero(np.abs(target.u_ref) > lim.u_limit_n)
-        if bad.size:
-            j = int(bad[0])
-            return False, (f"u{j + 1} = {target.u_ref[j]:.2f} N at the target exceeds "
-                           f"|u| <= {lim.u_limit_n:g} N")
+
+class TrimTargetSelector:
+    """The exact steady state under the estimated external force, and its limit check."""
+
+    def __init__(self, params: VehicleParams, model: DiscreteModel, limits: ConstraintSet) -> None:
+        self._params = params
+        self._i_minus_ad = np.eye(N_STATES) - model.ad
+        self._bd, self._cd = model.bd, model.cd
+        self._limits = limits
+
+    def equivalent_disturbance(self, target: Target, force_n: np.ndarray) -> np.ndarray:
+        """``d`` with ``target`` a steady state of ``x+ = Ad x + Bd u + cd + d`` (state units per period)."""
+        return self._i_minus_ad @ target.x_ref - self._bd @ target.u_ref - self._cd
+
+    def solve(self, y_ref_m: tuple[float, float], force_n: np.ndarray) -> TargetSolution:
+        """The target for output ``y_ref_m`` (m) under the external force ``force_n`` (N)."""
+        y0, y1 = float(y_ref_m[0]), float(y_ref_m[1])
+        if not (np.isfinite(y0) and np.isfinite(y1)):
+            return TargetSolution(False, f"reference ({y0}, {y1}) m is not finite", None)
+        x_ref, u_ref = trim(self._params, force_n, (y0, y1))
+        target = Target(x_ref=x_ref, u_ref=u_ref, y_ref_m=(y0, y1))
+        return TargetSolution(*check_limits(self._limits, target), target)
+
+
+def check_limits(lim: ConstraintSet, target: Target) -> tuple[bool, str]:
+    """Whether ``target`` meets every state and input limit; else the first limit it breaks."""
+    rows = lim.h @ target.x_ref
+    if (np.abs(rows) <= lim.h_limit).all() and (np.abs(target.u_ref) <= lim.u_limit_n).all():
         return True, ""
+    bad = np.flatnonzero(np.abs(rows) > lim.h_limit)
+    if bad.size:
+        i = int(bad[0])
+        name, unit = lim.names[i], lim.units[i]
+        return False, (f"{name} = {rows[i]:.4g} {unit} at the target is outside "
+                       f"|{name}| <= {lim.h_limit[i]:g} {unit}")
+    bad = np.flatnonzero(np.abs(target.u_ref) > lim.u_limit_n)
+    if bad.size:
+        j = int(bad[0])
+        return False, (f"u{j + 1} = {target.u_ref[j]:.2f} N at the target exceeds "
+                       f"|u| <= {lim.u_limit_n:g} N")
+    return True, ""

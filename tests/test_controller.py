@@ -131,7 +131,7 @@ def test_coast_invalidates_the_estimator_and_uses_the_plan() -> None:
     jumped = np.zeros(8)
     jumped[0] = 3.0  # a large jump after a gap must not enter the estimate
     ctl.step(jumped)
-    np.testing.assert_array_equal(ctl.d_hat, np.zeros(8))
+    np.testing.assert_array_equal(ctl.disturbance_estimate, 0.0)
 
 
 def test_admissibility_and_reconfigure() -> None:
@@ -145,4 +145,5 @@ def test_admissibility_and_reconfigure() -> None:
     ctl.step(np.zeros(8))
     new = ctl.reconfigure(CFG.with_changes(q_diag=(2, 2, 20, 20, 1, 1, 5, 5)))
     assert new.reference_m == (5.0, 5.0)
+    np.testing.assert_array_equal(new.disturbance_estimate, ctl.disturbance_estimate)
     np.testing.assert_array_equal(new.d_hat, ctl.d_hat)
