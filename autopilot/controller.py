@@ -29,6 +29,7 @@ import numpy as np
 from autopilot.errors import ControllerError
 from autopilot.estimator import DisturbanceEstimator, ForceEstimator
 from autopilot.fault_injection import FaultPlan
+from autopilot.governor import governed_reference
 from autopilot.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
 from autopilot.mpc import MpcSolution, MpcSolver
 from autopilot.params import ControllerConfig, VehicleParams
@@ -99,7 +100,7 @@ class Controller:
         self._config = config
         self._timer = timer
         self._model = discretise(linearise(model_params), config.dt_s)
-        self._limits = constraint_set(config)
+        self._limits = constraint_set(config, config.angle_margin_rad)
         self._terminal = terminal_set(self._model, self._limits, config)
         self._selector: TargetSelector | TrimTargetSelector
         if config.disturbance_model == "force":
@@ -192,7 +193,9 @@ class Controller:
 
         estimate = self._estimator.update(x0)
         t1 = self._timer()
-        solution = self._selector.solve(self._reference_m, estimate)
+        reference = governed_reference((x0[0], x0[1]), self._reference_m,
+                                       self._config.governor_distance_m)
+        solution = self._selector.solve(reference, estimate)
         if solution.target is not None:
             self._d_hat = self._selector.equivalent_disturbance(solution.target, estimate)
         if solution.admissible and solution.target is not None:

@@ -10,6 +10,7 @@ on purpose. Both types are frozen, validated on construction and loadable from T
     load_mass_kg = 0.15
 
     [controller]
+    preset = "paper"       # optional: start from a named tuning (PRESETS), then override
     horizon = 40
     q_diag = [1, 1, 20, 20, 1, 1, 5, 5]
 
@@ -99,6 +100,8 @@ class ControllerConfig:
     # "force": the external force (N) from the nonlinear prediction, exact trim target;
     # "state": the paper's 8-dimensional residual of the linear model, linear target.
     disturbance_model: str = "force"
+    governor_distance_m: float = 5.0  # MPC reference at most this far from the vehicle; 0: off
+    angle_margin_rad: float = 0.0  # the MPC and the target keep both angle limits less this
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 500):
@@ -112,6 +115,14 @@ class ControllerConfig:
             raise ParameterError(
                 f"deadline_s = {self.deadline_s} must be below the period dt_s = {self.dt_s}"
             )
+        if not (isinstance(self.governor_distance_m, (int, float))
+                and math.isfinite(self.governor_distance_m) and self.governor_distance_m >= 0.0):
+            raise ParameterError(f"governor_distance_m = {self.governor_distance_m!r} must be a "
+                                 "finite number >= 0 (0 turns the governor off)")
+        if not (isinstance(self.angle_margin_rad, (int, float)) and math.isfinite(self.angle_margin_rad)
+                and 0.0 <= self.angle_margin_rad < min(self.psi_limit_rad, self.relative_angle_limit_rad)):
+            raise ParameterError(f"angle_margin_rad = {self.angle_margin_rad!r} must be >= 0 and below "
+                                 "both angle limits")
         if self.disturbance_model not in DISTURBANCE_MODELS:
             raise ParameterError(f"disturbance_model = {self.disturbance_model!r} must be one of "
                                  f"{', '.join(DISTURBANCE_MODELS)}")
@@ -142,7 +153,8 @@ DISTURBANCE_MODELS = ("force", "state")
 
 # Named tunings: "robust" is the default (ControllerConfig()), "paper" the paper's own.
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {"disturbance_model": "state", "filter_coefficient": 0.4},
+    "paper": {"disturbance_model": "state", "filter_coefficient": 0.4, "governor_distance_m": 0.0,
+              "angle_margin_rad": 0.0},
     "robust": {},
 }
 
@@ -180,7 +192,11 @@ def load_toml(path: str | Path) -> tuple[VehicleParams, ControllerConfig]:
         raise ParameterError(f"{path}: unknown table(s) {', '.join(unknown)}; known: controller, vehicle")
     try:
         vehicle = from_mapping(VehicleParams, doc.get("vehicle", {}))
-        controller = from_mapping(ControllerConfig, doc.get("controller", {}))
+        table = dict(doc.get("controller", {}))
+        preset = table.pop("preset", "robust")
+        if not isinstance(preset, str):
+            raise ParameterError(f"preset = {preset!r} must be a string")
+        controller = ControllerConfig.preset(preset, **table)
     except ParameterError as exc:
         raise ParameterError(f"{path}: {exc}") from exc
     return vehicle, controller

@@ -1,8 +1,8 @@
 """The paper's experiments (Figs. 2-5) in one run: PNGs and a JSON of the numbers beside the paper's.
 
 Usage: ``python benchmarks/paper_figures.py [--out DIR] [--json PATH] [--samples N] [--quick]``
-(``make figures``). Every closed loop is in-process: the controller at 0.1 s on the
-nonlinear truth (``vehicle_sim.dynamics.simulate``, RK4 at 1 ms), from rest at (0, 0).
+(``make figures``). Every closed loop is in-process: the controller with the paper's
+estimator, target and tuning (preset ``"paper"``) at 0.1 s on the nonlinear truth (``vehicle_sim.dynamics.simulate``, RK4 at 1 ms), from rest at (0, 0).
 
 * Fig. 4 (fig4_weights.png): tuned Q, R of the paper against identity weights, step to
   (5, 5); settle time = first time after which the position error stays below 5 cm.
@@ -142,8 +142,8 @@ def _figure(rows: int, cols: int, size_in: tuple[float, float]) -> tuple[Figure,
 # --- Fig. 4 ---------------------------------------------------------------------------------
 def fig4(out: Path, duration_s: float) -> dict:
     params, reference = VehicleParams(), (5.0, 5.0)
-    weights = {"tuned": ControllerConfig(),
-               "identity": ControllerConfig(q_diag=(1.0,) * 8, r_diag=(1.0, 1.0))}
+    weights = {"tuned": ControllerConfig.preset("paper"),
+               "identity": ControllerConfig.preset("paper", q_diag=(1.0,) * 8, r_diag=(1.0, 1.0))}
     fig, axes = _figure(3, 1, (8.0, 8.0))
     result = {"reference_m": reference, "tolerance_m": SETTLE_TOLERANCE_M}
     for name, config in weights.items():
@@ -171,7 +171,7 @@ def fig4(out: Path, duration_s: float) -> dict:
 # --- Fig. 5 ---------------------------------------------------------------------------------
 def fig5(out: Path, duration_s: float) -> dict:
     belief, reference = VehicleParams(), (2.0, 2.0)
-    config = ControllerConfig()
+    config = ControllerConfig.preset("paper")
     k = terminal_set(discretise(linearise(belief), DT_S), constraint_set(config), config).k
     x_paper, u_paper = paper_target(belief, reference)
     exact = Controller(belief, config)
@@ -252,7 +252,7 @@ def _lyapunov(traj: Trajectory, ctl: Controller, p: np.ndarray, q: np.ndarray,
 
 
 def fig3(out: Path, duration_s: float, samples: int) -> dict:
-    params, config, reference = VehicleParams(), ControllerConfig(), (9.0, 9.0)
+    params, config, reference = VehicleParams(), ControllerConfig.preset("paper"), (9.0, 9.0)
     model = discretise(linearise(params), DT_S)
     term = terminal_set(model, constraint_set(config), config)
     q, r = np.diag(config.q_diag), np.diag(config.r_diag)
@@ -311,7 +311,7 @@ _worker: dict = {}
 
 
 def _init_ours(horizon: int) -> None:
-    _worker["controller"] = Controller(VehicleParams(), ControllerConfig(horizon=horizon))
+    _worker["controller"] = Controller(VehicleParams(), ControllerConfig.preset("paper", horizon=horizon))
 
 
 def _ours(xy: tuple[float, float]) -> bool:
@@ -319,7 +319,7 @@ def _ours(xy: tuple[float, float]) -> bool:
 
 
 def _init_baseline(horizon: int) -> None:
-    params, config = VehicleParams(), ControllerConfig(horizon=horizon)
+    params, config = VehicleParams(), ControllerConfig.preset("paper", horizon=horizon)
     model = discretise(linearise(params), DT_S)
     limits = constraint_set(config)
     term = terminal_set(model, limits, config)
@@ -366,14 +366,14 @@ def _ellipse(m2: np.ndarray, level: float) -> np.ndarray:
 
 
 def fig2(out: Path, samples: int, baseline_samples: int) -> dict:
-    params, limit = VehicleParams(), ControllerConfig().state_limit
+    params, limit = VehicleParams(), ControllerConfig.preset("paper").state_limit
     rng = np.random.default_rng(SEED)
     points = [tuple(map(float, xy)) for xy in rng.uniform(-limit, limit, (samples, 2))]
     fig, axes = _figure(1, 2, (12.0, 6.0))
     result: dict = {"target_m": (0.0, 0.0), "samples": samples, "pool_workers": POOL_WORKERS,
                     "cpu_count": os.cpu_count(), "horizons": {}}
     for ax, horizon in zip(axes[0], (40, 20)):
-        config = ControllerConfig(horizon=horizon)
+        config = ControllerConfig.preset("paper", horizon=horizon)
         answers, wall_s = _pool_map(_init_ours, _ours, horizon, points)
         ok = np.array(answers)
         xy = np.array(points)

@@ -72,7 +72,7 @@ def test_fig3_lyapunov_difference_is_minus_l_inside_the_terminal_set(run: tuple[
 
 
 def test_fig2_admissible_set_contains_the_terminal_set_and_not_the_outside() -> None:
-    params, config = VehicleParams(), ControllerConfig(horizon=20)
+    params, config = VehicleParams(), ControllerConfig.preset("paper", horizon=20)
     ctl = Controller(params, config)
     p = terminal_set(discretise(linearise(params), 0.1), constraint_set(config), config).p
     angle = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
