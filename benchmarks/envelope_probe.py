@@ -3,7 +3,7 @@
 Usage: ``python benchmarks/envelope_probe.py [--suite envelope|wind_steps|diagonal]
 [--flights N] [--seed S] [--presets paper,robust] [--workers W] [--json PATH]``.
 
-Each flight: :class:`~autopilot.controller.Controller` (the belief: paper parameters)
+Each flight: :class:`~autopilot.core.controller.Controller` (the belief: paper parameters)
 against :class:`~vehicle_sim.sim.Simulator` (the truth: its own load mass, wind, gusts,
 thruster lag), 10 Hz zero-order hold, the measured state with Gaussian noise. The truth is
 checked at every 1 ms integration step: *lost* (|psi| > 90 deg or 1 km from the origin:
@@ -18,8 +18,8 @@ the same seeded flights.
 Suites:
 
 * ``envelope`` (as ``campaigns/envelope.toml`` without the link faults): rest in |x|, |y|
-  <= 9 m; a target in |x|, |y| <= 9 m at once and a second at 4-10 s; steady wind in any direction up to 70 % of m g tan(psi_max); gust std up to
-  0.5 N; load mass 0.5-1.5 times the belief; sensor noise ``NOISE``.
+  <= 9 m; a target in |x|, |y| <= 9 m at once and a second at 4-10 s; steady wind in any
+  direction up to 70 % of m g tan(psi_max); gust std up to 0.5 N; load mass 0.5-1.5 times the belief; sensor noise ``NOISE``.
 * ``wind_steps``: rest and target in |x|, |y| <= 9 m, steady horizontal wind 3-4.5 N (either
   sign), no gusts, no noise, nominal mass.
 * ``diagonal``: rest at (-8, -8) to (8, 8) under a steady horizontal 3 N; flight ``i`` adds
@@ -41,7 +41,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from autopilot.controller import Controller  # noqa: E402
+from autopilot.core.controller import Controller  # noqa: E402
 from autopilot.params import ControllerConfig, VehicleParams  # noqa: E402
 from vehicle_sim.disturbances import StateNoise, Wind  # noqa: E402
 from vehicle_sim.sim import Simulator  # noqa: E402

@@ -15,7 +15,7 @@ check.
 by the 8-dimensional estimate (preset ``"paper"``).
 
 :class:`TrimTargetSelector` (the default) takes the estimated external force instead and
-returns the belief's *exact* nonlinear steady state under it (:func:`~autopilot.model.trim`:
+returns the belief's *exact* nonlinear steady state under it (:func:`~autopilot.core.model.trim`:
 tilted into the wind, the load in line, the thrust that holds it), with the same limit
 check. Against the hover linearisation that trim is a steady state of
 ``x+ = Ad x + Bd u + cd + d`` for one ``d`` (:meth:`TrimTargetSelector.equivalent_disturbance`),
@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from autopilot.core.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel, trim
 from autopilot.errors import ModelStructureError
-from autopilot.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel, trim
 from autopilot.params import VehicleParams
 
 __all__ = ["Target", "TargetSelector", "TargetSolution", "TrimTargetSelector", "check_limits"]

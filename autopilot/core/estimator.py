@@ -17,7 +17,7 @@ That is the paper's estimator (preset ``"paper"``).
 
 :class:`ForceEstimator` (the default, ``disturbance_model = "force"``) estimates instead
 the external force on the vehicle, 2 numbers in N: the one-period prediction is the
-belief's *nonlinear* dynamics (:func:`~autopilot.model.predict`), and the velocity
+belief's *nonlinear* dynamics (:func:`~autopilot.core.model.predict`), and the velocity
 residual is exactly ``dt / m`` times a constant force, so::
 
     f_raw = (m / dt) (v0 - v_pred),   f_est = alpha f_est + (1 - alpha) f_raw
@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from autopilot.model import N_STATES, DiscreteModel, predict
+from autopilot.core.model import N_STATES, DiscreteModel, predict
 from autopilot.params import VehicleParams
 
 __all__ = ["DisturbanceEstimator", "ForceEstimator"]
