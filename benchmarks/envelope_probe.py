@@ -19,7 +19,8 @@ Suites:
 
 * ``envelope`` (as ``campaigns/envelope.toml`` without the link faults): rest in |x|, |y|
   <= 9 m; a target in |x|, |y| <= 9 m at once and a second at 4-10 s; steady wind in any
-  direction up to 70 % of m g tan(psi_max); gust std up to 0.5 N; load mass 0.5-1.5 times the belief; sensor noise ``NOISE``.
+  direction up to 70 % of m g tan(psi_max); gust std up to 0.5 N; load mass 0.5-1.5 times
+  the belief; sensor noise ``NOISE``.
 * ``wind_steps``: rest and target in |x|, |y| <= 9 m, steady horizontal wind 3-4.5 N (either
   sign), no gusts, no noise, nominal mass.
 * ``diagonal``: rest at (-8, -8) to (8, 8) under a steady horizontal 3 N; flight ``i`` adds
