@@ -105,8 +105,8 @@ class ControllerConfig:
     # "force": the external force (N) from the nonlinear prediction, exact trim target;
     # "state": the paper's 8-dimensional residual of the linear model, linear target.
     disturbance_model: str = "force"
-    governor_distance_m: float = 5.0  # MPC reference at most this far from the vehicle; 0: off
-    angle_margin_rad: float = 0.0  # the MPC and the target keep both angle limits less this
+    governor_distance_m: float = 6.0  # MPC reference at most this far from the vehicle; 0: off
+    angle_margin_rad: float = 0.035  # the MPC and the target keep both angle limits less this
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 500):

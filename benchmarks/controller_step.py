@@ -1,6 +1,7 @@
 """Full controller cycle vs a per-step cvxpy rebuild (as the paper's code does), closed loop.
 
-Usage: ``python benchmarks/controller_step.py [--json PATH] [--repeats N]``. Two flights on
+Usage: ``python benchmarks/controller_step.py [--json PATH] [--repeats N] [--preset NAME]``
+(``ControllerConfig`` preset, default ``robust``; ``paper`` is the paper's tuning). Two flights on
 the nonlinear model, 150 cycles each: nominal (rest at (0, 0) to (5, 5)) and stress (rest at
 (-9, -9)). Each repeat flies every scenario twice over the same (deterministic) closed loop:
 once timing the controller alone (``ours``), once solving the baseline right before each
@@ -48,8 +49,8 @@ def _baseline(ctl: Controller, x0: np.ndarray) -> float:
     cost = 0
     for k in range(n):
         cons += [x[k + 1] == m.ad @ x[k] + m.bd @ u[k] + m.cd + ctl.d_hat,
-                 cp.abs(x[k + 1, 2]) <= cfg.psi_limit_rad,
-                 cp.abs(x[k + 1, 2] - x[k + 1, 3]) <= cfg.relative_angle_limit_rad,
+                 cp.abs(x[k + 1, 2]) <= cfg.psi_limit_rad - cfg.angle_margin_rad,
+                 cp.abs(x[k + 1, 2] - x[k + 1, 3]) <= cfg.relative_angle_limit_rad - cfg.angle_margin_rad,
                  cp.abs(x[k + 1, [0, 1, 3, 4, 5, 6, 7]]) <= cfg.state_limit,
                  cp.abs(u[k]) <= cfg.input_limit_n]
         cost += 0.5 * (cp.quad_form(x[k] - x_ref, q) + cp.quad_form(u[k] - u_ref, r))
@@ -65,10 +66,10 @@ def _stats(times_s: list[float]) -> dict[str, float]:
     return {f"p{q}_ms": float(np.percentile(ms, q)) for q in (50, 95, 99)} | {"max_ms": float(ms.max())}
 
 
-def fly(start: tuple[float, float], with_baseline: bool) -> dict:
+def fly(start: tuple[float, float], with_baseline: bool, preset: str) -> dict:
     """One closed-loop flight; times in s per cycle and the flight's outcome."""
     params = VehicleParams()
-    ctl = Controller(params, ControllerConfig())
+    ctl = Controller(params, ControllerConfig.preset(preset))
     ctl.set_reference(REFERENCE_M)
     x = np.zeros(8)
     x[:2] = start
@@ -106,12 +107,12 @@ def _median_stats(runs: list[list[float]]) -> dict[str, float]:
     return {key: float(np.median([s[key] for s in per_run])) for key in per_run[0]}
 
 
-def run(start: tuple[float, float], repeats: int) -> dict:
+def run(start: tuple[float, float], repeats: int, preset: str) -> dict:
     """Median figures of one scenario over ``repeats`` pairs of flights."""
     alone, interleaved = [], []
     for _ in range(repeats):
-        alone.append(fly(start, with_baseline=False))
-        interleaved.append(fly(start, with_baseline=True))
+        alone.append(fly(start, with_baseline=False, preset=preset))
+        interleaved.append(fly(start, with_baseline=True, preset=preset))
         if not np.array_equal(alone[-1]["states"], interleaved[-1]["states"]):
             raise RuntimeError("the closed loop differs between the two passes")
     o = _median_stats([r["ours"] for r in alone])
@@ -130,11 +131,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", type=Path, help="write the figures to this file")
     parser.add_argument("--repeats", type=int, default=3, help="flights per scenario and pass")
+    parser.add_argument("--preset", default="robust", help="ControllerConfig preset (robust, paper)")
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
-    report = {name: run(start, args.repeats) for name, start in SCENARIOS.items()}
-    table = Table(title=f"controller cycle, ms ({STEPS} closed-loop steps, median of {args.repeats})")
+    ControllerConfig.preset(args.preset)  # an unknown name fails before any flight
+    report = {name: run(start, args.repeats, args.preset) for name, start in SCENARIOS.items()}
+    table = Table(title=f"controller cycle, ms, preset {args.preset} ({STEPS} closed-loop steps, "
+                        f"median of {args.repeats})")
     for col in ("scenario", "ours p50", "ours p99", "ours max", "interl. p99", "base p50",
                 "base p99", "ratio p99", "fallbacks", "max |psi-theta|", "settle s", "final err m"):
         table.add_column(col)

@@ -178,7 +178,9 @@ def fly(flight: Flight, preset: str, seed: int, deadline: bool = False,
             trace.append({"t_s": t_s, "truth": sim.state.tolist(), "u_n": result.u_n.tolist(),
                           "source": result.source.value, "status": result.status,
                           "target_status": result.target_status, "d_hat": result.d_hat.tolist(),
-                          "x_ref": result.x_ref.tolist(), "u_ref": result.u_ref.tolist()})
+                          "x_ref": result.x_ref.tolist(), "u_ref": result.u_ref.tolist(),
+                          "force_n": sim.sample().force_n,
+                          "estimate": ctl.disturbance_estimate.tolist()})
         for _ in range(STEPS_PER_PERIOD):
             sim.advance_steps(1)
             truth = sim.state

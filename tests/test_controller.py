@@ -102,7 +102,7 @@ def test_reference_refusals_keep_the_target() -> None:
 
 
 def test_zero_time_limit_falls_back_within_limits() -> None:
-    ctl = Controller(TRUTH, CFG)
+    ctl = Controller(TRUTH, CFG.with_changes(governor_distance_m=0.0))  # a step the LQR law cannot fly
     ctl.set_reference((5.0, 5.0))
     x = np.zeros(8)
     x[:2] = -9.0

@@ -1,0 +1,157 @@
+"""The force disturbance model against the simulator's dynamics, the trim target, the governor,
+the presets, and the flight that the paper's estimator loses (rest at (-8, -8) to (8, 8) in 3 N)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from autopilot.core.controller import Controller
+from autopilot.core.estimator import DisturbanceEstimator, ForceEstimator
+from autopilot.core.governor import governed_reference
+from autopilot.core.model import constraint_set, discretise, force_response, linearise, predict, trim
+from autopilot.core.targets import TrimTargetSelector
+from autopilot.params import ControllerConfig, ParameterError, VehicleParams, load_toml
+from vehicle_sim.disturbances import Wind
+from vehicle_sim.dynamics import derivative, simulate
+from vehicle_sim.sim import Simulator
+
+BELIEF = VehicleParams()
+CFG = ControllerConfig()
+
+
+def test_nonlinear_prediction_matches_the_simulator() -> None:
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        x = np.r_[rng.uniform(-5, 5, 2), rng.uniform(-0.6, 0.6, 2), rng.uniform(-4, 4, 2),
+                  rng.uniform(-2, 2, 2)]
+        u = rng.uniform(-20, 20, 2)
+        # 1e-3 m/s of velocity over a period is 0.011 N of force on this vehicle.
+        np.testing.assert_allclose(predict(BELIEF, x, u, 0.1, 2), simulate(x, u, BELIEF, 0.1), atol=1e-3)
+
+
+def test_force_response_is_exact_on_the_simulator() -> None:
+    x = np.array([1.0, -2.0, 0.3, -0.2, 1.5, -0.5, 0.4, -1.0])
+    u = np.array([7.0, 3.0])
+    force = (2.5, -1.5)
+    moved = simulate(x, u, BELIEF, 0.1, force_n=force) - simulate(x, u, BELIEF, 0.1)
+    np.testing.assert_allclose(moved, force_response(BELIEF, 0.1) @ force, atol=1e-12)
+
+
+@pytest.mark.parametrize("force", [(0.0, 0.0), (3.0, 0.0), (-4.4, 0.0), (2.0, 3.0), (-1.0, -2.5)])
+def test_trim_is_a_steady_state_of_the_truth(force: tuple[float, float]) -> None:
+    x_ref, u_ref = trim(BELIEF, np.array(force), (2.0, -3.0))
+    np.testing.assert_allclose(derivative(x_ref, u_ref, BELIEF, force), 0.0, atol=1e-12)
+    assert x_ref[2] == x_ref[3] and u_ref[0] == u_ref[1]
+    np.testing.assert_array_equal(x_ref[:2], [2.0, -3.0])
+
+
+def test_trim_target_is_a_steady_state_of_the_linear_model_too() -> None:
+    model = discretise(linearise(BELIEF), 0.1)
+    selector = TrimTargetSelector(BELIEF, model, constraint_set(CFG))
+    force = np.array([3.0, 0.5])
+    solution = selector.solve((1.0, 1.0), force)
+    assert solution.admissible and solution.target is not None
+    t = solution.target
+    assert 16.0 < math.degrees(t.x_ref[2]) < 17.0  # tilted into the wind (atan(3 / 10.3) = 16.2)
+    d = selector.equivalent_disturbance(t, force)
+    np.testing.assert_allclose(model.ad @ t.x_ref + model.bd @ t.u_ref + model.cd + d, t.x_ref, atol=1e-12)
+    refused = selector.solve((1.0, 1.0), np.array([8.0, 0.0]))
+    assert not refused.admissible and refused.reason.startswith("psi = 0.6")
+    assert refused.reason.endswith("outside |psi| <= 0.523599 rad")
+
+
+def _manoeuvre(force: tuple[float, float]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(state, input) each period of a hard climb-and-tilt sequence on the truth with ``force``."""
+    sim = Simulator(BELIEF, np.zeros(8), np.random.default_rng(0), wind=Wind(constant_n=force))
+    out = []
+    for k in range(40):
+        u = np.array([18.0, 12.0]) if k < 5 else np.array([3.0, 4.0]) if k < 15 else np.array([6.0, 5.0])
+        out.append((sim.state, u))
+        sim.set_command(u)
+        sim.advance(0.1)
+    return out
+
+
+def test_force_estimate_is_the_force_through_a_large_manoeuvre() -> None:
+    est = ForceEstimator(BELIEF, 0.1, 0.4)
+    for k, (x, u) in enumerate(_manoeuvre((3.0, -1.0))):
+        f = est.update(x)
+        est.remember(x, u)
+        if k >= 25:
+            np.testing.assert_allclose(f, [3.0, -1.0], atol=1e-3)
+
+
+def test_paper_estimate_takes_the_manoeuvre_for_a_disturbance_the_force_estimate_does_not() -> None:
+    model = discretise(linearise(BELIEF), 0.1)
+    paper, force = DisturbanceEstimator(model, 0.4), ForceEstimator(BELIEF, 0.1, 0.4)
+    worst_paper = worst_force = 0.0
+    for x, u in _manoeuvre((0.0, 0.0)):
+        worst_paper = max(worst_paper, float(np.abs(paper.update(x)[4:6]).max()))
+        worst_force = max(worst_force, float(np.abs(force.update(x)).max()))
+        paper.remember(x, u)
+        force.remember(x, u)
+    # 0.1 m/s per period is 1.1 N: the paper's estimate swings by more, ours stays at rounding.
+    assert worst_paper > 0.1 and worst_force < 1e-3
+
+
+def test_governor_keeps_the_reference_on_the_segment_within_its_distance() -> None:
+    assert governed_reference((0.0, 0.0), (3.0, 4.0), 6.0) == (3.0, 4.0)
+    assert governed_reference((0.0, 0.0), (3.0, 4.0), 0.0) == (3.0, 4.0)  # off
+    gx, gy = governed_reference((1.0, 1.0), (7.0, 9.0), 5.0)
+    assert math.hypot(gx - 1.0, gy - 1.0) == pytest.approx(5.0)
+    assert (gx - 1.0) * 8.0 == pytest.approx((gy - 1.0) * 6.0)  # on the segment
+
+
+def test_presets_and_their_validation(tmp_path) -> None:
+    paper = ControllerConfig.preset("paper")
+    assert (paper.disturbance_model, paper.governor_distance_m, paper.angle_margin_rad) == ("state", 0.0, 0.0)
+    assert ControllerConfig.preset("robust") == ControllerConfig()
+    with pytest.raises(ParameterError, match="unknown controller preset 'fast'; known: paper, robust"):
+        ControllerConfig.preset("fast")
+    with pytest.raises(ParameterError, match="disturbance_model = 'wind' must be one of force, state"):
+        ControllerConfig(disturbance_model="wind")
+    with pytest.raises(ParameterError, match="governor_distance_m = -1"):
+        ControllerConfig(governor_distance_m=-1.0)
+    with pytest.raises(ParameterError, match="angle_margin_rad = 0.6 must be >= 0 and below"):
+        ControllerConfig(angle_margin_rad=0.6)
+    path = tmp_path / "p.toml"
+    path.write_text('[controller]\npreset = "paper"\nhorizon = 30\n')
+    _, cfg = load_toml(path)
+    assert cfg == ControllerConfig.preset("paper", horizon=30)
+
+
+def _diagonal_flight(config: ControllerConfig) -> tuple[bool, bool, float]:
+    """(arrived, left the box, largest angle excess over its limit in degrees) from rest at
+    (-8, -8) to (8, 8) under a steady 3 N along +x, the truth checked every 1 ms."""
+    start = np.zeros(8)
+    start[:2] = -8.0
+    sim = Simulator(BELIEF, start, np.random.default_rng(0), wind=Wind(constant_n=(3.0, 0.0)))
+    ctl = Controller(BELIEF, config)
+    assert ctl.set_reference((8.0, 8.0)).accepted
+    excess, left, settled = -math.inf, False, 0
+    for _ in range(200):
+        result = ctl.step(sim.state)
+        assert np.all(np.isfinite(result.u_n))
+        sim.set_command(result.u_n)
+        for _ in range(100):
+            sim.advance_steps(1)
+            x = sim.state
+            excess = max(excess, abs(x[2]) - config.psi_limit_rad, abs(x[2] - x[3]) - config.relative_angle_limit_rad)
+            left = left or max(abs(x[0]), abs(x[1])) > 10.0
+        if abs(x[2]) > math.pi / 2 or left:
+            return False, left, math.degrees(excess)
+        near = math.hypot(x[0] - 8.0, x[1] - 8.0) < 0.1 and math.hypot(x[4], x[5]) < 0.05
+        settled = settled + 1 if near else 0
+        if settled >= 5:
+            return True, left, math.degrees(excess)
+    return False, left, math.degrees(excess)
+
+
+def test_long_step_in_wind_arrives_within_the_limits_and_the_paper_preset_does_not() -> None:
+    arrived, left, excess_deg = _diagonal_flight(CFG)
+    assert arrived and not left and excess_deg <= 1.0, (arrived, left, excess_deg)
+    arrived, left, excess_deg = _diagonal_flight(ControllerConfig.preset("paper"))
+    assert not arrived and (left or excess_deg > 1.0)
