@@ -27,6 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+from autopilot.errors import TetheredError
+
 __all__ = [
     "DISTURBANCE_MODELS",
     "PRESETS",
@@ -42,7 +44,7 @@ __all__ = [
 STATE_NAMES = ("x", "y", "psi", "theta", "vx", "vy", "psi_dot", "theta_dot")  # the state vector's order
 
 
-class ParameterError(ValueError):
+class ParameterError(TetheredError, ValueError):
     """A parameter is unknown, of the wrong type, or outside its valid range."""
 
 
