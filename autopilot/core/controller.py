@@ -4,6 +4,16 @@ No I/O, no clock of its own (the timer is injected and only measures compute), n
 the 10 Hz loop calls :meth:`Controller.step` with the newest state (or :meth:`Controller.coast`
 when a period brought none) and sends ``result.u_n``.
 
+Each cycle: the estimator folds in the state, the target is re-solved for the reference,
+then the MPC. ``config.disturbance_model`` picks the pair: ``"force"`` (default) estimates
+the external force from the belief's nonlinear prediction and targets the exact trim under
+it; ``"state"`` (preset ``"paper"``) is the paper's 8-dimensional estimate and linear
+target. With ``config.governor_distance_m > 0`` the target is solved for the governed
+reference (:func:`~autopilot.core.governor.governed_reference`: at most that far from the
+vehicle, on the way to the accepted reference), and the MPC and the target keep both
+angle limits less ``config.angle_margin_rad``. A reference is accepted or refused on the
+accepted reference itself.
+
 The initial reference is ``(0.0, 0.0)`` m until :meth:`Controller.set_reference` accepts
 another. When the state limits (or the terminal set) cannot be met from the measured
 state, the MPC's relaxed solution is applied and counted as fallback
@@ -28,7 +38,7 @@ import numpy as np
 
 from autopilot.core.estimator import DisturbanceEstimator, ForceEstimator
 from autopilot.core.fault_injection import FaultPlan
-from autopilot.core.governor import governed_reference
+from autopilot.core.governor import governed_reference, governor_distance
 from autopilot.core.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
 from autopilot.core.mpc import MpcSolution, MpcSolver
 from autopilot.core.targets import Target, TargetSelector, TrimTargetSelector
@@ -193,8 +203,9 @@ class Controller:
 
         estimate = self._estimator.update(x0)
         t1 = self._timer()
-        reference = governed_reference((x0[0], x0[1]), self._reference_m,
-                                       self._config.governor_distance_m)
+        distance_m = governor_distance(self._config.governor_distance_m, self._target.x_ref[2],
+                                       self._limits.h_limit[2])
+        reference = governed_reference((x0[0], x0[1]), self._reference_m, distance_m)
         solution = self._selector.solve(reference, estimate)
         if solution.target is not None:
             self._d_hat = self._selector.equivalent_disturbance(solution.target, estimate)

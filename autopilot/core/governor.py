@@ -15,7 +15,20 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["governed_reference"]
+__all__ = ["governed_reference", "governor_distance"]
+
+MIN_DISTANCE_SHARE = 0.35  # the distance never shrinks below this share of the configured one
+
+
+def governor_distance(distance_m: float, tilt_rad: float, tilt_limit_rad: float) -> float:
+    """``distance_m`` scaled by the tilt left between the target's trim and the limit.
+
+    In a strong wind the trim tilt uses most of the tilt limit, so the vehicle can
+    accelerate and brake downwind by only the rest: at 23 degrees of trim under a 28 degree
+    limit it brakes at about 1 m/s^2. The step, and so the speed, shrinks with that room.
+    """
+    room = max(0.0, tilt_limit_rad - abs(tilt_rad)) / tilt_limit_rad
+    return distance_m * min(1.0, max(MIN_DISTANCE_SHARE, room))
 
 
 def governed_reference(position_m: tuple[float, float], reference_m: tuple[float, float],
