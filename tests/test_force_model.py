@@ -10,7 +10,7 @@ import pytest
 
 from autopilot.core.controller import Controller
 from autopilot.core.estimator import DisturbanceEstimator, ForceEstimator
-from autopilot.core.governor import governed_reference
+from autopilot.core.governor import MIN_DISTANCE_SHARE, governed_reference, governor_distance
 from autopilot.core.model import constraint_set, discretise, force_response, linearise, predict, trim
 from autopilot.core.targets import TrimTargetSelector
 from autopilot.params import ControllerConfig, ParameterError, VehicleParams, load_toml
@@ -103,6 +103,13 @@ def test_governor_keeps_the_reference_on_the_segment_within_its_distance() -> No
     gx, gy = governed_reference((1.0, 1.0), (7.0, 9.0), 5.0)
     assert math.hypot(gx - 1.0, gy - 1.0) == pytest.approx(5.0)
     assert (gx - 1.0) * 8.0 == pytest.approx((gy - 1.0) * 6.0)  # on the segment
+
+
+def test_governor_distance_shrinks_with_the_tilt_left() -> None:
+    limit = math.radians(28.0)
+    assert governor_distance(6.0, 0.0, limit) == 6.0
+    assert governor_distance(6.0, -limit / 2, limit) == pytest.approx(3.0)
+    assert governor_distance(6.0, math.radians(27.0), limit) == pytest.approx(6.0 * MIN_DISTANCE_SHARE)
 
 
 def test_presets_and_their_validation(tmp_path) -> None:
