@@ -20,13 +20,15 @@ import pytest
 PROCESS_MODULES = frozenset({
     "test_autopilot_cli.py", "test_autopilot_sitl.py", "test_bad_commands.py", "test_end_to_end.py",
     "test_hostile_mavlink.py", "test_interop.py", "test_lossy_link.py", "test_peer_death.py", "test_sim_link.py",
-    "test_solver_faults.py", "test_zenoh_liveliness.py",
+    "test_solver_faults.py", "test_zenoh_liveliness.py", "test_mission_flight.py", "test_tlog.py",
+    "test_foxglove.py", "test_dependencies.py",
 })
 PROCESS_TESTS = frozenset({
     "test_signing.py::test_signed_links_refuse_and_count_unsigned_forged_replayed_and_stale",
     "test_gcs_plot.py::test_plot_of_a_log_from_the_real_programs_in_lockstep",
     "test_gcs_goto.py::test_sigint_stops_streaming_and_the_vehicle_holds_the_target",
     "test_sim_cli.py::test_the_module_entry_point_exits_2_on_a_missing_file",
+    "test_mcap.py::test_a_lockstep_flight_records_every_topic_with_one_state_per_cycle",
 })
 REALTIME_MODULES = frozenset({"test_autopilot_sitl.py", "test_peer_death.py", "test_hostile_mavlink.py",
                               "test_lossy_link.py"})
