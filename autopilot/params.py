@@ -10,6 +10,7 @@ on purpose. Both types are frozen, validated on construction and loadable from T
     load_mass_kg = 0.15
 
     [controller]
+    preset = "paper"       # optional: start from a named tuning (PRESETS), then override
     horizon = 40
     q_diag = [1, 1, 20, 20, 1, 1, 5, 5]
 
@@ -29,6 +30,8 @@ from typing import Any, TypeVar
 from autopilot.errors import TetheredError
 
 __all__ = [
+    "DISTURBANCE_MODELS",
+    "PRESETS",
     "STATE_NAMES",
     "ControllerConfig",
     "ParameterError",
@@ -101,6 +104,11 @@ class ControllerConfig:
     input_limit_n: float = 20.0  # |u_i| <= input_limit_n
     filter_coefficient: float = 0.4  # disturbance filter alpha_d in [0, 1)
     deadline_s: float = 0.020  # release-to-command bound of the 10 Hz loop
+    # "force": the external force (N) from the nonlinear prediction, exact trim target;
+    # "state": the paper's 8-dimensional residual of the linear model, linear target.
+    disturbance_model: str = "force"
+    governor_distance_m: float = 6.0  # MPC reference at most this far from the vehicle; 0: off
+    angle_margin_rad: float = 0.035  # the MPC and the target keep both angle limits less this
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 500):
@@ -114,6 +122,17 @@ class ControllerConfig:
             raise ParameterError(
                 f"deadline_s = {self.deadline_s} must be below the period dt_s = {self.dt_s}"
             )
+        if not (isinstance(self.governor_distance_m, (int, float))
+                and math.isfinite(self.governor_distance_m) and self.governor_distance_m >= 0.0):
+            raise ParameterError(f"governor_distance_m = {self.governor_distance_m!r} must be a "
+                                 "finite number >= 0 (0 turns the governor off)")
+        if not (isinstance(self.angle_margin_rad, (int, float)) and math.isfinite(self.angle_margin_rad)
+                and 0.0 <= self.angle_margin_rad < min(self.psi_limit_rad, self.relative_angle_limit_rad)):
+            raise ParameterError(f"angle_margin_rad = {self.angle_margin_rad!r} must be >= 0 and below "
+                                 "both angle limits")
+        if self.disturbance_model not in DISTURBANCE_MODELS:
+            raise ParameterError(f"disturbance_model = {self.disturbance_model!r} must be one of "
+                                 f"{', '.join(DISTURBANCE_MODELS)}")
         if not (0.0 <= self.filter_coefficient < 1.0):
             raise ParameterError(
                 f"filter_coefficient = {self.filter_coefficient!r} must lie in [0, 1)"
@@ -128,6 +147,23 @@ class ControllerConfig:
     def with_changes(self, **changes: Any) -> ControllerConfig:
         """A validated copy with some fields replaced (unknown names rejected)."""
         return from_mapping(ControllerConfig, {**dataclasses.asdict(self), **changes})
+
+    @classmethod
+    def preset(cls, name: str, **changes: Any) -> ControllerConfig:
+        """The named tuning (see ``PRESETS``) with some fields replaced."""
+        if name not in PRESETS:
+            raise ParameterError(f"unknown controller preset {name!r}; known: {', '.join(sorted(PRESETS))}")
+        return from_mapping(cls, {**PRESETS[name], **changes})
+
+
+DISTURBANCE_MODELS = ("force", "state")
+
+# Named tunings: "robust" is the default (ControllerConfig()), "paper" the paper's own.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {"disturbance_model": "state", "filter_coefficient": 0.4, "governor_distance_m": 0.0,
+              "angle_margin_rad": 0.0},
+    "robust": {},
+}
 
 
 T = TypeVar("T")
@@ -163,7 +199,11 @@ def load_toml(path: str | Path) -> tuple[VehicleParams, ControllerConfig]:
         raise ParameterError(f"{path}: unknown table(s) {', '.join(unknown)}; known: controller, vehicle")
     try:
         vehicle = from_mapping(VehicleParams, doc.get("vehicle", {}))
-        controller = from_mapping(ControllerConfig, doc.get("controller", {}))
+        table = dict(doc.get("controller", {}))
+        preset = table.pop("preset", "robust")
+        if not isinstance(preset, str):
+            raise ParameterError(f"preset = {preset!r} must be a string")
+        controller = ControllerConfig.preset(preset, **table)
     except ParameterError as exc:
         raise ParameterError(f"{path}: {exc}") from exc
     return vehicle, controller

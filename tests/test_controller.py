@@ -36,13 +36,15 @@ def _fly(step, x0, seconds, params=TRUTH, force=(0.0, 0.0)):
     return np.array(samples), worst_psi, worst_rel
 
 
-def test_step_to_5_5_within_5_cm_by_5_s_and_angles_kept() -> None:
-    ctl = Controller(TRUTH, CFG)
+@pytest.mark.parametrize(("preset", "settle_s"), [("paper", 5.0), ("robust", 5.5)])
+def test_step_to_5_5_within_5_cm_and_angles_kept(preset: str, settle_s: float) -> None:
+    """The paper's tuning settles by 5 s; the default's governor caps the 7.1 m step at 6 m."""
+    ctl = Controller(TRUTH, ControllerConfig.preset(preset))
     assert ctl.set_reference((5.0, 5.0)).accepted
     samples, worst_psi, worst_rel = _fly(lambda x: ctl.step(x).u_n, np.zeros(8), 10.0)
     within = np.linalg.norm(samples[:, :2] - [5.0, 5.0], axis=1) < 0.05
     first = int(np.argmax(within))
-    assert within[first] and first * CFG.dt_s <= 5.0 and np.all(within[first:])
+    assert within[first] and first * CFG.dt_s <= settle_s and np.all(within[first:])
     assert worst_psi <= math.pi / 6 and worst_rel <= math.pi / 6
 
 
@@ -102,7 +104,7 @@ def test_reference_refusals_keep_the_target() -> None:
 
 
 def test_zero_time_limit_falls_back_within_limits() -> None:
-    ctl = Controller(TRUTH, CFG)
+    ctl = Controller(TRUTH, CFG.with_changes(governor_distance_m=0.0))  # a step the LQR law cannot fly
     ctl.set_reference((5.0, 5.0))
     x = np.zeros(8)
     x[:2] = -9.0
@@ -131,7 +133,7 @@ def test_coast_invalidates_the_estimator_and_uses_the_plan() -> None:
     jumped = np.zeros(8)
     jumped[0] = 3.0  # a large jump after a gap must not enter the estimate
     ctl.step(jumped)
-    np.testing.assert_array_equal(ctl.d_hat, np.zeros(8))
+    np.testing.assert_array_equal(ctl.disturbance_estimate, 0.0)
 
 
 def test_admissibility_and_reconfigure() -> None:
@@ -145,4 +147,5 @@ def test_admissibility_and_reconfigure() -> None:
     ctl.step(np.zeros(8))
     new = ctl.reconfigure(CFG.with_changes(q_diag=(2, 2, 20, 20, 1, 1, 5, 5)))
     assert new.reference_m == (5.0, 5.0)
+    np.testing.assert_array_equal(new.disturbance_estimate, ctl.disturbance_estimate)
     np.testing.assert_array_equal(new.d_hat, ctl.d_hat)

@@ -4,6 +4,16 @@ No I/O, no clock of its own (the timer is injected and only measures compute), n
 the 10 Hz loop calls :meth:`Controller.step` with the newest state (or :meth:`Controller.coast`
 when a period brought none) and sends ``result.u_n``.
 
+Each cycle: the estimator folds in the state, the target is re-solved for the reference,
+then the MPC. ``config.disturbance_model`` picks the pair: ``"force"`` (default) estimates
+the external force from the belief's nonlinear prediction and targets the exact trim under
+it; ``"state"`` (preset ``"paper"``) is the paper's 8-dimensional estimate and linear
+target. With ``config.governor_distance_m > 0`` the target is solved for the governed
+reference (:func:`~autopilot.core.governor.governed_reference`: at most that far from the
+vehicle, on the way to the accepted reference), and the MPC and the target keep both
+angle limits less ``config.angle_margin_rad``. A reference is accepted or refused on the
+accepted reference itself.
+
 The initial reference is ``(0.0, 0.0)`` m until :meth:`Controller.set_reference` accepts
 another. When the state limits (or the terminal set) cannot be met from the measured
 state, the MPC's relaxed solution is applied and counted as fallback
@@ -26,11 +36,12 @@ from enum import StrEnum
 
 import numpy as np
 
-from autopilot.core.estimator import DisturbanceEstimator
+from autopilot.core.estimator import DisturbanceEstimator, ForceEstimator
 from autopilot.core.fault_injection import FaultPlan
+from autopilot.core.governor import governed_reference, governor_distance
 from autopilot.core.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
 from autopilot.core.mpc import MpcSolution, MpcSolver
-from autopilot.core.targets import Target, TargetSelector
+from autopilot.core.targets import Target, TargetSelector, TrimTargetSelector
 from autopilot.core.terminal_set import TerminalSet, terminal_set
 from autopilot.errors import ControllerError
 from autopilot.params import ControllerConfig, VehicleParams
@@ -99,18 +110,23 @@ class Controller:
         self._config = config
         self._timer = timer
         self._model = discretise(linearise(model_params), config.dt_s)
-        self._limits = constraint_set(config)
+        self._limits = constraint_set(config, config.angle_margin_rad)
         self._terminal = terminal_set(self._model, self._limits, config)
-        self._selector = TargetSelector(self._model, self._limits)
+        self._selector: TargetSelector | TrimTargetSelector
+        if config.disturbance_model == "force":
+            self._selector = TrimTargetSelector(model_params, self._model, self._limits)
+        else:
+            self._selector = TargetSelector(self._model, self._limits)
         self._mpc = MpcSolver(self._model, self._limits, self._terminal, config, timer)
         self._checker: MpcSolver | None = None  # own instance, so checks never disturb step()
-        self._estimator = DisturbanceEstimator(self._model, config.filter_coefficient)
+        self._estimator = self._new_estimator(None)
         self._u_limit_n = config.input_limit_n
         self._reference_m = (0.0, 0.0)
-        solution = self._selector.solve(self._reference_m, self._estimator.d_hat)
+        solution = self._selector.solve(self._reference_m, self._estimator.estimate)
         if not solution.admissible or solution.target is None:
             raise ControllerError(f"the initial reference (0, 0) m is not admissible: {solution.reason}")
         self._target = solution.target
+        self._d_hat = self._selector.equivalent_disturbance(self._target, self._estimator.estimate)
         self._gamma = self._terminal.gamma(self._target.x_ref, self._target.u_ref)
         self._plan_x: np.ndarray | None = None  # last applied plan, absolute
         self._plan_u: np.ndarray | None = None
@@ -144,8 +160,14 @@ class Controller:
 
     @property
     def d_hat(self) -> np.ndarray:
-        """Disturbance estimate, state units per period."""
-        return self._estimator.d_hat
+        """Disturbance of the linear model that the target is solved for, state units per period
+        (with ``disturbance_model = "force"``, the one that makes the exact trim a steady state)."""
+        return self._d_hat.copy()
+
+    @property
+    def disturbance_estimate(self) -> np.ndarray:
+        """The estimator's own estimate: the force (2,), N, or ``d_hat`` (8,) for ``"state"``."""
+        return self._estimator.estimate
 
     @property
     def gamma(self) -> float:
@@ -179,7 +201,7 @@ class Controller:
             ref = (float(y_ref_m[0]), float(y_ref_m[1]))
         except (TypeError, ValueError, IndexError) as exc:
             return self._reference_m, f"reference {y_ref_m!r} is not a pair of numbers: {exc}"
-        solution = self._selector.solve(ref, self._estimator.d_hat)
+        solution = self._selector.solve(ref, self._estimator.estimate)
         if not solution.admissible or solution.target is None:
             return ref, solution.reason
         return ref, solution.target
@@ -196,9 +218,14 @@ class Controller:
             self._estimator.invalidate()
             return self._without_state("non_finite_state", t0)
 
-        d_hat = self._estimator.update(x0)
+        estimate = self._estimator.update(x0)
         t1 = self._timer()
-        solution = self._selector.solve(self._reference_m, d_hat)
+        distance_m = governor_distance(self._config.governor_distance_m, self._target.x_ref[2],
+                                       self._limits.h_limit[2])
+        reference = governed_reference((x0[0], x0[1]), self._reference_m, distance_m)
+        solution = self._selector.solve(reference, estimate)
+        if solution.target is not None:
+            self._d_hat = self._selector.equivalent_disturbance(solution.target, estimate)
         if solution.admissible and solution.target is not None:
             self._set_target(solution.target)
             target_status = "ok"
@@ -223,7 +250,7 @@ class Controller:
         t4 = self._timer()
         return StepResult(
             u_n=u_n, source=source, status=mpc.status, fallback=fallback, x_plan=x_plan,
-            u_plan=u_plan, x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=d_hat.copy(),
+            u_plan=u_plan, x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=self._d_hat.copy(),
             gamma=self._gamma, target_status=target_status, terminal_active=mpc.terminal_active,
             iterations=mpc.iterations, cost=mpc.cost, estimator_s=t1 - t0, ots_s=t2 - t1,
             mpc_s=t3 - t2, total_s=t4 - t0,
@@ -265,8 +292,8 @@ class Controller:
         """
         new = Controller(self._params, config, self._timer, self._fault_plan)
         new._cycle = self._cycle
-        new._estimator = DisturbanceEstimator(new._model, config.filter_coefficient,
-                                              self._estimator.d_hat)
+        if config.disturbance_model == self._config.disturbance_model:
+            new._estimator = new._new_estimator(self._estimator.estimate)
         decision = new.set_reference(self._reference_m)
         if not decision.accepted:
             raise ControllerError(f"reference {self._reference_m} m under the new configuration: "
@@ -276,6 +303,13 @@ class Controller:
         return new
 
     # --- internals --------------------------------------------------------------------
+    def _new_estimator(self, estimate: np.ndarray | None) -> DisturbanceEstimator | ForceEstimator:
+        """The estimator ``disturbance_model`` names, starting from ``estimate`` (None: zero)."""
+        cfg = self._config
+        if cfg.disturbance_model == "force":
+            return ForceEstimator(self._params, cfg.dt_s, cfg.filter_coefficient, estimate)
+        return DisturbanceEstimator(self._model, cfg.filter_coefficient, estimate)
+
     def _injected_fault(self, x0: np.ndarray) -> MpcSolution:
         """A failed solve, as the MPC reports one (plans for inspection only)."""
         horizon = self._config.horizon
@@ -331,7 +365,7 @@ class Controller:
         total_s = self._timer() - t0
         return StepResult(
             u_n=u_n, source=source, status=status, fallback=status, x_plan=x_plan, u_plan=u_plan,
-            x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=self._estimator.d_hat,
+            x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=self._d_hat.copy(),
             gamma=self._gamma, target_status="ok", terminal_active=False, iterations=0,
             cost=math.nan, estimator_s=0.0, ots_s=0.0, mpc_s=0.0, total_s=total_s,
         )
