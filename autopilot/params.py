@@ -36,6 +36,7 @@ __all__ = [
     "ControllerConfig",
     "ParameterError",
     "VehicleParams",
+    "controller_from_table",
     "from_mapping",
     "load_toml",
 ]
@@ -184,6 +185,15 @@ def from_mapping(cls: type[T], data: Mapping[str, Any]) -> T:
         raise ParameterError(f"{cls.__name__}: {exc}") from exc
 
 
+def controller_from_table(table: Mapping[str, Any]) -> ControllerConfig:
+    """A ``[controller]`` table: an optional ``preset`` (default "robust"), then its overrides."""
+    changes = dict(table)
+    preset = changes.pop("preset", "robust")
+    if not isinstance(preset, str):
+        raise ParameterError(f"preset = {preset!r} must be a string")
+    return ControllerConfig.preset(preset, **changes)
+
+
 def load_toml(path: str | Path) -> tuple[VehicleParams, ControllerConfig]:
     """Read ``[vehicle]`` and ``[controller]`` tables from a TOML file (both optional)."""
     path = Path(path)
@@ -199,11 +209,7 @@ def load_toml(path: str | Path) -> tuple[VehicleParams, ControllerConfig]:
         raise ParameterError(f"{path}: unknown table(s) {', '.join(unknown)}; known: controller, vehicle")
     try:
         vehicle = from_mapping(VehicleParams, doc.get("vehicle", {}))
-        table = dict(doc.get("controller", {}))
-        preset = table.pop("preset", "robust")
-        if not isinstance(preset, str):
-            raise ParameterError(f"preset = {preset!r} must be a string")
-        controller = ControllerConfig.preset(preset, **table)
+        controller = controller_from_table(doc.get("controller", {}))
     except ParameterError as exc:
         raise ParameterError(f"{path}: {exc}") from exc
     return vehicle, controller

@@ -45,7 +45,7 @@ distribution:
     thruster_tau_s = 0.0         # also step_s (RK4, 0.001)
 
     [vehicle]                    # the autopilot's belief (fixed values, VehicleParams keys)
-    [controller]                 # the tuning (fixed values, ControllerConfig keys)
+    [controller]                 # the tuning: preset = "robust" (default) or "paper", then ControllerConfig keys
 
     [verdict]
     tolerance_m = 0.1            # also settle_speed_m_s, settle_s, angle_tolerance_deg, lost_m
@@ -66,7 +66,7 @@ from typing import Any
 
 import numpy as np
 
-from autopilot.params import ControllerConfig, ParameterError, VehicleParams, from_mapping
+from autopilot.params import ControllerConfig, ParameterError, VehicleParams, controller_from_table, from_mapping
 
 __all__ = ["CampaignSpec", "Distribution", "FlightSpec", "SpecError", "TargetSpec", "Verdict",
            "flight_seed", "load_spec", "parse_spec"]
@@ -357,7 +357,7 @@ def parse_spec(doc: Mapping[str, Any], name: str = "campaign", source: str = "")
         raise SpecError(f"campaign.duration_s = {duration_s:g} must lie in (0, 3600] s")
     try:
         belief = from_mapping(VehicleParams, doc.get("vehicle", {}))
-        controller = from_mapping(ControllerConfig, doc.get("controller", {}))
+        controller = controller_from_table(doc.get("controller", {}))
     except ParameterError as exc:
         raise SpecError(str(exc)) from exc
     try:
