@@ -100,11 +100,11 @@ class DelayCompensator:
             elif effect_usec < end_usec:
                 switches.append((effect_usec, command))
         x, t = state, time_usec
-        for effect_usec, command in [*sorted(switches, key=lambda s: s[0]), (end_usec, None)]:
+        for effect_usec, switch_to in [*sorted(switches, key=lambda s: s[0]), (end_usec, None)]:
             x = self._propagate(x, thrust, effect_usec - t)
             t = effect_usec
-            if command is not None:
-                thrust = command
+            if switch_to is not None:
+                thrust = switch_to
         return x
 
     def _propagate(self, x: np.ndarray, thrust_n: np.ndarray, duration_usec: int) -> np.ndarray:
@@ -114,4 +114,5 @@ class DelayCompensator:
         prop = self._propagators.get(key)
         if prop is None:  # at most max_delay_s / 1 ms of them
             prop = self._propagators[key] = discretise(self._model, key * _RESOLUTION_USEC * 1e-6)
-        return prop.ad @ x + prop.bd @ thrust_n + prop.cd
+        moved: np.ndarray = prop.ad @ x + prop.bd @ thrust_n + prop.cd
+        return moved

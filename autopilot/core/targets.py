@@ -113,7 +113,8 @@ class TrimTargetSelector:
 
     def equivalent_disturbance(self, target: Target, force_n: np.ndarray) -> np.ndarray:
         """``d`` with ``target`` a steady state of ``x+ = Ad x + Bd u + cd + d`` (state units per period)."""
-        return self._i_minus_ad @ target.x_ref - self._bd @ target.u_ref - self._cd
+        d: np.ndarray = self._i_minus_ad @ target.x_ref - self._bd @ target.u_ref - self._cd
+        return d
 
     def solve(self, y_ref_m: tuple[float, float], force_n: np.ndarray) -> TargetSolution:
         """The target for output ``y_ref_m`` (m) under the external force ``force_n`` (N)."""

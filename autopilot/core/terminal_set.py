@@ -50,7 +50,8 @@ class TerminalSet:
 
     def margins(self, x_ref: np.ndarray, u_ref: np.ndarray) -> np.ndarray:
         """Slack ``b_i - a_i'z_ref`` of every row at the target (unit of the row)."""
-        return self.row_offset - self.row_target[:, :8] @ x_ref - self.row_target[:, 8:] @ u_ref
+        slack: np.ndarray = self.row_offset - self.row_target[:, :8] @ x_ref - self.row_target[:, 8:] @ u_ref
+        return slack
 
     def gamma(self, x_ref: np.ndarray, u_ref: np.ndarray) -> float:
         """Exact largest ``gamma`` such that the ellipsoid and ``u_ref - K e`` meet every limit."""

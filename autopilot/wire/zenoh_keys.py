@@ -57,7 +57,8 @@ def _clean(value: Any) -> Any:
     """Make ``value`` JSON-safe: numpy to lists, non-finite floats to None."""
     if isinstance(value, np.ndarray):
         if value.dtype.kind == "f" and not np.isfinite(value).all():
-            value = np.where(np.isfinite(value), value, None)
+            value = value.astype(object)
+            value[~np.isfinite(value.astype(float))] = None
         return value.tolist()  # finite floats need no further cleaning
     if isinstance(value, np.generic):
         value = value.item()
