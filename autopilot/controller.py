@@ -11,8 +11,11 @@ state, the MPC's relaxed solution is applied and counted as fallback
 Fallbacks, in order, when the MPC gives no verified solution: the next input of the
 previous plan (shifted one period per cycle), else the LQR law ``u_ref - K (x - x_ref)``
 saturated at the input limit; their published state plans are the linear model's
-prediction from the measured state under the input plan. The output is always finite and
-within the limits. A :class:`~autopilot.fault_injection.FaultPlan` (tests only, none by
+prediction from the measured state under the input plan. That safe command is computed
+before the MPC starts, and the MPC's every solve path shares one budget: ``deadline_s``
+of the configuration from the start of :meth:`Controller.step` (or the caller's
+``time_limit_s``), by the injected timer. The output is always finite and within the
+limits. A :class:`~autopilot.fault_injection.FaultPlan` (tests only, none by
 default) makes the MPC solve of its cycles fail with status ``"injected_fault"``.
 """
 
@@ -168,7 +171,11 @@ class Controller:
         return TargetDecision(True, "", ref)
 
     def step(self, state: np.ndarray, time_limit_s: float | None = None) -> StepResult:
-        """One control cycle from the measured ``state`` (8,) with ``time_limit_s`` for the solver."""
+        """One control cycle from the measured ``state`` (8,).
+
+        ``time_limit_s`` is the budget of the whole cycle from this call (s): ``None`` for
+        the configuration's ``deadline_s``, ``math.inf`` for none (offline checks).
+        """
         t0 = self._timer()
         cycle = self._cycle
         self._cycle += 1
@@ -187,20 +194,26 @@ class Controller:
             target_status = "ok"
         else:
             target_status = f"held_previous: {solution.reason}"
+        safe = self._safe_command(x0)
         t2 = self._timer()
+        budget_s = self._config.deadline_s if time_limit_s is None else time_limit_s
         if self._fault_plan is not None and cycle in self._fault_plan.cycles:
             mpc = self._injected_fault(x0)
         else:
-            mpc = self._mpc.solve(x0, self._target, self._gamma, time_limit_s)
+            limit_s = None if math.isinf(budget_s) else budget_s - (t2 - t0)
+            mpc = self._mpc.solve(x0, self._target, self._gamma, limit_s)
         t3 = self._timer()
 
-        if mpc.usable:
+        if mpc.usable and np.all(np.isfinite(mpc.u_plan_n[0])):
             u_n = np.clip(mpc.u_plan_n[0], -self._u_limit_n, self._u_limit_n)
             self._store_plan(mpc.x_plan, mpc.u_plan_n)
             source, x_plan, u_plan = Source(mpc.source), mpc.x_plan, mpc.u_plan_n
             fallback = None if mpc.relaxed is None else f"relaxed_{mpc.relaxed}"
         else:
-            source, u_n, x_plan, u_plan = self._fallback(x0)
+            source, u_n, u_plan = safe
+            if source is Source.PREVIOUS_PLAN:
+                self._plan_index += 1
+            x_plan = self._mpc.rollout(x0, u_plan, self._target)
             fallback = mpc.status
         self._estimator.remember(x0, u_n)
         t4 = self._timer()
@@ -277,29 +290,35 @@ class Controller:
         self._plan_x, self._plan_u, self._plan_index = x_plan, u_plan, 0
 
     def _shifted_plan(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """Next input of the stored plan, and that plan shifted (its tail held), or None."""
+        """Next input of the stored plan, and that plan shifted (its tail held), or None;
+        the stored plan advances one period."""
+        shifted = self._peek_shifted_plan()
+        if shifted is not None:
+            self._plan_index += 1
+        return shifted
+
+    def _peek_shifted_plan(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """What :meth:`_shifted_plan` would return, without advancing the stored plan."""
         if self._plan_u is None or self._plan_index + 1 >= self._plan_u.shape[0]:
             return None
-        self._plan_index += 1
-        k = self._plan_index
+        k = self._plan_index + 1
         horizon = self._plan_u.shape[0]
         idx_u = np.minimum(np.arange(k, k + horizon), horizon - 1)
         idx_x = np.minimum(np.arange(k, k + horizon + 1), horizon)
         u_plan = self._plan_u[idx_u]
         return np.clip(u_plan[0], -self._u_limit_n, self._u_limit_n), self._plan_x[idx_x], u_plan
 
-    def _fallback(self, x0: np.ndarray) -> tuple[Source, np.ndarray, np.ndarray, np.ndarray]:
-        shifted = self._shifted_plan()
+    def _safe_command(self, x0: np.ndarray) -> tuple[Source, np.ndarray, np.ndarray]:
+        """The fallback, ready before the MPC starts: source, command (N) and input plan.
+        The stored plan is not advanced (the caller does that when it applies it)."""
+        shifted = self._peek_shifted_plan()
         if shifted is not None:
             u_n, _, u_plan = shifted
-            source = Source.PREVIOUS_PLAN
-        else:
-            e0 = x0 - self._target.x_ref
-            u_n = np.clip(self._target.u_ref - self._terminal.k @ e0, -self._u_limit_n,
-                          self._u_limit_n)
-            u_plan = np.tile(u_n, (self._config.horizon, 1))
-            source = Source.LQR_FALLBACK
-        return source, u_n, self._mpc.rollout(x0, u_plan, self._target), u_plan
+            return Source.PREVIOUS_PLAN, u_n, u_plan
+        e0 = x0 - self._target.x_ref
+        u_n = np.clip(self._target.u_ref - self._terminal.k @ e0, -self._u_limit_n,
+                      self._u_limit_n)
+        return Source.LQR_FALLBACK, u_n, np.tile(u_n, (self._config.horizon, 1))
 
     def _without_state(self, status: str, t0: float) -> StepResult:
         shifted = self._shifted_plan()

@@ -1,35 +1,40 @@
 """The MPC of paper section II, built once, solved per cycle in deviation coordinates.
 
-Problem, with ``e = x - x_ref`` and ``v = u - u_ref`` about the current target (which
-satisfies the offset-free steady-state equations, so ``e+ = Ad e + Bd v`` exactly)::
+The problem (the design record, with the measurements behind it, is ``docs/mpc-solver.md``).
+With ``e = x - x_ref``, ``v = u - u_ref`` about the current target (which satisfies the
+offset-free steady-state equations, so ``e+ = Ad e + Bd v`` exactly) and the violation
+``t_{k,i} = max(0, |H (x_ref + e_k)|_i - h_limit_i)`` of state row ``i`` at stage ``k``::
 
     min  sum_k 0.5 (e_k'Q e_k + v_k'R v_k) + 0.5 e_N'P e_N
-    s.t. e_0 = x0 - x_ref,  e_{k+1} = Ad e_k + Bd v_k,
-         |H (x_ref + e_k)| <= h_limit  (k = 1..N),  |u_ref + v_k| <= u_limit_n,
-         e_N'P e_N <= gamma
+         + sum_{k,i} (RELAXED_ROW_WEIGHT t_{k,i} + 0.5 RELAXED_ROW_QUADRATIC t_{k,i}^2)
+    s.t. e_0 = x0 - x_ref,  e_{k+1} = Ad e_k + Bd v_k  (k = 0..N-1, rows at k = 1..N),
+         |u_ref + v_k| <= u_limit_n                     (inputs hard),
+         e_N'P e_N <= gamma   when some input sequence meets every state row and reaches it
 
-Paths, tried in order:
+It is feasible from every finite ``x0`` (the input box is not empty). The L1 price is
+exact: when the state rows can be met, its solution meets them, as long as no row
+multiplier of the hard problem exceeds ``RELAXED_ROW_WEIGHT`` (checked on every hard
+solution; a larger one sends the cycle to the soft QP). Paths, cheapest first:
 
 1. ``lqr_unconstrained``: the unconstrained optimum with terminal cost ``P`` is the LQR law
    at every stage, ``e_k = (Ad - Bd K)^k e_0``. One product with a precomputed matrix gives
    the plan and every constrained quantity; if all limits and the ellipsoid hold, it is the
-   constrained optimum (exactly, by convexity).
-2. ``qp``: the condensed QP in ``V = [v_0 .. v_{N-1}]`` (2N variables): with
-   ``[e_1 .. e_N] = Phi e0 + Gamma V``, cost ``0.5 V'H V + (F e0)'V``, the input limits as
-   simple bounds and the 9 state rows of each stage as ``S V`` within bounds that move with
-   ``e0`` and ``x_ref``. ``H``, ``F``, ``S`` are built once; a cycle is one product with
-   ``[F; S_free]`` and one call of DAQP (dual active set, exact to machine precision). If
-   the optimum also meets the ellipsoid it is the optimum of the full problem.
+   optimum (exactly, by convexity).
+2. ``qp``: the condensed QP in ``V = [v_0 .. v_{N-1}]`` (2N variables) with the state rows
+   hard: ``[e_1 .. e_N] = Phi e0 + Gamma V``, cost ``0.5 V'H V + (F e0)'V``, the input
+   limits as simple bounds and the 9 state rows of each stage as ``S V`` within bounds that
+   move with ``e0`` and ``x_ref``; one call of DAQP (dual active set, exact to machine
+   precision). If it meets the ellipsoid it is the optimum.
 3. ``socp``: otherwise the ellipsoid binds: the sparse problem with the second-order cone
    ``|L'e_N| <= sqrt(gamma)`` (``P = L L'``), solved by Clarabel (built once, a cycle
    updates ``b``).
-4. ``qp_relaxed``, when the problem is infeasible from ``x0`` (the nonlinear truth has left
-   what the linear model can recover within the limits):
+4. ``qp_relaxed``: the same problem where path 2 or 3 cannot give its optimum:
 
-   * hard QP infeasible: the same QP with the state rows soft (DAQP sense 8; price
-     ``RELAXED_ROW_WEIGHT`` per unit of violation, an exact L1 penalty, plus DAQP's default
-     quadratic ``1e6``); input limits stay hard; ``relaxed = "state_limits"``.
-   * QP feasible but the ellipsoid out of reach within the limits: the hard QP solution,
+   * state rows infeasible (DAQP's proof) or a row multiplier above the L1 price: the QP
+     with the state rows soft (DAQP soft rows, linear weight ``RELAXED_ROW_WEIGHT``,
+     quadratic ``RELAXED_ROW_QUADRATIC``); no ellipsoid (it is out of reach within the
+     rows); ``relaxed = "state_limits"``.
+   * rows feasible but the ellipsoid out of reach within them: the hard QP solution,
      every limit met; ``relaxed = "terminal_set"``. Unreachability is proven before the
      cone is tried by a Lagrangian lower bound on ``min e_N'P e_N`` over the limits
      (:meth:`MpcSolver.reach_bound`; valid for any multipliers, which a DAQP solve of the
@@ -44,8 +49,12 @@ within ``STATE_TOLERANCE`` of its limit and ``e_N'P e_N <= gamma (1 +
 TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR``, except the one check a ``qp_relaxed``
 solution names as relaxed. A solution that fails is reported as unusable, never applied.
 
-The time limit (s) is shared by the DAQP solves (DAQP's ``time_limit``, which it checks
-every 32 iterations) and the conic solve; the closed-form path 1 always runs.
+One budget: ``time_limit_s`` is shared by every iterative stage (hard QP, reach QP, SOCP,
+soft QP). Each gets only the time left, passed as DAQP's ``time_limit`` (checked every 32
+iterations) or Clarabel's; the time is checked again before each stage starts, and a stage
+that finds it spent is not started (status ``time_limit_reached``). No stage ends on an
+iteration count short of ``_QP_ITER_LIMIT``, which only guards against cycling. The
+closed-form path 1 always runs.
 
 Design choice, measured on this 2-core machine on the stress flight (rest at (-9, -9) to
 (5, 5), N = 40, 150 cycles on the nonlinear model; ``benchmarks/controller_step.py``,
@@ -123,6 +132,7 @@ from autopilot.terminal_set import TerminalSet
 
 __all__ = [
     "BOTH_RELAXED_STATUS",
+    "RELAXED_ROW_QUADRATIC",
     "RELAXED_ROW_WEIGHT",
     "RELAXED_STATUS",
     "TERMINAL_RELAXED_STATUS",
@@ -131,20 +141,23 @@ __all__ = [
     "TERMINAL_REL_TOLERANCE",
     "MpcSolution",
     "MpcSolver",
+    "soft_penalty",
 ]
 
 STATE_TOLERANCE = 1e-4  # largest accepted violation of a state row, in the row's unit
 TERMINAL_REL_TOLERANCE = 1e-6  # accepted relative excess of e_N'P e_N over gamma
 TERMINAL_ABS_FLOOR = 1e-9  # absolute slack, so that gamma = 0 stays checkable
 RELAXED_ROW_WEIGHT = 1e5  # L1 price of a state-row violation, cost units per row unit
+RELAXED_ROW_QUADRATIC = 1e6  # quadratic price 0.5 q t^2 of a violation t, per row unit^2
 RELAXED_STATUS = "infeasible: state limits relaxed"
 BOTH_RELAXED_STATUS = "infeasible: state limits and terminal set relaxed"
 TERMINAL_RELAXED_STATUS = "infeasible: terminal set relaxed"
 _ACTIVE_REL = 1e-4  # a terminal point this close to the boundary counts as active
 _REACH_WEIGHT = 1e4  # weight of 0.5 e_N'P e_N added to the MPC cost in the reach QP
 _ROUNDING_REL = 1e-12  # relative allowance for rounding in the evaluated reach bound
-_QP_ITER_LIMIT = 1000  # DAQP working-set changes per solve
+_QP_ITER_LIMIT = 100_000  # DAQP working-set changes per solve: a guard, the budget ends solves
 
+_SOCP_ROW_PRICE = "socp_row_multiplier_above_price"  # the soft QP is solved instead
 _CLARABEL_OK = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
 _SOCP_INFEASIBLE = tuple(f"socp_{s}" for s in (clarabel.SolverStatus.PrimalInfeasible,
                                                clarabel.SolverStatus.AlmostPrimalInfeasible))
@@ -182,7 +195,7 @@ class MpcSolution:
     u_plan_n: np.ndarray  # (N, 2)
     terminal_active: bool
     iterations: int
-    cost: float
+    cost: float  # the problem's objective, violation price included; NaN when unusable
 
 
 class MpcSolver:
@@ -263,7 +276,9 @@ class MpcSolver:
                      -np.ones(self._qp_upper.size), sense)
             qp.settings = {"iter_limit": _QP_ITER_LIMIT, "time_limit": 0.0}
         weight = np.full(self._qp_upper.size, RELAXED_ROW_WEIGHT)
-        self._qp_soft.soft_weights(w_l=weight, w_u=weight)
+        inverse_quadratic = np.full(self._qp_upper.size, 1.0 / RELAXED_ROW_QUADRATIC)
+        self._qp_soft.soft_weights(w_l=weight, w_u=weight, rho_l=inverse_quadratic,
+                                   rho_u=inverse_quadratic)
 
         # Reach bound: L'e_N = R0 e0 + M v. The reach QP (the MPC cost plus
         # _REACH_WEIGHT 0.5 e_N'P e_N, the same rows) supplies the multipliers of the bound.
@@ -349,6 +364,8 @@ class MpcSolver:
             flag, v, used, lam = self._solve_qp(self._qp_hard, self._sense_hard, self._qp_f,
                                                 start_s, time_limit_s)
             iterations += used
+            if flag == _DAQP_OPTIMAL and np.abs(lam[n_v:]).max(initial=0.0) > RELAXED_ROW_WEIGHT:
+                flag = _DAQP_INFEASIBLE  # the soft problem's optimum breaks a row: solve it
             if flag != _DAQP_INFEASIBLE:
                 if flag != _DAQP_OPTIMAL:
                     return self._unusable(_qp_status(flag, "qp"), e_all, v_all, target, iterations)
@@ -365,10 +382,12 @@ class MpcSolver:
                                         checked, target, gamma, iterations)
                 socp = self._terminal_socp(e0, gamma, terminal_bound, target, start_s,
                                            time_limit_s, iterations, e_all, v_all)
-                if socp.status not in _SOCP_INFEASIBLE:
+                if socp.status in _SOCP_INFEASIBLE:
+                    return self._accept("qp_relaxed", TERMINAL_RELAXED_STATUS, "terminal_set",
+                                        checked, target, gamma, socp.iterations)
+                if socp.status != _SOCP_ROW_PRICE:
                     return socp
-                return self._accept("qp_relaxed", TERMINAL_RELAXED_STATUS, "terminal_set",
-                                    checked, target, gamma, socp.iterations)
+                iterations = socp.iterations
 
         flag, v, used, _ = self._solve_qp(self._qp_soft, self._sense_soft, self._qp_f, start_s,
                                           time_limit_s)
@@ -489,6 +508,11 @@ class MpcSolver:
         iterations += int(solution.iterations)
         if solution.status not in _CLARABEL_OK:
             return self._unusable(f"socp_{solution.status}", e_all, v_all, target, iterations)
+        n_rows = self.horizon * self._n_h
+        n_box = n_rows + self._n_v
+        z = np.asarray(solution.z)[self._n_e:self._n_e + 2 * n_box]
+        if max(z[:n_rows].max(), z[n_box:n_box + n_rows].max()) > RELAXED_ROW_WEIGHT:
+            return self._unusable(_SOCP_ROW_PRICE, e_all, v_all, target, iterations)
         checked = self._check(np.asarray(solution.x)[self._n_e:], e0, terminal_bound)
         if isinstance(checked, str) or not checked.state_ok or not checked.terminal_ok:
             reason = checked if isinstance(checked, str) else (
@@ -518,8 +542,10 @@ class MpcSolver:
         terminal = self._terminal_value(e_n)
         v_clipped = e0_v[n:].copy()
         e_stages = e_all[:-n]
-        cost = 0.5 * (float(self._q_weights @ (e_stages * e_stages))
-                      + float(self._r_weights @ (v_clipped * v_clipped)) + terminal)
+        violation = np.maximum(np.abs(rows - self._centre[:n_h]) - self._half_width[:n_h], 0.0)
+        cost = (0.5 * (float(self._q_weights @ (e_stages * e_stages))
+                       + float(self._r_weights @ (v_clipped * v_clipped)) + terminal)
+                + soft_penalty(violation))
         return _Checked(e_all, v_clipped, cost, terminal, state_ok, terminal <= terminal_bound)
 
     def _accept(self, source: str, status: str, relaxed: str | None, checked: _Checked,
@@ -562,6 +588,12 @@ class MpcSolver:
             self._socp_settings.time_limit = limit_s
             self._socp.update(settings=self._socp_settings)
         return self._socp.solve()
+
+
+def soft_penalty(violation: np.ndarray) -> float:
+    """Price of the state-row violations ``violation`` (>= 0, row units) in the MPC cost."""
+    return float(RELAXED_ROW_WEIGHT * violation.sum()
+                 + 0.5 * RELAXED_ROW_QUADRATIC * (violation * violation).sum())
 
 
 def _qp_status(flag: int, prefix: str) -> str:

@@ -114,7 +114,7 @@ def test_zero_time_limit_falls_back_within_limits() -> None:
     np.testing.assert_allclose(result.x_plan[0], x)
     np.testing.assert_allclose(result.x_plan[1], m.ad @ x + m.bd @ result.u_n + m.cd + result.d_hat,
                                atol=1e-9)
-    good = ctl.step(x)
+    good = ctl.step(x, time_limit_s=math.inf)  # the SOCP, whatever the machine load
     assert good.fallback is None
     again = ctl.step(x, time_limit_s=0.0)
     assert again.source is Source.PREVIOUS_PLAN
