@@ -52,7 +52,8 @@ solution names as relaxed. A solution that fails is reported as unusable, never 
 One budget: ``time_limit_s`` is shared by every iterative stage (hard QP, reach QP, SOCP,
 soft QP). Each gets only the time left, passed as DAQP's ``time_limit`` (checked every 32
 iterations) or Clarabel's; the time is checked again before each stage starts, and a stage
-that finds it spent is not started (status ``time_limit_reached``). No stage ends on an
+that finds it spent is not started (status ``time_limit_reached``); ``SOLVER_OVERRUN_S`` of
+each limit is kept back for the solvers' coarse clocks. No stage ends on an
 iteration count short of ``_QP_ITER_LIMIT``, which only guards against cycling. The
 closed-form path 1 always runs.
 
@@ -136,6 +137,7 @@ __all__ = [
     "RELAXED_ROW_WEIGHT",
     "RELAXED_STATUS",
     "TERMINAL_RELAXED_STATUS",
+    "SOLVER_OVERRUN_S",
     "STATE_TOLERANCE",
     "TERMINAL_ABS_FLOOR",
     "TERMINAL_REL_TOLERANCE",
@@ -147,6 +149,8 @@ __all__ = [
 STATE_TOLERANCE = 1e-4  # largest accepted violation of a state row, in the row's unit
 TERMINAL_REL_TOLERANCE = 1e-6  # accepted relative excess of e_N'P e_N over gamma
 TERMINAL_ABS_FLOOR = 1e-9  # absolute slack, so that gamma = 0 stays checkable
+SOLVER_OVERRUN_S = 0.004  # kept back from each stage's limit: DAQP reads its clock every 32
+# iterations, Clarabel every iteration; measured overruns up to 2.8 ms on a loaded 2-core machine
 RELAXED_ROW_WEIGHT = 1e5  # L1 price of a state-row violation, cost units per row unit
 RELAXED_ROW_QUADRATIC = 1e6  # quadratic price 0.5 q t^2 of a violation t, per row unit^2
 RELAXED_STATUS = "infeasible: state limits relaxed"
@@ -438,7 +442,7 @@ class MpcSolver:
         if time_limit_s is None:
             limit_s = 0.0  # DAQP: no limit
         else:
-            limit_s = time_limit_s - (self._timer() - start_s)
+            limit_s = time_limit_s - (self._timer() - start_s) - SOLVER_OVERRUN_S
             if limit_s <= 0.0:
                 return _DAQP_TIME_LIMIT, self._qp_f, 0, self._qp_f
         if self._qp_time_limit[qp] != limit_s:
@@ -501,7 +505,8 @@ class MpcSolver:
                        start_s: float, time_limit_s: float | None, iterations: int,
                        e_all: np.ndarray, v_all: np.ndarray) -> MpcSolution:
         """Path 3, when the QP optimum leaves the terminal ellipsoid."""
-        remaining_s = None if time_limit_s is None else time_limit_s - (self._timer() - start_s)
+        remaining_s = (None if time_limit_s is None
+                       else time_limit_s - (self._timer() - start_s) - SOLVER_OVERRUN_S)
         if remaining_s is not None and remaining_s <= 0.0:
             return self._unusable("time_limit_reached", e_all, v_all, target, iterations)
         solution = self._solve_socp(e0, gamma, remaining_s)
