@@ -200,8 +200,8 @@ class Controller:
         if self._fault_plan is not None and cycle in self._fault_plan.cycles:
             mpc = self._injected_fault(x0)
         else:
-            limit_s = None if math.isinf(budget_s) else budget_s - (t2 - t0)
-            mpc = self._mpc.solve(x0, self._target, self._gamma, limit_s)
+            mpc = self._mpc.solve(x0, self._target, self._gamma,
+                                  None if math.isinf(budget_s) else budget_s, start_s=t0)
         t3 = self._timer()
 
         if mpc.usable and np.all(np.isfinite(mpc.u_plan_n[0])):
@@ -316,8 +316,11 @@ class Controller:
             u_n, _, u_plan = shifted
             return Source.PREVIOUS_PLAN, u_n, u_plan
         e0 = x0 - self._target.x_ref
-        u_n = np.clip(self._target.u_ref - self._terminal.k @ e0, -self._u_limit_n,
-                      self._u_limit_n)
+        with np.errstate(over="ignore", invalid="ignore"):
+            u_n = np.clip(self._target.u_ref - self._terminal.k @ e0, -self._u_limit_n,
+                          self._u_limit_n)
+        if not np.all(np.isfinite(u_n)):  # a state near the float range overflows the law
+            u_n = np.clip(self._target.u_ref, -self._u_limit_n, self._u_limit_n)
         return Source.LQR_FALLBACK, u_n, np.tile(u_n, (self._config.horizon, 1))
 
     def _without_state(self, status: str, t0: float) -> StepResult:

@@ -331,7 +331,7 @@ class MpcSolver:
 
     def solve(self, x0: np.ndarray, target: Target, gamma: float,
               time_limit_s: float | None = None, closed_form: bool = True,
-              relaxed: bool = False) -> MpcSolution:
+              relaxed: bool = False, start_s: float | None = None) -> MpcSolution:
         """The optimal plan from the finite state ``x0`` towards ``target``.
 
         Parameters
@@ -345,8 +345,10 @@ class MpcSolver:
             against the other).
         relaxed : go straight to the state-relaxed QP (for checking that it equals the hard
             QP when that is feasible).
+        start_s : the injected timer's reading the budget counts from; ``None`` for now.
         """
-        start_s = self._timer()
+        if start_s is None:
+            start_s = self._timer()
         n, horizon, n_h = N_STATES, self.horizon, self._n_h
         x_ref = target.x_ref
         e0 = x0 - x_ref

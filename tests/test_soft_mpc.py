@@ -1,0 +1,147 @@
+"""The always-feasible MPC: optimal for its documented soft problem, and one budget for every path."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from autopilot.controller import Controller, Source
+from autopilot.model import constraint_set, discretise, linearise
+from autopilot.mpc import RELAXED_ROW_QUADRATIC, RELAXED_ROW_WEIGHT, SOLVER_OVERRUN_S, MpcSolver
+from autopilot.params import ControllerConfig, VehicleParams
+from autopilot.targets import TargetSelector
+from autopilot.terminal_set import terminal_set
+from oracles import SoftMpcOracle
+
+CFG = ControllerConfig()
+MODEL = discretise(linearise(VehicleParams()), CFG.dt_s)
+LIMITS = constraint_set(CFG)
+TERMINAL = terminal_set(MODEL, LIMITS, CFG)
+MPC = MpcSolver(MODEL, LIMITS, TERMINAL, CFG)
+SELECTOR = TargetSelector(MODEL, LIMITS)
+Q, R = np.diag(CFG.q_diag), np.diag(CFG.r_diag)
+_BOX = np.array([10.0, 10.0, math.pi / 6, 10.0, 10.0, 10.0, 10.0, 10.0])
+
+
+def _outside_box(rng: np.random.Generator) -> np.ndarray:
+    """A state with one row 0.2-4 (or 0.02-0.4 rad) past its limit, the others within."""
+    x = rng.uniform(-0.8, 0.8, 8) * _BOX
+    x[3] = x[2] + rng.uniform(-0.4, 0.4)
+    row, sign = int(rng.integers(0, 9)), rng.choice([-1.0, 1.0])
+    if row == 8:
+        x[3] = x[2] - sign * (math.pi / 6 + rng.uniform(0.02, 0.4))
+    elif row == 2:
+        x[2] = sign * (math.pi / 6 + rng.uniform(0.02, 0.4))
+    else:
+        x[row] = sign * (_BOX[row] + rng.uniform(0.2, 4.0))
+    return x
+
+
+def test_outside_box_plans_are_optimal_for_the_soft_problem() -> None:
+    oracle = SoftMpcOracle(MODEL.ad, MODEL.bd, MODEL.cd, Q, R, TERMINAL.p, CFG.horizon,
+                           RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC)
+    rng = np.random.default_rng(1400)
+    checked = 0
+    while checked < 100:
+        x0 = _outside_box(rng)
+        target = SELECTOR.solve(tuple(rng.uniform(-8, 8, 2)), np.zeros(8)).target
+        sol = MPC.solve(x0, target, TERMINAL.gamma(target.x_ref, target.u_ref))
+        assert sol.usable, sol.status  # no iteration-limit (or any other) fallback
+        assert np.all(np.abs(sol.u_plan_n) <= CFG.input_limit_n)
+        if sol.relaxed != "state_limits":
+            continue  # the rows can be met: the hard paths, checked against cvxpy in test_mpc
+        cost, violation = oracle.solve(x0, target.x_ref, target.u_ref, np.zeros(8))
+        assert violation > 1e-6  # the oracle agrees that the rows cannot be met
+        assert sol.cost == pytest.approx(cost, rel=1e-3), sol.status
+        checked += 1
+
+
+class _SteppingTimer:
+    """A fake clock: each read advances ``tick_s``; after ``jump_after`` reads it jumps by 1 s."""
+
+    def __init__(self, tick_s: float, jump_after: int) -> None:
+        self.now_s, self.tick_s, self.reads, self.jump_after = 0.0, tick_s, 0, jump_after
+
+    def __call__(self) -> float:
+        self.reads += 1
+        self.now_s += self.tick_s + (1.0 if self.reads == self.jump_after else 0.0)
+        return self.now_s
+
+
+def _spied(ctl: Controller, timer: _SteppingTimer, deadline_s: float) -> list[tuple[str, bool, int]]:
+    """Record each iterative stage of ``ctl``'s MPC: name, whether the budget was spent when
+    it was entered, iterations it ran."""
+    calls: list[tuple[str, bool, int]] = []
+    mpc = ctl._mpc
+    solve_qp, solve_socp = mpc._solve_qp, mpc._solve_socp
+
+    def qp(*args, **kwargs):
+        spent = timer.now_s >= deadline_s
+        out = solve_qp(*args, **kwargs)
+        calls.append(("qp", spent, out[2]))
+        return out
+
+    def socp(e0, gamma, time_limit_s):
+        calls.append(("socp", timer.now_s >= deadline_s, 0))
+        assert time_limit_s is not None and time_limit_s > 0.0
+        return solve_socp(e0, gamma, time_limit_s)
+
+    mpc._solve_qp, mpc._solve_socp = qp, socp
+    return calls
+
+
+@pytest.mark.parametrize("kind", ["hard_qp", "soft_qp"])
+def test_every_path_is_abandoned_when_the_budget_is_spent(kind: str) -> None:
+    tick_s = 1e-5  # far below the budget, so only the jump spends it
+    for jump_after in range(2, 14):  # read 1 is the cycle's start
+        timer = _SteppingTimer(tick_s, jump_after)
+        ctl = Controller(VehicleParams(), CFG, timer=timer)
+        x = np.zeros(8)
+        if kind == "hard_qp":  # the hard QP binds rows
+            assert ctl.set_reference((5.0, 5.0)).accepted
+            x[:2] = -9.0
+        else:  # the state rows are infeasible: hard QP, soft QP
+            x[3] = -0.9
+        start_s = timer.now_s
+        calls = _spied(ctl, timer, start_s + tick_s + CFG.deadline_s)
+        result = ctl.step(x)
+        assert np.all(np.isfinite(result.u_n)) and np.all(np.abs(result.u_n) <= CFG.input_limit_n)
+        for _, spent, iterations in calls:
+            assert not spent or iterations == 0  # no stage runs on a spent budget
+        assert not any(name == "socp" and spent for name, spent, _ in calls)
+        if timer.now_s - start_s > CFG.deadline_s:  # the clock jumped inside the cycle
+            ran = [c for c in calls if not c[1]]
+            finished = result.fallback is None or result.fallback.startswith("relaxed_")
+            if finished:  # the MPC was done before the jump
+                assert all(not spent for _, spent, _ in calls)
+            else:
+                assert result.source is Source.LQR_FALLBACK
+                assert result.fallback == "time_limit_reached", (jump_after, result.status, ran)
+
+
+def test_the_default_budget_is_the_deadline() -> None:
+    timer = _SteppingTimer(CFG.deadline_s - SOLVER_OVERRUN_S, 0)  # one read spends the rest
+    ctl = Controller(VehicleParams(), CFG, timer=timer)
+    x = np.zeros(8)
+    x[3] = -0.9
+    result = ctl.step(x)
+    assert result.source is Source.LQR_FALLBACK and result.fallback == "time_limit_reached"
+    assert ctl.step(x, time_limit_s=math.inf).source is Source.QP_RELAXED
+
+
+_FLOATS = st.floats(min_value=-1e300, max_value=1e300, allow_nan=False, allow_infinity=False)
+_PLAUSIBLE = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False, allow_infinity=False)
+_RANDOM_CTL = Controller(VehicleParams(), CFG)
+
+
+@settings(max_examples=60, deadline=None)
+@given(arrays(np.float64, 8, elements=st.one_of(_PLAUSIBLE, _FLOATS)))
+def test_random_finite_states_give_finite_commands_within_limits(state: np.ndarray) -> None:
+    result = _RANDOM_CTL.step(state)
+    assert np.all(np.isfinite(result.u_n)), (state, result.status)
+    assert np.all(np.abs(result.u_n) <= CFG.input_limit_n)
