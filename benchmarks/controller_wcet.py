@@ -84,7 +84,7 @@ def _stats(times_s: list[float]) -> dict[str, float]:
 
 def measure(count: int) -> dict:
     """Run the cold cycles with the ``autopilot`` package on ``sys.path``; the figures."""
-    from autopilot.controller import Controller
+    from autopilot.core.controller import Controller
     from autopilot.params import ControllerConfig, VehicleParams
 
     config = ControllerConfig()

@@ -9,14 +9,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
-
-from autopilot.controller import Controller, Source
-from autopilot.model import constraint_set, discretise, linearise
-from autopilot.mpc import RELAXED_ROW_QUADRATIC, RELAXED_ROW_WEIGHT, SOLVER_OVERRUN_S, MpcSolver
-from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.targets import TargetSelector
-from autopilot.terminal_set import terminal_set
 from oracles import SoftMpcOracle
+
+from autopilot.core.controller import Controller, Source
+from autopilot.core.model import constraint_set, discretise, linearise
+from autopilot.core.mpc import RELAXED_ROW_QUADRATIC, RELAXED_ROW_WEIGHT, SOLVER_OVERRUN_S, MpcSolver
+from autopilot.core.targets import TargetSelector
+from autopilot.core.terminal_set import terminal_set
+from autopilot.params import ControllerConfig, VehicleParams
 
 CFG = ControllerConfig()
 MODEL = discretise(linearise(VehicleParams()), CFG.dt_s)

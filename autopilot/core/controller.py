@@ -15,7 +15,7 @@ prediction from the measured state under the input plan. That safe command is co
 before the MPC starts, and the MPC's every solve path shares one budget: ``deadline_s``
 of the configuration from the start of :meth:`Controller.step` (or the caller's
 ``time_limit_s``), by the injected timer. The output is always finite and within the
-limits. A :class:`~autopilot.fault_injection.FaultPlan` (tests only, none by
+limits. A :class:`~autopilot.core.fault_injection.FaultPlan` (tests only, none by
 default) makes the MPC solve of its cycles fail with status ``"injected_fault"``.
 """
 
@@ -23,20 +23,20 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from enum import Enum
-from typing import Callable
+from enum import StrEnum
 
 import numpy as np
 
+from autopilot.core.estimator import DisturbanceEstimator
+from autopilot.core.fault_injection import FaultPlan
+from autopilot.core.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
+from autopilot.core.mpc import MpcSolution, MpcSolver
+from autopilot.core.targets import Target, TargetSelector
+from autopilot.core.terminal_set import TerminalSet, terminal_set
 from autopilot.errors import ControllerError
-from autopilot.estimator import DisturbanceEstimator
-from autopilot.fault_injection import FaultPlan
-from autopilot.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
-from autopilot.mpc import MpcSolution, MpcSolver
 from autopilot.params import ControllerConfig, VehicleParams
-from autopilot.targets import Target, TargetSelector
-from autopilot.terminal_set import TerminalSet, terminal_set
 
 __all__ = ["INJECTED_FAULT_STATUS", "Controller", "ControllerError", "Source", "StepResult",
            "TargetDecision"]
@@ -44,7 +44,7 @@ __all__ = ["INJECTED_FAULT_STATUS", "Controller", "ControllerError", "Source", "
 INJECTED_FAULT_STATUS = "injected_fault"
 
 
-class Source(str, Enum):
+class Source(StrEnum):
     """Which path produced the applied input."""
 
     LQR_UNCONSTRAINED = "lqr_unconstrained"
@@ -253,7 +253,7 @@ class Controller:
         solution = self._checker.solve(x, self._target, self._gamma)
         return solution.usable and solution.relaxed is None
 
-    def reconfigure(self, config: ControllerConfig) -> "Controller":
+    def reconfigure(self, config: ControllerConfig) -> Controller:
         """A new controller with ``config``, keeping the reference, ``d_hat`` and plan where they fit.
 
         Raises :class:`ControllerError` when the active reference is not admissible under
