@@ -4,8 +4,10 @@ Usage: ``python benchmarks/controller_wcet.py [--json PATH] [--states N] [--base
 Each cycle starts cold: the controller forgets its last state and its plan before every
 step, so no solve is warm-started from a neighbouring state and the fallback is the
 saturated LQR law. A cycle is ``Controller.step(state)`` with the configuration's
-deadline (20 ms) passed as its budget (both trees), timed by the controller's own timer. The states, equal
-numbers of each class, drawn from one seed:
+deadline (20 ms) passed as its budget (both trees), timed by the controller's own timer;
+its thread CPU time and the 1-minute load average before and after the run are reported
+too (on a shared machine the gap between wall and CPU time is time spent preempted). The
+states, equal numbers of each class, drawn from one seed:
 
 * ``inside``: within every state limit;
 * ``just_outside``: one row 0.2-4 m (m/s, rad/s) or 0.02-0.4 rad past its limit;
@@ -29,6 +31,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -91,6 +94,8 @@ def measure(count: int) -> dict:
     ctl = Controller(VehicleParams(), config)
     u_limit = config.input_limit_n
     per_class: dict[str, list[float]] = {k: [] for k in CLASSES}
+    cpu_s: list[float] = []
+    load_before = os.getloadavg()[0]
     sources: dict[str, Counter] = {k: Counter() for k in CLASSES}
     statuses: Counter = Counter()
     over, nonfinite, out_of_limit = 0, 0, 0
@@ -99,7 +104,9 @@ def measure(count: int) -> dict:
     for kind, x in states:
         ctl.forget_last_state()
         ctl._plan_x = ctl._plan_u = None  # cold: no previous plan to fall back on
+        cpu_start_s = time.thread_time()
         result = ctl.step(x, time_limit_s=config.deadline_s)
+        cpu_s.append(time.thread_time() - cpu_start_s)
         per_class[kind].append(result.total_s)
         sources[kind][result.source.value] += 1
         if result.source.value in _FALLBACKS:
@@ -112,6 +119,7 @@ def measure(count: int) -> dict:
         **_stats(all_times), "states": count, "deadline_ms": config.deadline_s * 1e3,
         "over_deadline": int(over), "nonfinite": int(nonfinite), "out_of_limit": int(out_of_limit),
         "fallback_statuses": dict(statuses),
+        "cpu": _stats(cpu_s), "loadavg_1min": [load_before, os.getloadavg()[0]],
         "classes": {k: {**_stats(per_class[k]), "count": len(per_class[k]),
                         "sources": dict(sources[k])} for k in CLASSES},
     }
@@ -150,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: p50 {fig['p50_ms']:.3f} ms, p99 {fig['p99_ms']:.3f} ms, "
                   f"max {fig['max_ms']:.3f} ms, over deadline {fig['over_deadline']}, "
                   f"non-finite {fig['nonfinite']}, fallbacks {fig['fallback_statuses']}")
+            cpu = fig.get("cpu")
+            if cpu is not None:  # an older tree's JSON may lack it
+                print(f"  thread CPU p50 {cpu['p50_ms']:.3f} p99 {cpu['p99_ms']:.3f} max "
+                      f"{cpu['max_ms']:.3f} ms; load average {fig['loadavg_1min']}")
             for kind, c in fig["classes"].items():
                 print(f"  {kind:13s} p50 {c['p50_ms']:.3f} p99 {c['p99_ms']:.3f} "
                       f"max {c['max_ms']:.3f} ms  {c['sources']}")

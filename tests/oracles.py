@@ -1,4 +1,4 @@
-"""Independent cvxpy formulations of the paper's OTS and MPC problems (test oracles only).
+"""Independent cvxpy (and direct Clarabel) formulations of the paper's OTS and MPC problems (test oracles only).
 
 Written from the paper's equations in absolute coordinates, sharing nothing with the
 controller but the model matrices and the limits.
@@ -6,8 +6,10 @@ controller but the model matrices and the limits.
 
 from __future__ import annotations
 
+import clarabel
 import cvxpy as cp
 import numpy as np
+import scipy.sparse as sp
 
 
 def state_rows(x: cp.Expression, psi_lim: float, rel_lim: float, box: float) -> list:
@@ -79,37 +81,67 @@ def terminal_reach_oracle(ad, bd, cd, d_hat, x0, x_ref, p, horizon, *, psi_lim=n
     return float(prob.value)
 
 
-
 class SoftMpcOracle:
     """The MPC with soft state rows (price ``row_weight t + 0.5 row_quadratic t^2`` per
-    violation ``t``), hard inputs and no terminal constraint, built once in cvxpy with the
-    start, the target and the disturbance as parameters; solved by Clarabel."""
+    violation ``t``), hard inputs and no terminal constraint, in absolute coordinates with
+    explicit states, inputs and slacks; solved by Clarabel directly (the sparse matrices
+    are assembled once, each solve sets the start, the target and the disturbance)."""
 
     def __init__(self, ad, bd, cd, q, r, p, horizon, row_weight, row_quadratic, *,
                  psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, u_lim=20.0):
         n, m = ad.shape[0], bd.shape[1]
-        self.x0, self.d_hat = cp.Parameter(n), cp.Parameter(n)
-        self.x_ref, self.u_ref = cp.Parameter(n), cp.Parameter(m)
-        x = cp.Variable((horizon + 1, n))
-        u = cp.Variable((horizon, m))
-        self.t = cp.Variable((horizon, 9), nonneg=True)
-        others = [0, 1, 3, 4, 5, 6, 7]
-        limits = np.array([psi_lim, rel_lim] + [box] * len(others))
-        cons = [x[0] == self.x0]
-        cost = 0
-        for k in range(horizon):
-            row = cp.hstack([x[k + 1, 2], x[k + 1, 2] - x[k + 1, 3], x[k + 1, others]])
-            cons += [x[k + 1] == ad @ x[k] + bd @ u[k] + cd + self.d_hat,
-                     cp.abs(row) <= limits + self.t[k], cp.abs(u[k]) <= u_lim]
-            cost += 0.5 * (cp.quad_form(x[k] - self.x_ref, q) + cp.quad_form(u[k] - self.u_ref, r))
-        cost += (0.5 * cp.quad_form(x[horizon] - self.x_ref, p) + row_weight * cp.sum(self.t)
-                 + 0.5 * row_quadratic * cp.sum_squares(self.t))
-        self.problem = cp.Problem(cp.Minimize(cost), cons)
+        rows = np.zeros((9, n))
+        rows[0, 2], rows[1, 2], rows[1, 3] = 1.0, 1.0, -1.0  # psi, psi - theta
+        for j, state in enumerate([0, 1, 3, 4, 5, 6, 7]):
+            rows[2 + j, state] = 1.0
+        limits = np.array([psi_lim, rel_lim] + [box] * 7)
+        n_x, n_u, n_t = (horizon + 1) * n, horizon * m, horizon * 9
+        self._horizon, self._n_x, self._n_u = horizon, n_x, n_u
+        self._q, self._r, self._p, self._w = q, r, p, row_weight
+        stage_q = sp.kron(sp.eye(horizon), sp.csc_matrix(q))
+        hess = sp.block_diag([stage_q, sp.csc_matrix(p), sp.kron(sp.eye(horizon), sp.csc_matrix(r)),
+                              row_quadratic * sp.eye(n_t)], format="csc")
+        self._hess = sp.triu(hess, format="csc")
+        # Zero cone: x_0 = x0 and x_{k+1} - Ad x_k - Bd u_k = cd + d_hat.
+        shift = sp.eye(horizon + 1, k=-1, format="csc")
+        dyn = sp.hstack([sp.eye(n_x) - sp.kron(shift, sp.csc_matrix(ad)),
+                         -sp.kron(sp.vstack([sp.csc_matrix((1, horizon)), sp.eye(horizon)]),
+                                  sp.csc_matrix(bd)),
+                         sp.csc_matrix((n_x, n_t))])
+        # Nonnegative cone: +-rows x_k - t_k <= limits (k = 1..N), -t <= 0, +-u <= u_lim.
+        pick = sp.hstack([sp.csc_matrix((horizon, 1)), sp.eye(horizon)])
+        rows_x = sp.kron(pick, sp.csc_matrix(rows))
+        zeros_u = sp.csc_matrix((n_t, n_u))
+        ineq = sp.vstack([
+            sp.hstack([rows_x, zeros_u, -sp.eye(n_t)]),
+            sp.hstack([-rows_x, zeros_u, -sp.eye(n_t)]),
+            sp.hstack([sp.csc_matrix((n_t, n_x + n_u)), -sp.eye(n_t)]),
+            sp.hstack([sp.csc_matrix((n_u, n_x)), sp.eye(n_u), sp.csc_matrix((n_u, n_t))]),
+            sp.hstack([sp.csc_matrix((n_u, n_x)), -sp.eye(n_u), sp.csc_matrix((n_u, n_t))]),
+        ])
+        self._a = sp.vstack([dyn, ineq], format="csc")
+        self._b_ineq = np.concatenate([np.tile(limits, horizon), np.tile(limits, horizon),
+                                       np.zeros(n_t), np.full(2 * n_u, u_lim)])
+        self._cd = cd
+        self._cones = [clarabel.ZeroConeT(n_x), clarabel.NonnegativeConeT(ineq.shape[0])]
+        self._settings = clarabel.DefaultSettings()
+        self._settings.verbose = False
+        for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
+            setattr(self._settings, name, 1e-10)
 
     def solve(self, x0, x_ref, u_ref, d_hat) -> tuple[float, float]:
         """Optimal cost and the largest violation of the optimum (row units)."""
-        self.x0.value, self.x_ref.value, self.u_ref.value, self.d_hat.value = x0, x_ref, u_ref, d_hat
-        self.problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10,
-                           tol_feas=1e-10)
-        assert self.problem.status in ("optimal", "optimal_inaccurate"), self.problem.status
-        return float(self.problem.value), float(self.t.value.max())
+        horizon = self._horizon
+        b_dyn = np.concatenate([x0, np.tile(self._cd + d_hat, horizon)])
+        q_x = np.concatenate([np.tile(-self._q @ x_ref, horizon), -self._p @ x_ref])
+        lin = np.concatenate([q_x, np.tile(-self._r @ u_ref, horizon),
+                              np.full(horizon * 9, self._w)])
+        const = 0.5 * (horizon * x_ref @ self._q @ x_ref + x_ref @ self._p @ x_ref
+                       + horizon * u_ref @ self._r @ u_ref)
+        solver = clarabel.DefaultSolver(self._hess, lin, self._a,
+                                        np.concatenate([b_dyn, self._b_ineq]), self._cones,
+                                        self._settings)
+        sol = solver.solve()
+        assert str(sol.status) == "Solved", sol.status
+        t = np.asarray(sol.x)[self._n_x + self._n_u:]
+        return float(sol.obj_val) + float(const), float(t.max())

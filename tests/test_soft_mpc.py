@@ -13,7 +13,13 @@ from oracles import SoftMpcOracle
 
 from autopilot.core.controller import Controller, Source
 from autopilot.core.model import constraint_set, discretise, linearise
-from autopilot.core.mpc import RELAXED_ROW_QUADRATIC, RELAXED_ROW_WEIGHT, SOLVER_OVERRUN_S, MpcSolver
+from autopilot.core.mpc import (
+    RELAXED_ROW_QUADRATIC,
+    RELAXED_ROW_WEIGHT,
+    SOLVER_OVERRUN_S,
+    UNRECOVERABLE_STATUS,
+    MpcSolver,
+)
 from autopilot.core.targets import TargetSelector
 from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
@@ -59,6 +65,49 @@ def test_outside_box_plans_are_optimal_for_the_soft_problem() -> None:
         assert violation > 1e-6  # the oracle agrees that the rows cannot be met
         assert sol.cost == pytest.approx(cost, rel=1e-3), sol.status
         checked += 1
+
+
+def _row_extremes(x0: np.ndarray, stage: int, row: int) -> tuple[float, float]:
+    """Least and largest value of state row ``row`` at ``stage`` over every input sequence
+    within the limits, by simulating the two extreme vertices of the input box (the row is
+    affine in the inputs, so they attain its range)."""
+    h = LIMITS.h[row]
+    gain = [h @ np.linalg.matrix_power(MODEL.ad, stage - 1 - j) @ MODEL.bd for j in range(stage)]
+    values = []
+    for sign in (-1.0, 1.0):
+        x = x0.copy()
+        for j in range(stage):
+            x = MODEL.ad @ x + MODEL.bd @ (sign * CFG.input_limit_n * np.sign(gain[j])) + MODEL.cd
+        values.append(float(h @ x))
+    return values[0], values[1]
+
+
+def test_rows_proven_out_of_reach_cannot_be_met() -> None:
+    rng = np.random.default_rng(1401)
+    target = SELECTOR.solve((2.0, -3.0), np.zeros(8)).target
+    proven = 0
+    for _ in range(40):
+        x0 = _outside_box(rng)
+        out = MPC.rows_out_of_reach(x0, target)
+        for k, i in zip(*np.nonzero(out), strict=True):
+            low, high = _row_extremes(x0, int(k) + 1, int(i))
+            limit = LIMITS.h_limit[i]
+            assert low > limit or high < -limit, (k, i, low, high, limit)
+            proven += 1
+    assert proven >= 40  # the proof fires on these states
+
+
+def test_unrecoverable_states_get_the_safe_command_without_a_solve() -> None:
+    ctl = Controller(VehicleParams(), CFG)
+    x = np.zeros(8)
+    x[1], x[5] = 500.0, 50.0  # 500 m up, climbing at 50 m/s: the thrust cannot bring y back
+    assert MPC.rows_out_of_reach(x, ctl._target)[:, 1].all()  # row 1 of H is y
+    result = ctl.step(x)
+    assert result.source is Source.LQR_FALLBACK and result.iterations == 0
+    assert result.fallback == f"{UNRECOVERABLE_STATUS}: {LIMITS.names[1]}"
+    x_ref, u_ref = ctl.target
+    expected = np.clip(u_ref - TERMINAL.k @ (x - x_ref), -CFG.input_limit_n, CFG.input_limit_n)
+    np.testing.assert_allclose(result.u_n, expected)
 
 
 class _SteppingTimer:

@@ -142,6 +142,7 @@ __all__ = [
     "STATE_TOLERANCE",
     "TERMINAL_ABS_FLOOR",
     "TERMINAL_REL_TOLERANCE",
+    "UNRECOVERABLE_STATUS",
     "MpcSolution",
     "MpcSolver",
     "soft_penalty",
@@ -157,6 +158,7 @@ RELAXED_ROW_QUADRATIC = 1e6  # quadratic price 0.5 q t^2 of a violation t, per r
 RELAXED_STATUS = "infeasible: state limits relaxed"
 BOTH_RELAXED_STATUS = "infeasible: state limits and terminal set relaxed"
 TERMINAL_RELAXED_STATUS = "infeasible: terminal set relaxed"
+UNRECOVERABLE_STATUS = "unrecoverable"  # a state row out of reach at every stage
 _ACTIVE_REL = 1e-4  # a terminal point this close to the boundary counts as active
 _REACH_WEIGHT = 1e4  # weight of 0.5 e_N'P e_N added to the MPC cost in the reach QP
 _ROUNDING_REL = 1e-12  # relative allowance for rounding in the evaluated reach bound
@@ -291,6 +293,10 @@ class MpcSolver:
         self._reach_m = terminal.p_sqrt_t @ t_e[-n:]
         self._reach_f = self._qp_e0[:n_v] + _REACH_WEIGHT * self._reach_m.T @ self._reach_r0
         self._rows_t = np.ascontiguousarray(rows.T)
+        # Interval bound of S v over the input box: centre S_u (-u_ref), radius |S| u_limit.
+        self._rows_u = rows @ np.kron(np.ones((horizon, 1)), np.eye(m))
+        self._rows_radius = np.abs(rows) @ np.full(n_v, limits.u_limit_n)
+        self._row_names = limits.names
         self._reach_sense = self._sense_hard.copy()
         self._qp_reach = daqp.Model()
         reach_hessian = hessian + _REACH_WEIGHT * self._reach_m.T @ self._reach_m
@@ -367,7 +373,11 @@ class MpcSolver:
 
         self._set_qp_vectors(e0)
         iterations = 0
-        if not relaxed:
+        out_of_reach = self._rows_out_of_reach(target)
+        if out_of_reach is not None and out_of_reach.all(axis=0).any():
+            name = self._row_names[int(np.flatnonzero(out_of_reach.all(axis=0))[0])]
+            return self._unusable(f"{UNRECOVERABLE_STATUS}: {name}", e_all, v_all, target, 0)
+        if not relaxed and out_of_reach is None:
             flag, v, used, lam = self._solve_qp(self._qp_hard, self._sense_hard, self._qp_f,
                                                 start_s, time_limit_s)
             iterations += used
@@ -409,6 +419,24 @@ class MpcSolver:
         status = RELAXED_STATUS if checked.terminal_ok else BOTH_RELAXED_STATUS
         return self._accept("qp_relaxed", status, "state_limits", checked, target, gamma,
                             iterations)
+
+    def rows_out_of_reach(self, x0: np.ndarray, target: Target) -> np.ndarray:
+        """Which state rows (N, 9; stage k+1 in row k) no input sequence within the limits
+        can meet from ``x0``, proven by the interval of each row over the input box."""
+        self._set_centre(target)
+        self._set_qp_vectors(np.asarray(x0, dtype=float) - target.x_ref)
+        out = self._rows_out_of_reach(target)
+        return np.zeros((self.horizon, self._n_h), dtype=bool) if out is None else out
+
+    def _rows_out_of_reach(self, target: Target) -> np.ndarray | None:
+        """Which state rows (N, 9) no input sequence within the limits can meet, by the
+        interval of ``S v`` over the input box; ``None`` when none is proven so."""
+        n_v = self._n_v
+        centre = self._rows_u @ -target.u_ref
+        lo, hi = self._qp_lower[n_v:], self._qp_upper[n_v:]
+        slack = _ROUNDING_REL * (np.abs(lo) + np.abs(hi) + self._rows_radius) + _ROUNDING_REL
+        out = (centre + self._rows_radius < lo - slack) | (centre - self._rows_radius > hi + slack)
+        return out.reshape(self.horizon, self._n_h) if out.any() else None
 
     def rollout(self, x0: np.ndarray, u_plan_n: np.ndarray, target: Target) -> np.ndarray:
         """States (N+1, 8) from ``x0`` under the inputs ``u_plan_n`` (N, 2), N, by the linear model."""
