@@ -20,6 +20,15 @@ solution; a larger one sends the cycle to the soft QP). Paths, cheapest first:
    at every stage, ``e_k = (Ad - Bd K)^k e_0``. One product with a precomputed matrix gives
    the plan and every constrained quantity; if all limits and the ellipsoid hold, it is the
    optimum (exactly, by convexity).
+Before any QP, an interval bound proves rows out of reach: over the input box, row ``i``
+at stage ``k`` of ``S V`` lies within ``S_k,i V_mid +- |S_k,i| u_limit_n``; when that
+interval misses the row's bounds, no input sequence meets the row (so the hard QP is
+infeasible and is skipped). Rule for states the problem cannot help: when some row is out
+of reach at *every* stage 1..N (e.g. 500 m up climbing at 50 m/s, beyond what the thrust
+can undo in the horizon), no QP is solved; the solution is unusable with status
+``"unrecoverable: <row>"`` and the controller applies its safe command (next input of the
+previous plan, else the saturated LQR law): finite, within the limits, in microseconds.
+
 2. ``qp``: the condensed QP in ``V = [v_0 .. v_{N-1}]`` (2N variables) with the state rows
    hard: ``[e_1 .. e_N] = Phi e0 + Gamma V``, cost ``0.5 V'H V + (F e0)'V``, the input
    limits as simple bounds and the 9 state rows of each stage as ``S V`` within bounds that
@@ -30,8 +39,8 @@ solution; a larger one sends the cycle to the soft QP). Paths, cheapest first:
    updates ``b``).
 4. ``qp_relaxed``: the same problem where path 2 or 3 cannot give its optimum:
 
-   * state rows infeasible (DAQP's proof) or a row multiplier above the L1 price: the QP
-     with the state rows soft (DAQP soft rows, linear weight ``RELAXED_ROW_WEIGHT``,
+   * state rows infeasible (the interval proof, else DAQP's) or a row multiplier above
+     the L1 price: the QP with the state rows soft (DAQP soft rows, linear weight ``RELAXED_ROW_WEIGHT``,
      quadratic ``RELAXED_ROW_QUADRATIC``); no ellipsoid (it is out of reach within the
      rows); ``relaxed = "state_limits"``.
    * rows feasible but the ellipsoid out of reach within them: the hard QP solution,
