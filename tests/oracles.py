@@ -1,4 +1,4 @@
-"""Independent cvxpy formulations of the paper's OTS and MPC problems (test oracles only).
+"""Independent cvxpy (and direct Clarabel) formulations of the paper's OTS and MPC problems (test oracles only).
 
 Written from the paper's equations in absolute coordinates, sharing nothing with the
 controller but the model matrices and the limits.
