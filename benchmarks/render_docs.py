@@ -54,12 +54,35 @@ def _step(scenario: str) -> tuple[Row, ...]:
     )
 
 
+def _wcet() -> tuple[Row, ...]:
+    def times(d: Data) -> str:
+        return f"{d['p50_ms']:.2f} / {d['p99_ms']:.2f} / {d['max_ms']:.1f} ms"
+    return (
+        Row("ours: p50 / p99 / max", lambda d: times(d["ours"]), "p99 <= 2 ms, max <= 10 ms"),
+        Row("ours: thread CPU p50 / p99 / max", lambda d: times(d["ours"]["cpu"])),
+        Row("ours: over the deadline, non-finite, out of limits",
+            lambda d: f"{d['ours']['over_deadline']}, {d['ours']['nonfinite']}, {d['ours']['out_of_limit']}",
+            "0, 0, 0"),
+        Row("baseline (main): p50 / p99 / max", lambda d: times(d["baseline"])),
+        Row("baseline (main): over the deadline, non-finite",
+            lambda d: f"{d['baseline']['over_deadline']}, {d['baseline']['nonfinite']}"),
+        Row("1-minute load average before / after (ours)",
+            lambda d: " / ".join(f"{v:.1f}" for v in d["ours"]["loadavg_1min"])),
+    )
+
+
 BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark("controller_step", "python benchmarks/controller_step.py --json docs/data/controller_step.json",
               "the full cycle (estimator, OTS, gamma, MPC) over 150 closed-loop steps on the nonlinear model; the "
               "baseline rebuilds a cvxpy problem every step and solves it with Clarabel, as the paper's code does; "
               "median of 3 repeats",
               _step("nominal") + _step("stress")),
+    Benchmark("controller_wcet",
+              "python benchmarks/controller_wcet.py --baseline MAIN_CHECKOUT --json docs/data/controller_wcet.json",
+              "cold single cycles from 10,000 seeded states (inside the box, just outside, up to 1 km and 100 m/s, "
+              "angles past their limits, swinging load), each with the 20 ms deadline as its budget; the baseline "
+              "is the same script run on a checkout of main",
+              _wcet()),
     Benchmark("sim_speed", "python benchmarks/sim_speed.py --json docs/data/sim_speed.json",
               "the simulator alone",
               (Row("dynamics alone (1 ms RK4): simulated s per wall s", lambda d: f"{d['dynamics_rtf']:.0f}", ">= 500"),

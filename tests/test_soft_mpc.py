@@ -154,7 +154,7 @@ def test_every_path_is_abandoned_when_the_budget_is_spent(kind: str) -> None:
         if kind == "hard_qp":  # the hard QP binds rows
             assert ctl.set_reference((5.0, 5.0)).accepted
             x[:2] = -9.0
-        else:  # the state rows are infeasible: hard QP, soft QP
+        else:  # psi - theta out of reach at stage 1: the interval proof skips the hard QP
             x[3] = -0.9
         start_s = timer.now_s
         calls = _spied(ctl, timer, start_s + tick_s + CFG.deadline_s)
