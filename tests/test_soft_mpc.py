@@ -158,7 +158,7 @@ def test_every_path_is_abandoned_when_the_budget_is_spent(kind: str) -> None:
             x[3] = -0.9
         start_s = timer.now_s
         calls = _spied(ctl, timer, start_s + tick_s + CFG.deadline_s)
-        result = ctl.step(x)
+        result = ctl.step(x, time_limit_s=CFG.deadline_s)
         assert np.all(np.isfinite(result.u_n)) and np.all(np.abs(result.u_n) <= CFG.input_limit_n)
         for _, spent, iterations in calls:
             assert not spent or iterations == 0  # no stage runs on a spent budget
@@ -173,13 +173,14 @@ def test_every_path_is_abandoned_when_the_budget_is_spent(kind: str) -> None:
                 assert result.fallback == "time_limit_reached", (jump_after, result.status, ran)
 
 
-def test_the_default_budget_is_the_deadline() -> None:
+def test_the_budget_counts_from_the_start_of_the_cycle_and_none_means_no_limit() -> None:
     timer = _SteppingTimer(CFG.deadline_s - SOLVER_OVERRUN_S, 0)  # one read spends the rest
     ctl = Controller(VehicleParams(), CFG, timer=timer)
     x = np.zeros(8)
     x[3] = -0.9
-    result = ctl.step(x)
+    result = ctl.step(x, time_limit_s=CFG.deadline_s)
     assert result.source is Source.LQR_FALLBACK and result.fallback == "time_limit_reached"
+    assert ctl.step(x).source is Source.QP_RELAXED
     assert ctl.step(x, time_limit_s=math.inf).source is Source.QP_RELAXED
 
 

@@ -12,9 +12,9 @@ Fallbacks, in order, when the MPC gives no verified solution: the next input of 
 previous plan (shifted one period per cycle), else the LQR law ``u_ref - K (x - x_ref)``
 saturated at the input limit; their published state plans are the linear model's
 prediction from the measured state under the input plan. That safe command is computed
-before the MPC starts, and the MPC's every solve path shares one budget: ``deadline_s``
-of the configuration from the start of :meth:`Controller.step` (or the caller's
-``time_limit_s``), by the injected timer. The output is always finite and within the
+before the MPC starts, and the MPC's every solve path shares one budget, the caller's
+``time_limit_s`` from the start of :meth:`Controller.step` (the loop passes what is left
+of its deadline), by the injected timer. The output is always finite and within the
 limits. A :class:`~autopilot.core.fault_injection.FaultPlan` (tests only, none by
 default) makes the MPC solve of its cycles fail with status ``"injected_fault"``.
 """
@@ -190,8 +190,8 @@ class Controller:
     def step(self, state: np.ndarray, time_limit_s: float | None = None) -> StepResult:
         """One control cycle from the measured ``state`` (8,).
 
-        ``time_limit_s`` is the budget of the whole cycle from this call (s): ``None`` for
-        the configuration's ``deadline_s``, ``math.inf`` for none (offline checks).
+        ``time_limit_s`` is the budget of the whole cycle from this call (s); ``None`` (or
+        ``math.inf``) for none, so offline runs do not depend on the machine's load.
         """
         t0 = self._timer()
         cycle = self._cycle
@@ -213,7 +213,7 @@ class Controller:
             target_status = f"held_previous: {solution.reason}"
         safe = self._safe_command(x0)
         t2 = self._timer()
-        budget_s = self._config.deadline_s if time_limit_s is None else time_limit_s
+        budget_s = math.inf if time_limit_s is None else time_limit_s
         if self._fault_plan is not None and cycle in self._fault_plan.cycles:
             mpc = self._injected_fault(x0)
         else:
