@@ -19,9 +19,10 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m gcs_cli.demo
 
-# Lint: ruff over the tree.
+# Lint: ruff over the tree, mypy strict on the core and the wire (pyproject.toml says which files).
 lint: $(STAMP)
 	$(BIN)/python -m ruff check .
+	$(BIN)/python -m mypy
 
 # The whole test suite, every tier, after the lint (what .ci/run calls): the fast tier on both
 # cores, then the tests that start processes one at a time (they share loopback ports and time).

@@ -1,35 +1,49 @@
 """The MPC of paper section II, built once, solved per cycle in deviation coordinates.
 
-Problem, with ``e = x - x_ref`` and ``v = u - u_ref`` about the current target (which
-satisfies the offset-free steady-state equations, so ``e+ = Ad e + Bd v`` exactly)::
+The problem (the design record, with the measurements behind it, is ``docs/mpc-solver.md``).
+With ``e = x - x_ref``, ``v = u - u_ref`` about the current target (which satisfies the
+offset-free steady-state equations, so ``e+ = Ad e + Bd v`` exactly) and the violation
+``t_{k,i} = max(0, |H (x_ref + e_k)|_i - h_limit_i)`` of state row ``i`` at stage ``k``::
 
     min  sum_k 0.5 (e_k'Q e_k + v_k'R v_k) + 0.5 e_N'P e_N
-    s.t. e_0 = x0 - x_ref,  e_{k+1} = Ad e_k + Bd v_k,
-         |H (x_ref + e_k)| <= h_limit  (k = 1..N),  |u_ref + v_k| <= u_limit_n,
-         e_N'P e_N <= gamma
+         + sum_{k,i} (RELAXED_ROW_WEIGHT t_{k,i} + 0.5 RELAXED_ROW_QUADRATIC t_{k,i}^2)
+    s.t. e_0 = x0 - x_ref,  e_{k+1} = Ad e_k + Bd v_k  (k = 0..N-1, rows at k = 1..N),
+         |u_ref + v_k| <= u_limit_n                     (inputs hard),
+         e_N'P e_N <= gamma   when some input sequence meets every state row and reaches it
 
-Paths, tried in order:
+It is feasible from every finite ``x0`` (the input box is not empty). The L1 price is
+exact: when the state rows can be met, its solution meets them, as long as no row
+multiplier of the hard problem exceeds ``RELAXED_ROW_WEIGHT`` (checked on every hard
+solution; a larger one sends the cycle to the soft QP). Paths, cheapest first:
 
 1. ``lqr_unconstrained``: the unconstrained optimum with terminal cost ``P`` is the LQR law
    at every stage, ``e_k = (Ad - Bd K)^k e_0``. One product with a precomputed matrix gives
    the plan and every constrained quantity; if all limits and the ellipsoid hold, it is the
-   constrained optimum (exactly, by convexity).
-2. ``qp``: the condensed QP in ``V = [v_0 .. v_{N-1}]`` (2N variables): with
-   ``[e_1 .. e_N] = Phi e0 + Gamma V``, cost ``0.5 V'H V + (F e0)'V``, the input limits as
-   simple bounds and the 9 state rows of each stage as ``S V`` within bounds that move with
-   ``e0`` and ``x_ref``. ``H``, ``F``, ``S`` are built once; a cycle is one product with
-   ``[F; S_free]`` and one call of DAQP (dual active set, exact to machine precision). If
-   the optimum also meets the ellipsoid it is the optimum of the full problem.
+   optimum (exactly, by convexity).
+Before any QP, an interval bound proves rows out of reach: over the input box, row ``i``
+at stage ``k`` of ``S V`` lies within ``S_k,i V_mid +- |S_k,i| u_limit_n``; when that
+interval misses the row's bounds, no input sequence meets the row (so the hard QP is
+infeasible and is skipped). Rule for states the problem cannot help: when some row is out
+of reach at *every* stage 1..N (e.g. 500 m up climbing at 50 m/s, beyond what the thrust
+can undo in the horizon), no QP is solved; the solution is unusable with status
+``"unrecoverable: <row>"`` and the controller applies its safe command (next input of the
+previous plan, else the saturated LQR law): finite, within the limits, in microseconds.
+
+2. ``qp``: the condensed QP in ``V = [v_0 .. v_{N-1}]`` (2N variables) with the state rows
+   hard: ``[e_1 .. e_N] = Phi e0 + Gamma V``, cost ``0.5 V'H V + (F e0)'V``, the input
+   limits as simple bounds and the 9 state rows of each stage as ``S V`` within bounds that
+   move with ``e0`` and ``x_ref``; one call of DAQP (dual active set, exact to machine
+   precision). If it meets the ellipsoid it is the optimum.
 3. ``socp``: otherwise the ellipsoid binds: the sparse problem with the second-order cone
    ``|L'e_N| <= sqrt(gamma)`` (``P = L L'``), solved by Clarabel (built once, a cycle
    updates ``b``).
-4. ``qp_relaxed``, when the problem is infeasible from ``x0`` (the nonlinear truth has left
-   what the linear model can recover within the limits):
+4. ``qp_relaxed``: the same problem where path 2 or 3 cannot give its optimum:
 
-   * hard QP infeasible: the same QP with the state rows soft (DAQP sense 8; price
-     ``RELAXED_ROW_WEIGHT`` per unit of violation, an exact L1 penalty, plus DAQP's default
-     quadratic ``1e6``); input limits stay hard; ``relaxed = "state_limits"``.
-   * QP feasible but the ellipsoid out of reach within the limits: the hard QP solution,
+   * state rows infeasible (the interval proof, else DAQP's) or a row multiplier above
+     the L1 price: the QP with the state rows soft (DAQP soft rows, linear weight ``RELAXED_ROW_WEIGHT``,
+     quadratic ``RELAXED_ROW_QUADRATIC``); no ellipsoid (it is out of reach within the
+     rows); ``relaxed = "state_limits"``.
+   * rows feasible but the ellipsoid out of reach within them: the hard QP solution,
      every limit met; ``relaxed = "terminal_set"``. Unreachability is proven before the
      cone is tried by a Lagrangian lower bound on ``min e_N'P e_N`` over the limits
      (:meth:`MpcSolver.reach_bound`; valid for any multipliers, which a DAQP solve of the
@@ -44,8 +58,13 @@ within ``STATE_TOLERANCE`` of its limit and ``e_N'P e_N <= gamma (1 +
 TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR``, except the one check a ``qp_relaxed``
 solution names as relaxed. A solution that fails is reported as unusable, never applied.
 
-The time limit (s) is shared by the DAQP solves (DAQP's ``time_limit``, which it checks
-every 32 iterations) and the conic solve; the closed-form path 1 always runs.
+One budget: ``time_limit_s`` is shared by every iterative stage (hard QP, reach QP, SOCP,
+soft QP). Each gets only the time left, passed as DAQP's ``time_limit`` (checked every 32
+iterations) or Clarabel's; the time is checked again before each stage starts, and a stage
+that finds it spent is not started (status ``time_limit_reached``); ``SOLVER_OVERRUN_S`` of
+each limit is kept back for the solvers' coarse clocks. No stage ends on an
+iteration count short of ``_QP_ITER_LIMIT``, which only guards against cycling. The
+closed-form path 1 always runs.
 
 Design choice, measured on this 2-core machine on the stress flight (rest at (-9, -9) to
 (5, 5), N = 40, 150 cycles on the nonlinear model; ``benchmarks/controller_step.py``,
@@ -124,28 +143,37 @@ from autopilot.params import ControllerConfig
 
 __all__ = [
     "BOTH_RELAXED_STATUS",
+    "RELAXED_ROW_QUADRATIC",
     "RELAXED_ROW_WEIGHT",
     "RELAXED_STATUS",
     "TERMINAL_RELAXED_STATUS",
+    "SOLVER_OVERRUN_S",
     "STATE_TOLERANCE",
     "TERMINAL_ABS_FLOOR",
     "TERMINAL_REL_TOLERANCE",
+    "UNRECOVERABLE_STATUS",
     "MpcSolution",
     "MpcSolver",
+    "soft_penalty",
 ]
 
 STATE_TOLERANCE = 1e-4  # largest accepted violation of a state row, in the row's unit
 TERMINAL_REL_TOLERANCE = 1e-6  # accepted relative excess of e_N'P e_N over gamma
 TERMINAL_ABS_FLOOR = 1e-9  # absolute slack, so that gamma = 0 stays checkable
+SOLVER_OVERRUN_S = 0.004  # kept back from each stage's limit: DAQP reads its clock every 32
+# iterations, Clarabel every iteration; measured overruns up to 2.8 ms on a loaded 2-core machine
 RELAXED_ROW_WEIGHT = 1e5  # L1 price of a state-row violation, cost units per row unit
+RELAXED_ROW_QUADRATIC = 1e6  # quadratic price 0.5 q t^2 of a violation t, per row unit^2
 RELAXED_STATUS = "infeasible: state limits relaxed"
 BOTH_RELAXED_STATUS = "infeasible: state limits and terminal set relaxed"
 TERMINAL_RELAXED_STATUS = "infeasible: terminal set relaxed"
+UNRECOVERABLE_STATUS = "unrecoverable"  # a state row out of reach at every stage
 _ACTIVE_REL = 1e-4  # a terminal point this close to the boundary counts as active
 _REACH_WEIGHT = 1e4  # weight of 0.5 e_N'P e_N added to the MPC cost in the reach QP
 _ROUNDING_REL = 1e-12  # relative allowance for rounding in the evaluated reach bound
-_QP_ITER_LIMIT = 1000  # DAQP working-set changes per solve
+_QP_ITER_LIMIT = 100_000  # DAQP working-set changes per solve: a guard, the budget ends solves
 
+_SOCP_ROW_PRICE = "socp_row_multiplier_above_price"  # the soft QP is solved instead
 _CLARABEL_OK = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
 _SOCP_INFEASIBLE = tuple(f"socp_{s}" for s in (clarabel.SolverStatus.PrimalInfeasible,
                                                clarabel.SolverStatus.AlmostPrimalInfeasible))
@@ -183,7 +211,7 @@ class MpcSolution:
     u_plan_n: np.ndarray  # (N, 2)
     terminal_active: bool
     iterations: int
-    cost: float
+    cost: float  # the problem's objective, violation price included; NaN when unusable
 
 
 class MpcSolver:
@@ -215,11 +243,11 @@ class MpcSolver:
 
         # Exact re-roll [e_all; c_all] = W [e0; v]: e_all = Phi e0 + Gamma v.
         a_powers = _powers(model.ad, horizon)
-        t_e = np.zeros((horizon + 1, n, horizon, m))
+        t_blocks = np.zeros((horizon + 1, n, horizon, m))
         for i in range(1, horizon + 1):
             for j in range(i):
-                t_e[i, :, j, :] = a_powers[i - 1 - j] @ model.bd
-        t_e = t_e.reshape(n_e, n_v)
+                t_blocks[i, :, j, :] = a_powers[i - 1 - j] @ model.bd
+        t_e = t_blocks.reshape(n_e, n_v)
         c_free = np.zeros((horizon, n_h + m, n))
         c_free[:, :n_h, :] = np.einsum("ij,kjl->kil", h, a_powers[1:])
         t_c = np.zeros((horizon, n_h + m, n_v))
@@ -264,7 +292,9 @@ class MpcSolver:
                      -np.ones(self._qp_upper.size), sense)
             qp.settings = {"iter_limit": _QP_ITER_LIMIT, "time_limit": 0.0}
         weight = np.full(self._qp_upper.size, RELAXED_ROW_WEIGHT)
-        self._qp_soft.soft_weights(w_l=weight, w_u=weight)
+        inverse_quadratic = np.full(self._qp_upper.size, 1.0 / RELAXED_ROW_QUADRATIC)
+        self._qp_soft.soft_weights(w_l=weight, w_u=weight, rho_l=inverse_quadratic,
+                                   rho_u=inverse_quadratic)
 
         # Reach bound: L'e_N = R0 e0 + M v. The reach QP (the MPC cost plus
         # _REACH_WEIGHT 0.5 e_N'P e_N, the same rows) supplies the multipliers of the bound.
@@ -272,6 +302,10 @@ class MpcSolver:
         self._reach_m = terminal.p_sqrt_t @ t_e[-n:]
         self._reach_f = self._qp_e0[:n_v] + _REACH_WEIGHT * self._reach_m.T @ self._reach_r0
         self._rows_t = np.ascontiguousarray(rows.T)
+        # Interval bound of S v over the input box: centre S_u (-u_ref), radius |S| u_limit.
+        self._rows_u = rows @ np.kron(np.ones((horizon, 1)), np.eye(m))
+        self._rows_radius = np.abs(rows) @ np.full(n_v, limits.u_limit_n)
+        self._row_names = limits.names
         self._reach_sense = self._sense_hard.copy()
         self._qp_reach = daqp.Model()
         reach_hessian = hessian + _REACH_WEIGHT * self._reach_m.T @ self._reach_m
@@ -313,7 +347,7 @@ class MpcSolver:
 
     def solve(self, x0: np.ndarray, target: Target, gamma: float,
               time_limit_s: float | None = None, closed_form: bool = True,
-              relaxed: bool = False) -> MpcSolution:
+              relaxed: bool = False, start_s: float | None = None) -> MpcSolution:
         """The optimal plan from the finite state ``x0`` towards ``target``.
 
         Parameters
@@ -327,8 +361,10 @@ class MpcSolver:
             against the other).
         relaxed : go straight to the state-relaxed QP (for checking that it equals the hard
             QP when that is feasible).
+        start_s : the injected timer's reading the budget counts from; ``None`` for now.
         """
-        start_s = self._timer()
+        if start_s is None:
+            start_s = self._timer()
         n, horizon, n_h = N_STATES, self.horizon, self._n_h
         x_ref = target.x_ref
         e0 = x0 - x_ref
@@ -346,10 +382,16 @@ class MpcSolver:
 
         self._set_qp_vectors(e0)
         iterations = 0
-        if not relaxed:
+        out_of_reach = self._rows_out_of_reach(target)
+        if out_of_reach is not None and out_of_reach.all(axis=0).any():
+            name = self._row_names[int(np.flatnonzero(out_of_reach.all(axis=0))[0])]
+            return self._unusable(f"{UNRECOVERABLE_STATUS}: {name}", e_all, v_all, target, 0)
+        if not relaxed and out_of_reach is None:
             flag, v, used, lam = self._solve_qp(self._qp_hard, self._sense_hard, self._qp_f,
                                                 start_s, time_limit_s)
             iterations += used
+            if flag == _DAQP_OPTIMAL and np.abs(lam[n_v:]).max(initial=0.0) > RELAXED_ROW_WEIGHT:
+                flag = _DAQP_INFEASIBLE  # the soft problem's optimum breaks a row: solve it
             if flag != _DAQP_INFEASIBLE:
                 if flag != _DAQP_OPTIMAL:
                     return self._unusable(_qp_status(flag, "qp"), e_all, v_all, target, iterations)
@@ -366,10 +408,12 @@ class MpcSolver:
                                         checked, target, gamma, iterations)
                 socp = self._terminal_socp(e0, gamma, terminal_bound, target, start_s,
                                            time_limit_s, iterations, e_all, v_all)
-                if socp.status not in _SOCP_INFEASIBLE:
+                if socp.status in _SOCP_INFEASIBLE:
+                    return self._accept("qp_relaxed", TERMINAL_RELAXED_STATUS, "terminal_set",
+                                        checked, target, gamma, socp.iterations)
+                if socp.status != _SOCP_ROW_PRICE:
                     return socp
-                return self._accept("qp_relaxed", TERMINAL_RELAXED_STATUS, "terminal_set",
-                                    checked, target, gamma, socp.iterations)
+                iterations = socp.iterations
 
         flag, v, used, _ = self._solve_qp(self._qp_soft, self._sense_soft, self._qp_f, start_s,
                                           time_limit_s)
@@ -385,13 +429,32 @@ class MpcSolver:
         return self._accept("qp_relaxed", status, "state_limits", checked, target, gamma,
                             iterations)
 
+    def rows_out_of_reach(self, x0: np.ndarray, target: Target) -> np.ndarray:
+        """Which state rows (N, 9; stage k+1 in row k) no input sequence within the limits
+        can meet from ``x0``, proven by the interval of each row over the input box."""
+        self._set_centre(target)
+        self._set_qp_vectors(np.asarray(x0, dtype=float) - target.x_ref)
+        out = self._rows_out_of_reach(target)
+        return np.zeros((self.horizon, self._n_h), dtype=bool) if out is None else out
+
+    def _rows_out_of_reach(self, target: Target) -> np.ndarray | None:
+        """Which state rows (N, 9) no input sequence within the limits can meet, by the
+        interval of ``S v`` over the input box; ``None`` when none is proven so."""
+        n_v = self._n_v
+        centre = self._rows_u @ -target.u_ref
+        lo, hi = self._qp_lower[n_v:], self._qp_upper[n_v:]
+        slack = _ROUNDING_REL * (np.abs(lo) + np.abs(hi) + self._rows_radius) + _ROUNDING_REL
+        out = (centre + self._rows_radius < lo - slack) | (centre - self._rows_radius > hi + slack)
+        return out.reshape(self.horizon, self._n_h) if out.any() else None
+
     def rollout(self, x0: np.ndarray, u_plan_n: np.ndarray, target: Target) -> np.ndarray:
         """States (N+1, 8) from ``x0`` under the inputs ``u_plan_n`` (N, 2), N, by the linear model."""
         e0_v = self._e0_v
         e0_v[:N_STATES] = x0 - target.x_ref
         e0_v[N_STATES:] = (u_plan_n - target.u_ref).ravel()
         e_all = self._verify[:self._n_e] @ e0_v
-        return e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
+        x_plan: np.ndarray = e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
+        return x_plan
 
     def _set_centre(self, target: Target) -> np.ndarray:
         """Centre of the per-stage rows ``[H e_{k+1}; v_k]`` for ``target`` (stored, returned)."""
@@ -420,7 +483,7 @@ class MpcSolver:
         if time_limit_s is None:
             limit_s = 0.0  # DAQP: no limit
         else:
-            limit_s = time_limit_s - (self._timer() - start_s)
+            limit_s = time_limit_s - (self._timer() - start_s) - SOLVER_OVERRUN_S
             if limit_s <= 0.0:
                 return _DAQP_TIME_LIMIT, self._qp_f, 0, self._qp_f
         if self._qp_time_limit[qp] != limit_s:
@@ -483,13 +546,19 @@ class MpcSolver:
                        start_s: float, time_limit_s: float | None, iterations: int,
                        e_all: np.ndarray, v_all: np.ndarray) -> MpcSolution:
         """Path 3, when the QP optimum leaves the terminal ellipsoid."""
-        remaining_s = None if time_limit_s is None else time_limit_s - (self._timer() - start_s)
+        remaining_s = (None if time_limit_s is None
+                       else time_limit_s - (self._timer() - start_s) - SOLVER_OVERRUN_S)
         if remaining_s is not None and remaining_s <= 0.0:
             return self._unusable("time_limit_reached", e_all, v_all, target, iterations)
         solution = self._solve_socp(e0, gamma, remaining_s)
         iterations += int(solution.iterations)
         if solution.status not in _CLARABEL_OK:
             return self._unusable(f"socp_{solution.status}", e_all, v_all, target, iterations)
+        n_rows = self.horizon * self._n_h
+        n_box = n_rows + self._n_v
+        z = np.asarray(solution.z)[self._n_e:self._n_e + 2 * n_box]
+        if max(z[:n_rows].max(), z[n_box:n_box + n_rows].max()) > RELAXED_ROW_WEIGHT:
+            return self._unusable(_SOCP_ROW_PRICE, e_all, v_all, target, iterations)
         checked = self._check(np.asarray(solution.x)[self._n_e:], e0, terminal_bound)
         if isinstance(checked, str) or not checked.state_ok or not checked.terminal_ok:
             reason = checked if isinstance(checked, str) else (
@@ -519,8 +588,10 @@ class MpcSolver:
         terminal = self._terminal_value(e_n)
         v_clipped = e0_v[n:].copy()
         e_stages = e_all[:-n]
-        cost = 0.5 * (float(self._q_weights @ (e_stages * e_stages))
-                      + float(self._r_weights @ (v_clipped * v_clipped)) + terminal)
+        violation = np.maximum(np.abs(rows - self._centre[:n_h]) - self._half_width[:n_h], 0.0)
+        cost = (0.5 * (float(self._q_weights @ (e_stages * e_stages))
+                       + float(self._r_weights @ (v_clipped * v_clipped)) + terminal)
+                + soft_penalty(violation))
         return _Checked(e_all, v_clipped, cost, terminal, state_ok, terminal <= terminal_bound)
 
     def _accept(self, source: str, status: str, relaxed: str | None, checked: _Checked,
@@ -563,6 +634,12 @@ class MpcSolver:
             self._socp_settings.time_limit = limit_s
             self._socp.update(settings=self._socp_settings)
         return self._socp.solve()
+
+
+def soft_penalty(violation: np.ndarray) -> float:
+    """Price of the state-row violations ``violation`` (>= 0, row units) in the MPC cost."""
+    return float(RELAXED_ROW_WEIGHT * violation.sum()
+                 + 0.5 * RELAXED_ROW_QUADRATIC * (violation * violation).sum())
 
 
 def _qp_status(flag: int, prefix: str) -> str:
