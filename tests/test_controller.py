@@ -149,3 +149,16 @@ def test_admissibility_and_reconfigure() -> None:
     assert new.reference_m == (5.0, 5.0)
     np.testing.assert_array_equal(new.disturbance_estimate, ctl.disturbance_estimate)
     np.testing.assert_array_equal(new.d_hat, ctl.d_hat)
+
+
+@pytest.mark.parametrize("preset", ["robust", "paper"])
+def test_an_absurd_state_leaves_nothing_non_finite_behind(preset: str) -> None:
+    """States near the float range (no plausibility gate in front of the core here) neither
+    give a non-finite command nor poison the estimate or the target for the cycles after."""
+    ctl = Controller(VehicleParams(), ControllerConfig.preset(preset))
+    assert ctl.set_reference((1.0, 1.0)).accepted
+    for x in (np.zeros(8), np.full(8, 1e300), np.array([1e300, -1e300, 1.0, -1.0, 1e300, 1e300, -1e300, 1e300]),
+              np.zeros(8), np.zeros(8)):
+        result = ctl.step(x)
+        assert np.all(np.isfinite(result.u_n)) and np.all(np.abs(result.u_n) <= ctl.config.input_limit_n), result
+    assert np.all(np.isfinite(result.x_ref)) and np.all(np.isfinite(result.d_hat))

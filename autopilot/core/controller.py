@@ -259,6 +259,10 @@ class Controller:
                 self._plan_index += 1
             x_plan = self._mpc.rollout(x0, u_plan, self._target)
             fallback = mpc.status
+        if not np.all(np.isfinite(u_n)):  # never NaN to an actuator, whatever went wrong above
+            u_n = np.full(2, min(self._params.hover_thrust_n, self._u_limit_n))
+            source, fallback = Source.LQR_FALLBACK, "non_finite_command"
+            u_plan = np.tile(u_n, (self._config.horizon, 1))
         self._estimator.remember(x0, u_n)
         t4 = self._timer()
         return StepResult(

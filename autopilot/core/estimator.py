@@ -106,6 +106,8 @@ class ForceEstimator(_OnePeriodMemory):
         """Fold in the measured state ``x0`` (finite) and return the estimate (not a copy)."""
         if self._x_prev is not None:
             x_pred = predict(self._params, self._x_prev, self._u_prev, self._dt_s, PREDICTION_STEPS)
-            raw = self._scale * (x0[4:6] - x_pred[4:6])
-            self._force = self._alpha * self._force + (1.0 - self._alpha) * raw
+            with np.errstate(over="ignore", invalid="ignore"):  # an absurd state may overflow the prediction
+                raw = self._scale * (x0[4:6] - x_pred[4:6])
+            if np.all(np.isfinite(raw)):  # else the estimate stays: nothing absurd enters the filter
+                self._force = self._alpha * self._force + (1.0 - self._alpha) * raw
         return self._force

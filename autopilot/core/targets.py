@@ -128,6 +128,8 @@ class TrimTargetSelector:
 
 def check_limits(lim: ConstraintSet, target: Target) -> tuple[bool, str]:
     """Whether ``target`` meets every state and input limit; else the first limit it breaks."""
+    if not (np.all(np.isfinite(target.x_ref)) and np.all(np.isfinite(target.u_ref))):
+        return False, "the target is not finite (nor is the disturbance estimate it was solved with)"
     rows = lim.h @ target.x_ref
     if (np.abs(rows) <= lim.h_limit).all() and (np.abs(target.u_ref) <= lim.u_limit_n).all():
         return True, ""
