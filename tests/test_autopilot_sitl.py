@@ -17,6 +17,7 @@ import pytest
 import zenoh
 
 from autopilot.links.telemetry import make_config
+from autopilot.params import ControllerConfig
 from autopilot.wire.mavlink import mavlink2 as M
 from autopilot.wire.statustext import StatusTextAssembler
 from autopilot.wire.zenoh_keys import key
@@ -237,8 +238,11 @@ def test_a_target_no_admissible_steady_state_reaches_is_refused(tmp_path: Path) 
 
             got = gs.wait_for(refusal, 8.0, tick=ask, tick_s=0.3)
             assert got is not None, texts
-            # The binding angle row depends on the estimate: |psi| or |psi - theta|, both <= pi/6.
-            assert any("at the target is outside |psi" in t and "<= 0.52" in t for t in texts), texts
+            # The binding angle row depends on the estimate: |psi| or |psi - theta|, both limited to
+            # pi/6 less the default preset's angle margin.
+            cfg = ControllerConfig()
+            limit = f"<= {cfg.psi_limit_rad - cfg.angle_margin_rad:g} rad"
+            assert any("at the target is outside |psi" in t and limit in t for t in texts), (limit, texts)
         finally:
             gs.close()
         assert ap.stop() == 0
