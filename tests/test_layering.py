@@ -16,7 +16,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("autopilot", "vehicle_sim", "gcs_cli", "campaign")
 CONTRACT = ("autopilot.params", "autopilot.errors")
-SOLVERS = ("numpy", "scipy", "clarabel", "daqp", "osqp")
+SOLVERS = ("numpy", "scipy", "clarabel", "daqp")
 IO_MODULES = ("socket", "select", "selectors", "asyncio", "threading", "subprocess", "zenoh", "pymavlink")
 CORE_CLOCK = ("perf_counter", "perf_counter_ns")  # the only clock the core may name: an injected timer's default
 
