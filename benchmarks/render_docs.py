@@ -103,10 +103,11 @@ def _wcet() -> tuple[Row, ...]:
 
 
 BENCHMARKS: tuple[Benchmark, ...] = (
-    Benchmark("controller_step", "python benchmarks/controller_step.py --json docs/data/controller_step.json",
-              "the full cycle (estimator, OTS, gamma, MPC) over 150 closed-loop steps on the nonlinear model; the "
-              "baseline rebuilds a cvxpy problem every step and solves it with Clarabel, as the paper's code does; "
-              "median of 3 repeats",
+    Benchmark("controller_step",
+              "python benchmarks/controller_step.py --repeats 1 --json docs/data/controller_step.json",
+              "the full cycle (estimator, OTS, gamma, MPC) of the default (robust) preset over 150 closed-loop "
+              "steps on the nonlinear model; the baseline rebuilds a cvxpy problem every step and solves it with "
+              "Clarabel, as the paper's code does; one repeat",
               _step("nominal") + _step("stress")),
     Benchmark("controller_wcet",
               "python benchmarks/controller_wcet.py --baseline MAIN_CHECKOUT --json docs/data/controller_wcet.json",
