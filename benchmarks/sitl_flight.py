@@ -125,7 +125,7 @@ def _offboard(gcs: MavlinkLink, target: tuple[float, float], workdir: Path) -> N
 
 
 def lockstep_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: int,
-                    with_gcs: bool = True) -> dict[str, Any]:
+                    with_gcs: bool = True, autopilot_args: tuple[str, ...] = ()) -> dict[str, Any]:
     """One lockstep flight of ``tree``'s programs; with ``with_gcs`` a scripted ground station flies the targets."""
     sim_port, gcs_port, z_port = _port(), _port(), _port(socket.SOCK_STREAM)
     zenoh_ep = f"tcp/127.0.0.1:{z_port}"
@@ -149,7 +149,7 @@ def lockstep_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: i
         ap = procs.start("ap-lockstep", "autopilot", "--lockstep", "--sim", f"udpout:127.0.0.1:{sim_port}",
                          "--gcs", f"udpin:127.0.0.1:{gcs_port}", "--zenoh-listen", zenoh_ep,
                          "--report", str(report), "--flight-log", str(flight_log), "--quiet",
-                         "--rt-priority", str(rt_priority))
+                         "--rt-priority", str(rt_priority), *autopilot_args)
         session = zenoh.open(make_config(connect=[zenoh_ep]))
         sub = session.declare_subscriber(key(1, "state"), on_state)
         gcs = None
@@ -204,7 +204,8 @@ def lockstep_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: i
     return out
 
 
-def realtime_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: int) -> dict[str, Any]:
+def realtime_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: int,
+                    autopilot_args: tuple[str, ...] = ()) -> dict[str, Any]:
     """A real-time flight of ``tree``'s programs with three ground-station links, flown by ``gcs goto``."""
     sim_port, gcs_port, z_port = _port(), _port(), _port(socket.SOCK_STREAM)
     report = workdir / "realtime-report.json"
@@ -221,7 +222,8 @@ def realtime_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: i
             ap = procs.start("ap-rt", "autopilot", "--sim", f"udpout:127.0.0.1:{sim_port}",
                              *(arg for link in links for arg in ("--gcs", link)),
                              "--zenoh-listen", f"tcp/127.0.0.1:{z_port}", "--report", str(report),
-                             "--duration", str(duration_s), "--quiet", "--rt-priority", str(rt_priority))
+                             "--duration", str(duration_s), "--quiet", "--rt-priority", str(rt_priority),
+                             *autopilot_args)
             t0 = time.monotonic()
             for _, (x, y) in TARGETS:
                 start = time.monotonic()
@@ -264,7 +266,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rt-priority", type=int, default=20, choices=range(1, 100), metavar="1..99",
                         help="autopilot --rt-priority (SCHED_FIFO) for every flight, ours and the baseline's")
     parser.add_argument("--baseline", type=Path, default=None, help="also fly this checkout's programs, interleaved")
+    parser.add_argument("--ours-params", type=Path, default=None,
+                        help="autopilot --params for our flights only (e.g. preset = \"paper\", the baseline's "
+                             "controller, to compare the rest of the loop like for like)")
     args = parser.parse_args(argv)
+    extra = {"ours": ("--params", str(args.ours_params.resolve())) if args.ours_params else (), "baseline": ()}
     trees = {"ours": ROOT, **({"baseline": args.baseline.resolve()} if args.baseline is not None else {})}
     flown: dict[str, dict[str, Any]] = {name: {} for name in trees}
     with tempfile.TemporaryDirectory(prefix="sitl-bench-") as tmp:
@@ -274,13 +280,17 @@ def main(argv: list[str] | None = None) -> int:
                 runs: dict[str, list[dict[str, Any]]] = {name: [] for name in trees}
                 for _ in range(args.repeats):
                     for name, tree in trees.items():
-                        runs[name].append(lockstep_flight(workdir, tree, args.duration_s, args.rt_priority, with_gcs))
+                        runs[name].append(lockstep_flight(workdir, tree, args.duration_s, args.rt_priority, with_gcs,
+                                                                     extra[name]))
                 for name in trees:
                     flown[name][kind] = _median_flight(runs[name])
         if args.only in (None, "realtime"):
             for name, tree in trees.items():
-                flown[name]["realtime"] = realtime_flight(workdir, tree, args.duration_s, args.rt_priority)
+                flown[name]["realtime"] = realtime_flight(workdir, tree, args.duration_s, args.rt_priority,
+                                                       extra[name])
     results: dict[str, Any] = dict(flown["ours"])
+    if args.ours_params is not None:
+        results["ours_params"] = args.ours_params.read_text()
     if "baseline" in flown:
         base = flown["baseline"]
         results["baseline"] = {"tree": str(trees["baseline"]), **base}

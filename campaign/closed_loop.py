@@ -73,9 +73,9 @@ class _Recorder:
         self.results: list[StepResult] = []
         step, coast = controller.step, controller.coast
 
-        def unlimited_step(state: np.ndarray, time_limit_s: float | None = None) -> StepResult:
+        def unlimited_step(state: np.ndarray, time_limit_s: float | None = None, **kwargs: Any) -> StepResult:
             del time_limit_s
-            result = step(state, time_limit_s=None)
+            result = step(state, time_limit_s=None, **kwargs)
             self.results.append(result)
             return result
 

@@ -1,39 +1,32 @@
-"""Loop-delay compensation against an independent oracle: RK4 of the linear model over the same timeline."""
+"""Loop-delay compensation against an independent oracle: the simulator's own RK4 of the
+nonlinear dynamics (1 ms steps) over the same command timeline."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from autopilot.core.delay import DelayCompensator
-from autopilot.core.model import linearise
 from autopilot.params import VehicleParams
+from vehicle_sim.dynamics import simulate
 
 P = VehicleParams()
-LIN = linearise(P)
 HOVER = np.full(2, P.hover_thrust_n)
 
 
-def _rk4(x: np.ndarray, u: np.ndarray, duration_s: float, steps: int = 2000) -> np.ndarray:
-    h = duration_s / steps
-    f = lambda z: LIN.a @ z + LIN.b @ u + LIN.c  # noqa: E731
-    for _ in range(steps):
-        k1 = f(x)
-        k2 = f(x + 0.5 * h * k1)
-        k3 = f(x + 0.5 * h * k2)
-        k4 = f(x + h * k3)
-        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return x
+def _truth(x: np.ndarray, u: np.ndarray, duration_s: float, force_n: tuple[float, float] = (0.0, 0.0)
+           ) -> np.ndarray:
+    return simulate(x, u, P, duration_s, step_s=duration_s / round(duration_s / 1e-3), force_n=force_n)
 
 
 def test_no_latency_reported_means_no_prediction_beyond_the_own_share() -> None:
-    comp = DelayCompensator(LIN, HOVER, max_delay_s=0.2)
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.2)
     x = np.array([1.0, 2.0, 0.1, -0.1, 0.5, -0.5, 0.2, 0.0])
     assert comp.delay_s(0.0) == 0.0
     np.testing.assert_array_equal(comp.predict(x, 1_000_000, comp.delay_s(0.0)), x)
 
 
 def test_units_with_no_command_in_force_do_not_pull_the_latency_estimate_down() -> None:
-    comp = DelayCompensator(LIN, HOVER, max_delay_s=0.2)
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.2)
     comp.record_command(100_000, HOVER, state_age_s=0.010, response_s=0.001)
     for _ in range(15):  # start-up: the simulator has no command of ours in force yet
         comp.observe_unit(None)
@@ -44,7 +37,7 @@ def test_units_with_no_command_in_force_do_not_pull_the_latency_estimate_down() 
 
 
 def test_prediction_follows_the_command_timeline() -> None:
-    comp = DelayCompensator(LIN, HOVER, max_delay_s=0.2)
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.2)
     u_old, u_new = np.array([6.0, 5.0]), np.array([4.0, 7.0])
     # Commands answered units at 0.8 s and 0.9 s, each 10 ms after its unit's arrival plus 1 ms.
     comp.record_command(800_000, u_old, state_age_s=0.010, response_s=0.001)
@@ -56,15 +49,47 @@ def test_prediction_follows_the_command_timeline() -> None:
     x0 = np.array([0.0, 0.0, 0.05, 0.0, 1.0, 0.0, 0.3, 0.0])
     got = comp.predict(x0, 950_000, comp.delay_s(0.020))
     # u_new acts from 0.9 + 0.111 = 1.011 s: so u_old for 61 ms, then u_new for 60 ms.
-    want = _rk4(_rk4(x0, u_old, 0.061), u_new, 0.060)
-    np.testing.assert_allclose(got, want, atol=1e-9)
+    want = _truth(_truth(x0, u_old, 0.061), u_new, 0.060)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    # Under a steady external force, the same timeline with the force estimate: 4 N moves the
+    # vehicle 0.44 m/s in 121 ms, which the prediction must carry.
+    force = (4.0, -1.5)
+    got = comp.predict(x0, 950_000, comp.delay_s(0.020), force)
+    want = _truth(_truth(x0, u_old, 0.061, force), u_new, 0.060, force)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    assert abs(got[4] - comp.predict(x0, 950_000, comp.delay_s(0.020))[4]) > 0.4
+
+
+def test_an_absurd_state_is_handed_on_unpredicted_not_overflowed() -> None:
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4)
+    comp.record_command(0, HOVER, 0.01, 0.001)
+    comp.observe_unit(0.211)
+    x0 = np.array([0.0, 0.0, 1.79e308, 0.0, 1.0, 0.0, 1.79e308, 0.0])  # psi overflows: sin(inf)
+    np.testing.assert_array_equal(comp.predict(x0, 100_000, comp.delay_s(0.01), (1.0, 0.0)), x0)
 
 
 def test_a_simulator_restart_forgets_the_old_timeline() -> None:
-    comp = DelayCompensator(LIN, HOVER, max_delay_s=0.2)
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.2)
     comp.record_command(5_000_000, np.array([20.0, -20.0]), 0.01, 0.001)
     comp.record_command(100_000, HOVER, 0.01, 0.001)  # the clock went back
     for _ in range(3):
         comp.observe_unit(0.011)
     x0 = np.zeros(8)
-    np.testing.assert_allclose(comp.predict(x0, 200_000, comp.delay_s(0.01)), _rk4(x0, HOVER, 0.021), atol=1e-9)
+    np.testing.assert_allclose(comp.predict(x0, 200_000, comp.delay_s(0.01)), _truth(x0, HOVER, 0.021), atol=1e-6)
+
+
+def test_the_force_sample_reads_a_steady_force_off_two_measured_states() -> None:
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4)
+    commands = {0: np.array([6.0, 5.0]), 100_000: np.array([4.0, 7.0]), 200_000: np.array([5.5, 5.2])}
+    for unit_usec, u in commands.items():  # each acts 111 ms after its unit: link 100 ms + own 11 ms
+        comp.record_command(unit_usec, u, state_age_s=0.010, response_s=0.001)
+    force = (2.0, -1.0)
+    x0 = np.array([0.0, 0.0, 0.05, 0.02, 1.0, 0.0, 0.3, 0.0])
+    # From 0.25 s to 0.35 s: the 100 ms unit's command until 0.311 s, then the 200 ms one's.
+    x1 = _truth(_truth(x0, commands[100_000], 0.061, force), commands[200_000], 0.039, force)
+    assert comp.force_sample(250_000, x0) is None  # no previous measurement
+    assert comp.force_sample(350_000, x1) is None  # the link latency is not known yet: no timeline
+    comp.observe_unit(0.111)
+    comp.force_sample(250_000, x0)
+    np.testing.assert_allclose(comp.force_sample(350_000, x1), force, atol=1e-3)
+    assert comp.force_sample(350_000, x1) is None  # the same unit again: no time passed

@@ -28,8 +28,11 @@ def test_nonlinear_prediction_matches_the_simulator() -> None:
         x = np.r_[rng.uniform(-5, 5, 2), rng.uniform(-0.6, 0.6, 2), rng.uniform(-4, 4, 2),
                   rng.uniform(-2, 2, 2)]
         u = rng.uniform(-20, 20, 2)
+        force = (float(rng.uniform(-5, 5)), float(rng.uniform(-5, 5)))
         # 1e-3 m/s of velocity over a period is 0.011 N of force on this vehicle.
         np.testing.assert_allclose(predict(BELIEF, x, u, 0.1, 2), simulate(x, u, BELIEF, 0.1), atol=1e-3)
+        np.testing.assert_allclose(predict(BELIEF, x, u, 0.1, 2, force), simulate(x, u, BELIEF, 0.1, force_n=force),
+                                   atol=1e-3)
 
 
 def test_force_response_is_exact_on_the_simulator() -> None:
@@ -162,3 +165,16 @@ def test_long_step_in_wind_arrives_within_the_limits_and_the_paper_preset_does_n
     assert arrived and not left and excess_deg <= 1.0, (arrived, left, excess_deg)
     arrived, left, excess_deg = _diagonal_flight(ControllerConfig.preset("paper"))
     assert not arrived and (left or excess_deg > 1.0)
+
+
+def test_a_delayed_cycle_folds_the_loops_force_sample_instead_of_comparing_states() -> None:
+    ctl = Controller(BELIEF, CFG)
+    hover = np.zeros(8)
+    for _ in range(30):
+        ctl.step(hover, delayed=True, force_sample_n=np.array([3.0, -0.5]))
+    np.testing.assert_allclose(ctl.external_force_n, (3.0, -0.5), atol=1e-6)  # the state never moved
+    for _ in range(5):  # no sample: the estimate holds, whatever the predicted states do
+        ctl.step(hover + 0.3, delayed=True, force_sample_n=None)
+    np.testing.assert_allclose(ctl.external_force_n, (3.0, -0.5), atol=1e-6)
+    paper = Controller(BELIEF, ControllerConfig.preset("paper"))
+    assert paper.external_force_n == (0.0, 0.0)

@@ -1,8 +1,9 @@
-"""A lossy, slow simulator link: 20 % loss and 50 ms added delay, each way; the vehicle still reaches (5, 5).
+"""A lossy, slow simulator link: 20 % loss and 100 ms added delay, each way (the envelope's
+worst); the vehicle still reaches (5, 5).
 
-The autopilot compensates the loop delay the simulator reports (autopilot.core.delay) and sends
-each command twice, 5 ms apart. Measured by hand on this arrangement: 75 ms each way still
-converges; 100 ms each way (a loop delay of about 2.5 periods) does not.
+The autopilot compensates the loop delay the simulator reports (autopilot.core.delay: the
+nonlinear prediction through the commands in flight, the force estimate sampled on the
+measured states) and sends each command twice, 5 ms apart.
 
 Real time (the simulator's loss and delay act on the wall clock). The settle time is truth
 time from the first cycle flying the (5, 5) target to the last truth sample outside 0.1 m,
@@ -25,7 +26,7 @@ from tests.procs import GroundStation, Ports, programs
 
 FLIGHT_S = 16.0
 TOLERANCE_M = 0.1
-FAULTS = ("--drop-up", "0.2", "--drop-down", "0.2", "--delay-up-ms", "50", "--delay-down-ms", "50")
+FAULTS = ("--drop-up", "0.2", "--drop-down", "0.2", "--delay-up-ms", "100", "--delay-down-ms", "100")
 
 
 def _fly(workdir: Path, faults: tuple[str, ...]) -> dict:
@@ -84,13 +85,13 @@ def test_a_loop_delay_beyond_the_compensation_is_reported(tmp_path: Path) -> Non
     ports, report = Ports(), tmp_path / "report.json"
     with programs(tmp_path) as start:
         sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh",
-                    "--delay-up-ms", "120", "--delay-down-ms", "120")
+                    "--delay-up-ms", "220", "--delay-down-ms", "220")
         ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh", "--duration", "4",
                    "--report", str(report))
         assert ap.wait(30.0) == 0, ap.stderr()
         assert sim.stop() == 0, sim.stderr()
     rep = json.loads(report.read_text())
     warnings = [line for line in ap.stderr().splitlines() if "the delay compensation covers" in line]
-    print(f"\n240 ms of link delay: {rep['delay_capped_cycles']} of {rep['cycles']} cycles capped; {warnings[:1]}")
+    print(f"\n440 ms of link delay: {rep['delay_capped_cycles']} of {rep['cycles']} cycles capped; {warnings[:1]}")
     assert rep["delay_capped_cycles"] > 0 and warnings, ap.stderr()
-    assert "exceeds the 200 ms" in warnings[0]
+    assert "exceeds the 400 ms" in warnings[0]

@@ -173,6 +173,15 @@ class Controller:
         return self._estimator.estimate
 
     @property
+    def external_force_n(self) -> tuple[float, float]:
+        """The estimated external force on the vehicle ``(fx_n, fy_n)``, N; zero with the
+        paper's ``"state"`` estimate, which is no force."""
+        if self._config.disturbance_model == "force":
+            fx, fy = self._estimator.estimate
+            return float(fx), float(fy)
+        return 0.0, 0.0
+
+    @property
     def gamma(self) -> float:
         """Terminal-set size for the active target."""
         return self._gamma
@@ -209,11 +218,16 @@ class Controller:
             return ref, solution.reason
         return ref, solution.target
 
-    def step(self, state: np.ndarray, time_limit_s: float | None = None) -> StepResult:
+    def step(self, state: np.ndarray, time_limit_s: float | None = None, *, delayed: bool = False,
+             force_sample_n: np.ndarray | None = None) -> StepResult:
         """One control cycle from the measured ``state`` (8,).
 
         ``time_limit_s`` is the budget of the whole cycle from this call (s); ``None`` (or
         ``math.inf``) for none, so offline runs do not depend on the machine's load.
+        ``delayed``: ``state`` is a prediction over the loop delay; the force estimator then
+        folds in ``force_sample_n``, the loop's sample taken on the measured states (None:
+        none this cycle), instead of comparing predicted states, whose horizon moves with the
+        measured delay. The paper's ``"state"`` estimator compares states either way.
         """
         t0 = self._timer()
         cycle = self._cycle
@@ -225,7 +239,10 @@ class Controller:
             self._estimator.invalidate()
             return self._without_state("non_finite_state", t0)
 
-        estimate = self._estimator.update(x0)
+        if delayed and isinstance(self._estimator, ForceEstimator):
+            estimate = self._estimator.fold(force_sample_n)
+        else:
+            estimate = self._estimator.update(x0)
         t1 = self._timer()
         distance_m = governor_distance(self._config.governor_distance_m, self._target.x_ref[2],
                                        self._limits.h_limit[2])

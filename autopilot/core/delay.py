@@ -16,31 +16,36 @@ command it sends. So
 
 and the state measured at ``t_k`` is propagated to the instant the command being computed
 will act, ``t_k + link latency + age_k + median response``, through the commands that take
-effect in between, each segment by the exact zero-order hold of the linear affine model.
+effect in between: each segment by the belief's nonlinear dynamics
+(:func:`~autopilot.core.model.predict`) under the held thrusts and the estimated external
+force. The hover linearisation without the force was measured 0.7 m/s wrong over 200 ms
+in a 4 N wind, and the envelope's delayed flights in strong wind were the ones lost.
 A lost state unit only makes ``age_k`` larger, which is measured. In lockstep the
 simulator waits for each answer, the delay is zero and nothing is predicted.
 """
 
 from __future__ import annotations
 
+import math
 import statistics
 from collections import deque
 
 import numpy as np
 
-from autopilot.core.model import DiscreteModel, LinearModel, discretise
+from autopilot.core.model import predict
+from autopilot.params import VehicleParams
 
 __all__ = ["DelayCompensator"]
 
-_RESOLUTION_USEC = 1000  # segments are rounded to 1 ms, so their propagators can be cached
+_RK4_STEP_S = 0.05  # longest RK4 step of a segment (the force estimator takes two per 100 ms period)
 
 
 class DelayCompensator:
     """Estimates the loop delay and predicts the state over it (pure; no clock of its own)."""
 
-    def __init__(self, model: LinearModel, initial_thrust_n: np.ndarray, max_delay_s: float,
+    def __init__(self, params: VehicleParams, initial_thrust_n: np.ndarray, max_delay_s: float,
                  window: int = 21) -> None:
-        self._model = model
+        self._params = params
         self.max_delay_s = max_delay_s
         self._reported: deque[float] = deque(maxlen=window)
         self._own: deque[float] = deque(maxlen=window)
@@ -48,7 +53,7 @@ class DelayCompensator:
         # (unit time_usec, own share s, thrust_n) of the latest commands sent
         self._commands: deque[tuple[int, float, np.ndarray]] = deque(maxlen=8)
         self._initial = np.asarray(initial_thrust_n, dtype=float)
-        self._propagators: dict[int, DiscreteModel] = {}
+        self._measured: tuple[int, np.ndarray] | None = None  # the last state given to force_sample
 
     def observe_unit(self, actuation_latency_s: float | None) -> None:
         """File the latency a state unit reports for the command in force (None: none of ours is).
@@ -64,6 +69,7 @@ class DelayCompensator:
         """File a command sent in answer to the unit stamped ``unit_time_usec``, and its timing."""
         if self._commands and unit_time_usec < self._commands[-1][0]:
             self._commands.clear()  # the simulator restarted: its clock went back
+            self._measured = None
         self._commands.append((unit_time_usec, state_age_s + response_s, np.asarray(thrust_n, dtype=float)))
         self._own.append(state_age_s + response_s)
         self._response.append(response_s)
@@ -84,35 +90,63 @@ class DelayCompensator:
         """:meth:`measured_delay_s`, capped at ``max_delay_s``: the delay the prediction covers."""
         return min(self.max_delay_s, self.measured_delay_s(state_age_s))
 
-    def predict(self, state: np.ndarray, time_usec: int, delay_s: float) -> np.ndarray:
+    def predict(self, state: np.ndarray, time_usec: int, delay_s: float,
+                force_n: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
         """``state`` measured at ``time_usec`` propagated by ``delay_s`` (this cycle's :meth:`delay_s`),
-        to when this cycle's command will act."""
-        end_usec = time_usec + int(round(delay_s * 1e6))
-        if end_usec <= time_usec:
+        to when this cycle's command will act, under the external force ``force_n`` (N)."""
+        return self.propagate(state, time_usec, time_usec + int(round(delay_s * 1e6)), force_n)
+
+    def propagate(self, state: np.ndarray, from_usec: int, to_usec: int,
+                  force_n: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+        """``state`` at simulated ``from_usec`` carried to ``to_usec`` through the commands in force
+        between (each from the instant it acts), under the external force ``force_n`` (N).
+        A state the dynamics overflow from is returned as it is."""
+        if to_usec <= from_usec:
             return state
         link_usec = self.link_latency_s * 1e6
         thrust = self._initial
         switches: list[tuple[int, np.ndarray]] = []
         for unit_usec, own_s, command in self._commands:
             effect_usec = unit_usec + int(round(link_usec + own_s * 1e6))
-            if effect_usec <= time_usec:
-                thrust = command  # in force at the measurement
-            elif effect_usec < end_usec:
+            if effect_usec <= from_usec:
+                thrust = command  # in force at the start
+            elif effect_usec < to_usec:
                 switches.append((effect_usec, command))
-        x, t = state, time_usec
-        for effect_usec, switch_to in [*sorted(switches, key=lambda s: s[0]), (end_usec, None)]:
-            x = self._propagate(x, thrust, effect_usec - t)
-            t = effect_usec
-            if switch_to is not None:
-                thrust = switch_to
-        return x
+        x, t = state, from_usec
+        try:
+            for effect_usec, switch_to in [*sorted(switches, key=lambda s: s[0]), (to_usec, None)]:
+                duration_s = (effect_usec - t) * 1e-6
+                if duration_s > 0.0:
+                    x = predict(self._params, x, thrust, duration_s, math.ceil(duration_s / _RK4_STEP_S),
+                                force_n)
+                t = effect_usec
+                if switch_to is not None:
+                    thrust = switch_to
+        except (ValueError, OverflowError):  # an absurd state overflows the dynamics (math.sin(inf))
+            return state
+        return x if np.all(np.isfinite(x)) else state
 
-    def _propagate(self, x: np.ndarray, thrust_n: np.ndarray, duration_usec: int) -> np.ndarray:
-        key = int(round(duration_usec / _RESOLUTION_USEC))
-        if key <= 0:
-            return x
-        prop = self._propagators.get(key)
-        if prop is None:  # at most max_delay_s / 1 ms of them
-            prop = self._propagators[key] = discretise(self._model, key * _RESOLUTION_USEC * 1e-6)
-        moved: np.ndarray = prop.ad @ x + prop.bd @ thrust_n + prop.cd
-        return moved
+    def force_sample(self, time_usec: int, state: np.ndarray) -> np.ndarray | None:
+        """The external force (N) that explains this measured state, from the previous one given here.
+
+        The previous measured state is carried to ``time_usec`` through the commands that
+        were in force meanwhile (:meth:`propagate`, no force); a constant force adds
+        ``tau / m`` times itself to the velocity over ``tau``, so the velocity residual is a
+        direct sample of it. This is the residual of the force estimator taken on the
+        measurements, where the commands' timeline is known, rather than on predicted
+        states whose horizon changes with the measured delay. None when there is no
+        previous state, the gap is not 1 ms to ``max_delay_s`` long, the link latency is
+        not yet measured (the commands' timeline is then unknown), or the sample is not finite.
+        """
+        previous, self._measured = self._measured, (time_usec, np.array(state, dtype=float))
+        if previous is None or not self._reported:
+            return None
+        tau_s = (time_usec - previous[0]) * 1e-6
+        if not 1e-3 <= tau_s <= self.max_delay_s:
+            return None
+        carried = self.propagate(previous[1], previous[0], time_usec)
+        if carried is previous[1]:  # overflowed
+            return None
+        with np.errstate(over="ignore", invalid="ignore"):
+            sample: np.ndarray = self._params.total_mass_kg / tau_s * (state[4:6] - carried[4:6])
+        return sample if np.all(np.isfinite(sample)) else None

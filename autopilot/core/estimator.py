@@ -102,6 +102,15 @@ class ForceEstimator(_OnePeriodMemory):
         """Current estimate ``(fx_n, fy_n)`` (a copy), N, planar frame."""
         return self._force.copy()
 
+    def fold(self, sample_n: np.ndarray | None) -> np.ndarray:
+        """Fold in a force sample taken elsewhere (N; None: none this cycle, the estimate holds)
+        and return the estimate (not a copy). The loop takes its samples on the measured
+        states when it predicts over a loop delay
+        (:meth:`~autopilot.core.delay.DelayCompensator.force_sample`)."""
+        if sample_n is not None:
+            self._force = self._alpha * self._force + (1.0 - self._alpha) * sample_n
+        return self._force
+
     def update(self, x0: np.ndarray) -> np.ndarray:
         """Fold in the measured state ``x0`` (finite) and return the estimate (not a copy)."""
         if self._x_prev is not None:

@@ -133,9 +133,10 @@ def constraint_set(config: ControllerConfig, angle_margin_rad: float = 0.0) -> C
 
 
 def predict(params: VehicleParams, x: np.ndarray, u_n: np.ndarray, duration_s: float,
-            steps: int) -> np.ndarray:
+            steps: int, force_n: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """The belief's nonlinear state after ``duration_s`` (s) from ``x`` under the held thrusts
-    ``u_n`` (N) and no external force: ``steps`` classical RK4 steps.
+    ``u_n`` (N) and the constant external force ``force_n`` (N, on the vehicle as a whole):
+    ``steps`` classical RK4 steps.
 
     The tilt has a constant second derivative while the thrusts are held, so ``psi`` and
     ``psi_dot`` are exact; only the load angle is integrated, and the velocities and
@@ -147,6 +148,7 @@ def predict(params: VehicleParams, x: np.ndarray, u_n: np.ndarray, duration_s: f
     ft = f1 + f2
     a, b, k, c = ft / m, ft * ml / (md * m), lr * ml / m, ft / (lr * md)
     g = params.gravity_m_s2
+    fx, fy = float(force_n[0]) / m, float(force_n[1]) / m
     ap = (f2 - f1) * params.arm_length_m / params.inertia_kg_m2
     px, py, psi, th, vx, vy, pd, td = (float(v) for v in x)
     sin, cos = math.sin, math.cos
@@ -157,8 +159,8 @@ def predict(params: VehicleParams, x: np.ndarray, u_n: np.ndarray, duration_s: f
         """(ax, ay, theta_ddot) of the drone and the load at one stage."""
         sp, cp, st, ct = sin(psi_s), cos(psi_s), sin(th_s), cos(th_s)
         rel, q = sp * ct - cp * st, td_s * td_s
-        return (-a * sp - b * ct * rel + k * st * q,
-                a * cp + b * st * (sp * ct + cp * st) - k * ct * q - g, c * rel)
+        return (-a * sp - b * ct * rel + k * st * q + fx,
+                a * cp + b * st * (sp * ct + cp * st) - k * ct * q - g + fy, c * rel)
 
     for _ in range(steps):
         psi_mid = psi + half * pd + 0.5 * half * half * ap

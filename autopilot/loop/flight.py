@@ -81,7 +81,6 @@ import numpy as np
 from autopilot.core.controller import Controller, StepResult
 from autopilot.core.delay import DelayCompensator
 from autopilot.core.fault_injection import FaultPlan
-from autopilot.core.model import linearise
 from autopilot.links.transport import Address, Received
 from autopilot.loop import payloads
 from autopilot.loop.deadline import CycleRecord, TimingMonitor
@@ -108,6 +107,7 @@ _EVENT_REPEAT_S = 2.0  # the same event (by key) is not repeated more often than
 _PLAN_INTERVAL_S = 0.05  # loop-clock time between plan messages: every cycle at 10 Hz
 _REPEAT_AFTER_S = 0.005  # real time: each command is sent a second time this much later
 _CHORE_GUARD_S = 3e-3  # no housekeeping this close before a release, so it cannot delay the cycle
+_COMPENSATED_PERIODS = 4  # the longest loop delay predicted over, in periods (longer is warned of and counted)
 _POLL_LIMIT = 16  # datagrams read per link per wake-up, so a flood cannot delay a release
 _LOCKSTEP_IDLE_S = 0.05  # lockstep: longest wait for a state unit before housekeeping runs
 
@@ -198,8 +198,8 @@ class FlightLoop:
         self.system_id = options.system_id
         self.component_id = options.component_id
         self.controller = Controller(model, config, timer=timer, fault_plan=fault_plan)
-        self.delay = DelayCompensator(linearise(model), np.full(2, model.hover_thrust_n),
-                                      max_delay_s=2.0 * self.period_s)
+        self.delay = DelayCompensator(model, np.full(2, model.hover_thrust_n),
+                                      max_delay_s=_COMPENSATED_PERIODS * self.period_s)
         self.monitor = TimingMonitor(self.period_s, config.deadline_s)
         self.assembler = StateAssembler()
         self.stale = StaleDetector(options.lockstep_stall_s if options.lockstep
@@ -565,12 +565,14 @@ class FlightLoop:
         if self.stale.stale:
             result = self.controller.coast()
         else:
-            state = unit.state
+            state, sample = unit.state, None
             if not self.options.lockstep:  # lockstep has no loop delay: the simulator waits
+                sample = self.delay.force_sample(unit.time_usec, state)
                 loop_delay = self.delay.delay_s(state_age_s)
-                state = self.delay.predict(state, unit.time_usec, loop_delay)
+                state = self.delay.predict(state, unit.time_usec, loop_delay, self.controller.external_force_n)
             time_left = self.config.deadline_s - (self.clock() - release_s) - _SEND_MARGIN_S
-            result = self.controller.step(state, time_limit_s=max(time_left, 0.0))
+            result = self.controller.step(state, time_limit_s=max(time_left, 0.0),
+                                          delayed=not self.options.lockstep, force_sample_n=sample)
         encode_s = self.clock()
         command = encode_actuator(self.sim.mav, unit.time_usec, result.u_n, self.model.thrust_limit_n,
                                   lockstep=self.options.lockstep)
