@@ -98,7 +98,7 @@ class ControllerConfig:
     horizon: int = 40
     dt_s: float = 0.1
     q_diag: tuple[float, ...] = (1.0, 1.0, 20.0, 20.0, 1.0, 1.0, 5.0, 5.0)
-    r_diag: tuple[float, ...] = (0.1, 0.1)
+    r_diag: tuple[float, ...] = (1.0, 1.0)  # the paper's 0.1 chattered at the tilt limit with a loop delay
     state_limit: float = 10.0  # |x_i| <= state_limit for every state without its own limit
     psi_limit_rad: float = math.pi / 6.0  # |psi| <= psi_limit_rad
     relative_angle_limit_rad: float = math.pi / 6.0  # |psi - theta| <= this
@@ -162,7 +162,7 @@ DISTURBANCE_MODELS = ("force", "state")
 # Named tunings: "robust" is the default (ControllerConfig()), "paper" the paper's own.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"disturbance_model": "state", "filter_coefficient": 0.4, "governor_distance_m": 0.0,
-              "angle_margin_rad": 0.0},
+              "angle_margin_rad": 0.0, "r_diag": (0.1, 0.1)},
     "robust": {},
 }
 
