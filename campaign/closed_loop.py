@@ -13,9 +13,10 @@ as the wire does. The generators are vehicle-sim's, ``SeedSequence(seed).spawn(4
 gust, noise, up and down, so flight ``i`` is the same flight wherever it runs.
 
 Targets are given at their times with :meth:`FlightLoop.reposition` (HOLD at the point).
-Compute takes no virtual time; each cycle's compute is measured by the controller's wall
-timer, the solver gets no wall-clock limit (:class:`_Recorder`), and a cycle over the
-deadline is counted as a deadline overrun. The truth is recorded at every integration
+Compute takes no virtual time; each cycle's compute is measured by the controller's timer,
+this thread's CPU time (``time.thread_time``: what the cycle costs, without the preemption
+of a shared machine, which the real-time benchmarks measure), the solver gets no time
+limit (:class:`_Recorder`), and a cycle over the deadline is counted as a deadline overrun. The truth is recorded at every integration
 step, and the flight stops early once the vehicle is lost.
 """
 
@@ -24,6 +25,7 @@ from __future__ import annotations
 import gc
 import json
 import math
+import time
 from array import array
 from collections import Counter
 from collections.abc import MutableSequence
@@ -139,7 +141,8 @@ class Flight:
             clock=self.clock, wait=lambda timeout_s: None)
         self._log = FlightLog(flight_log, spec.belief, spec.controller) if flight_log is not None else None
         self.loop = FlightLoop(FlightOptions(), spec.belief, spec.controller, sim_link=ap_end, clock=self.clock,
-                               wait=lambda timeout_s: None, flight_log=self._log, log=lambda line: None)
+                               wait=lambda timeout_s: None, flight_log=self._log, log=lambda line: None,
+                               timer=time.thread_time)
         self.recorder = _Recorder(self.loop.controller)
         self.refusal = ""
 
