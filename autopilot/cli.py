@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import autopilot.ui.one_blas_thread  # noqa: F401  (first of the project's imports: before numpy loads)
 from autopilot.core.fault_injection import TEST_HOOKS_ENV, parse_fault_spec, require_test_hooks
 from autopilot.links.flight_log import FlightLog, TlogWriter
 from autopilot.links.mcap_log import McapRecorder

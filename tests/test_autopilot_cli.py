@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -35,3 +36,23 @@ def test_unknown_parameter_key_in_a_file_is_refused(tmp_path: Path) -> None:
     run = subprocess.run([sys.executable, "-m", "autopilot", "--no-zenoh", "--params", str(params)],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and "unknown ControllerConfig key(s) horizn" in run.stderr, run.stderr
+
+
+def _threads_at_banner(env_extra: dict[str, str]) -> int:
+    """Threads of an ``autopilot --no-zenoh`` process once its banner is out (the loop is flying)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    proc = subprocess.Popen([sys.executable, "-m", "autopilot", "--no-zenoh", "--rt-priority", "0", "--duration", "5",
+                             "--sim", "udpout:127.0.0.1:9"], cwd=ROOT, env={**env, **env_extra},
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        assert proc.stderr.readline(), "no banner"  # bounded: --duration 5 ends the process
+        return len(os.listdir(f"/proc/{proc.pid}/task"))
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="counts threads in /proc")
+def test_the_autopilot_runs_one_blas_thread_unless_told_otherwise() -> None:
+    assert _threads_at_banner({"OPENBLAS_NUM_THREADS": "2"}) > _threads_at_banner({})
