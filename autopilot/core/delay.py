@@ -115,7 +115,7 @@ class DelayCompensator:
         x, t = state, from_usec
         try:
             for effect_usec, switch_to in [*sorted(switches, key=lambda s: s[0]), (to_usec, None)]:
-                duration_s = (effect_usec - t) * 1e-6
+                duration_s = (effect_usec - t) / 1e6  # a division: 100000 us is exactly the period's 0.1 s
                 if duration_s > 0.0:
                     x = predict(self._params, x, thrust, duration_s, math.ceil(duration_s / _RK4_STEP_S),
                                 force_n)
@@ -141,7 +141,7 @@ class DelayCompensator:
         previous, self._measured = self._measured, (time_usec, np.array(state, dtype=float))
         if previous is None or not self._reported:
             return None
-        tau_s = (time_usec - previous[0]) * 1e-6
+        tau_s = (time_usec - previous[0]) / 1e6
         if not 1e-3 <= tau_s <= self.max_delay_s:
             return None
         carried = self.propagate(previous[1], previous[0], time_usec)
