@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from autopilot.core.controller import Controller, StepResult
+from autopilot.core.outcome import FallbackKind
 from autopilot.links.flight_log import FlightLog
 from autopilot.links.memory import memory_pair
 from autopilot.links.transport import MavlinkLink
@@ -235,7 +236,7 @@ def outcome(spec: FlightSpec, trace: np.ndarray, results: list[StepResult], stal
     else:
         outcome_name = "timed_out"
     compute = np.array([r.total_s for r in results]) if results else np.zeros(1)
-    fallbacks = Counter(r.fallback for r in results if r.fallback is not None)
+    fallbacks: Counter[FallbackKind] = Counter(r.fallback for r in results if r.fallback is not None)
     inputs = np.array([r.u_n for r in results]) if results else np.zeros((1, 2))
     row = spec.inputs()
     row.update({

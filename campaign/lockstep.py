@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from autopilot.core.outcome import MpcStatus, Source
 from autopilot.links.flight_log import read_flight_log
 from autopilot.links.transport import MavlinkLink, open_endpoint
 from autopilot.wire.mavlink import mavlink2 as M
@@ -187,8 +188,9 @@ def cross_check(spec: FlightSpec, workdir: Path | None = None) -> dict[str, Any]
     if differing.size:
         k = int(differing[0])
         mine = results[k]
-        first = {"cycle": k, "process_source": str(cycles["source"][k]), "process_status": str(cycles["status"][k]),
-                 "in_process_source": mine.source.value, "in_process_status": mine.status}
+        first = {"cycle": k, "process_source": Source(cycles["source"][k]),
+                 "process_status": MpcStatus(cycles["status"][k]),
+                 "in_process_source": mine.source, "in_process_status": mine.status}
     return {"flight": spec.index, "verdict": row["verdict"],
             "process_verdict": outcome(sampled, process_truth[:n], results, 0, row["refusal"])["verdict"],
             "in_process_verdict_sampled": outcome(sampled, ours[:n], results, 0, row["refusal"])["verdict"],

@@ -7,7 +7,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from autopilot.core.controller import INJECTED_FAULT_STATUS, Controller, Source
+from autopilot.core.controller import Controller, Source
 from autopilot.core.fault_injection import (
     TEST_HOOKS_ENV,
     FaultInjectionError,
@@ -15,6 +15,7 @@ from autopilot.core.fault_injection import (
     parse_fault_spec,
     require_test_hooks,
 )
+from autopilot.core.outcome import MpcStatus
 from autopilot.params import ControllerConfig, VehicleParams
 from vehicle_sim.dynamics import simulate
 
@@ -53,7 +54,7 @@ def test_the_hook_is_refused_unless_enabled() -> None:
 def test_no_faults_by_default() -> None:
     ctl = Controller(TRUTH, CFG)
     ctl.set_reference((1.0, 1.0))
-    assert all(ctl.step(np.zeros(8)).status != INJECTED_FAULT_STATUS for _ in range(30))
+    assert all(ctl.step(np.zeros(8)).status != MpcStatus.INJECTED_FAULT for _ in range(30))
 
 
 def test_closed_loop_survives_100_injected_faults() -> None:
@@ -67,11 +68,11 @@ def test_closed_loop_survives_100_injected_faults() -> None:
         result = ctl.step(x)
         assert np.all(np.isfinite(result.u_n)) and np.all(np.abs(result.u_n) <= CFG.input_limit_n)
         if k in plan.cycles:
-            assert result.status == INJECTED_FAULT_STATUS
-            assert result.fallback == INJECTED_FAULT_STATUS
+            assert result.status is MpcStatus.INJECTED_FAULT
+            assert result.fallback is MpcStatus.INJECTED_FAULT
             kinds[result.source.value] += 1
         else:
-            assert result.status != INJECTED_FAULT_STATUS
+            assert result.status != MpcStatus.INJECTED_FAULT
             assert result.source not in (Source.PREVIOUS_PLAN, Source.LQR_FALLBACK)
         for _ in range(10):
             x = simulate(x, result.u_n, TRUTH, CFG.dt_s / 10)

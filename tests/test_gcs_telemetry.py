@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from autopilot.core.controller import Source
+from autopilot.core.outcome import MpcStatus, Source
 from autopilot.links.telemetry import Telemetry, make_config
 from autopilot.loop.deadline import CycleRecord, TimingMonitor
 from gcs_cli.cli import main
@@ -23,7 +23,7 @@ def _report() -> dict:
     for i, response_s in enumerate((0.004, 0.006, 0.012, 0.025)):
         monitor.record(CycleRecord(release_jitter_s=1e-4, state_age_s=0.01, estimator_s=1e-4, ots_s=5e-4,
                                    mpc_s=response_s * 0.8, compute_s=response_s * 0.9, response_s=response_s,
-                                   iterations=10 + i, solver_status="solved", source=Source.QP, fallback=None))
+                                   iterations=10 + i, solver_status=MpcStatus.SOLVED, source=Source.QP, fallback=None))
     return monitor.report(system_id=1, mode="realtime")
 
 

@@ -17,9 +17,9 @@ from autopilot.core.mpc import (
     RELAXED_ROW_QUADRATIC,
     RELAXED_ROW_WEIGHT,
     SOLVER_OVERRUN_S,
-    UNRECOVERABLE_STATUS,
     MpcSolver,
 )
+from autopilot.core.outcome import MpcStatus
 from autopilot.core.targets import TargetSelector
 from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
@@ -104,7 +104,8 @@ def test_unrecoverable_states_get_the_safe_command_without_a_solve() -> None:
     assert MPC.rows_out_of_reach(x, ctl._target)[:, 1].all()  # row 1 of H is y
     result = ctl.step(x)
     assert result.source is Source.LQR_FALLBACK and result.iterations == 0
-    assert result.fallback == f"{UNRECOVERABLE_STATUS}: {LIMITS.names[1]}"
+    assert result.fallback is result.status is MpcStatus.UNRECOVERABLE_Y
+    assert result.fallback == f"unrecoverable: {LIMITS.names[1]}"  # the text the wire carries
     x_ref, u_ref = ctl.target
     expected = np.clip(u_ref - TERMINAL.k @ (x - x_ref), -CFG.input_limit_n, CFG.input_limit_n)
     np.testing.assert_allclose(result.u_n, expected)

@@ -17,7 +17,8 @@ accepted reference itself.
 The initial reference is ``(0.0, 0.0)`` m until :meth:`Controller.set_reference` accepts
 another. When the state limits (or the terminal set) cannot be met from the measured
 state, the MPC's relaxed solution is applied and counted as fallback
-``"relaxed_state_limits"`` (or ``"relaxed_terminal_set"``).
+``Fallback.RELAXED_STATE_LIMITS`` (or ``RELAXED_TERMINAL_SET``); when it gives none, the
+fallback is the MPC's status (:class:`~autopilot.core.outcome.MpcStatus`).
 Fallbacks, in order, when the MPC gives no verified solution: the next input of the
 previous plan (shifted one period per cycle), else the LQR law ``u_ref - K (x - x_ref)``
 saturated at the input limit; their published state plans are the linear model's
@@ -26,7 +27,7 @@ before the MPC starts, and the MPC's every solve path shares one budget, the cal
 ``time_limit_s`` from the start of :meth:`Controller.step` (the loop passes what is left
 of its deadline), by the injected timer. The output is always finite and within the
 limits. A :class:`~autopilot.core.fault_injection.FaultPlan` (tests only, none by
-default) makes the MPC solve of its cycles fail with status ``"injected_fault"``.
+default) makes the MPC solve of its cycles fail with status ``MpcStatus.INJECTED_FAULT``.
 """
 
 from __future__ import annotations
@@ -35,7 +36,6 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 
@@ -44,28 +44,13 @@ from autopilot.core.fault_injection import FaultPlan
 from autopilot.core.governor import governed_reference, governor_distance
 from autopilot.core.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
 from autopilot.core.mpc import MpcSolution, MpcSolver
+from autopilot.core.outcome import Fallback, FallbackKind, MpcStatus, Source
 from autopilot.core.targets import Target, TargetSelector, TrimTargetSelector
 from autopilot.core.terminal_set import TerminalSet, terminal_set
 from autopilot.errors import ControllerError
 from autopilot.params import ControllerConfig, VehicleParams
 
-__all__ = ["INJECTED_FAULT_STATUS", "Controller", "ControllerError", "Source", "StepResult",
-           "TargetDecision"]
-
-INJECTED_FAULT_STATUS = "injected_fault"
-
-
-class Source(StrEnum):
-    """Which path produced the applied input."""
-
-    LQR_UNCONSTRAINED = "lqr_unconstrained"
-    QP = "qp"
-    SOCP = "socp"
-    QP_RELAXED = "qp_relaxed"
-    PREVIOUS_PLAN = "previous_plan"
-    LQR_FALLBACK = "lqr_fallback"
-    COAST_PLAN = "coast_plan"
-    COAST_TRIM = "coast_trim"
+__all__ = ["Controller", "ControllerError", "Source", "StepResult", "TargetDecision"]
 
 
 @dataclass(frozen=True)
@@ -83,8 +68,8 @@ class StepResult:
 
     u_n: np.ndarray  # (2,) thrusts to apply, N
     source: Source
-    status: str
-    fallback: str | None  # None when the optimal solution of the MPC was applied
+    status: MpcStatus
+    fallback: FallbackKind | None  # None when the optimal solution of the MPC was applied
     x_plan: np.ndarray  # (N+1, 8)
     u_plan: np.ndarray  # (N, 2), N
     x_ref: np.ndarray
@@ -237,7 +222,7 @@ class Controller:
             raise ControllerError(f"state has shape {x0.shape}; expected ({N_STATES},)")
         if not np.all(np.isfinite(x0)):
             self._estimator.invalidate()
-            return self._without_state("non_finite_state", t0)
+            return self._without_state(MpcStatus.NON_FINITE_STATE, t0)
 
         if delayed and isinstance(self._estimator, ForceEstimator):
             estimate = self._estimator.fold(force_sample_n)
@@ -265,11 +250,12 @@ class Controller:
                                   None if math.isinf(budget_s) else budget_s, start_s=t0)
         t3 = self._timer()
 
-        if mpc.usable and np.all(np.isfinite(mpc.u_plan_n[0])):
+        fallback: FallbackKind | None
+        if mpc.usable and mpc.source is not None and np.all(np.isfinite(mpc.u_plan_n[0])):
             u_n = np.clip(mpc.u_plan_n[0], -self._u_limit_n, self._u_limit_n)
             self._store_plan(mpc.x_plan, mpc.u_plan_n)
-            source, x_plan, u_plan = Source(mpc.source), mpc.x_plan, mpc.u_plan_n
-            fallback = None if mpc.relaxed is None else f"relaxed_{mpc.relaxed}"
+            source, x_plan, u_plan = mpc.source, mpc.x_plan, mpc.u_plan_n
+            fallback = None if mpc.relaxed is None else Fallback.relaxed(mpc.relaxed)
         else:
             source, u_n, u_plan = safe
             if source is Source.PREVIOUS_PLAN:
@@ -278,7 +264,7 @@ class Controller:
             fallback = mpc.status
         if not np.all(np.isfinite(u_n)):  # never NaN to an actuator, whatever went wrong above
             u_n = np.full(2, min(self._params.hover_thrust_n, self._u_limit_n))
-            source, fallback = Source.LQR_FALLBACK, "non_finite_command"
+            source, fallback = Source.LQR_FALLBACK, Fallback.NON_FINITE_COMMAND
             u_plan = np.tile(u_n, (self._config.horizon, 1))
         self._estimator.remember(x0, u_n)
         t4 = self._timer()
@@ -300,7 +286,7 @@ class Controller:
         t0 = self._timer()
         self._cycle += 1
         self._estimator.invalidate()
-        return self._without_state("no_state", t0)
+        return self._without_state(MpcStatus.NO_STATE, t0)
 
     def is_admissible(self, x0: np.ndarray) -> bool:
         """Whether ``x0`` meets the state limits and an admissible input sequence exists
@@ -348,7 +334,7 @@ class Controller:
         """A failed solve, as the MPC reports one (plans for inspection only)."""
         horizon = self._config.horizon
         u_plan = np.tile(self._target.u_ref, (horizon, 1))
-        return MpcSolution(False, "", INJECTED_FAULT_STATUS, None,
+        return MpcSolution(False, None, MpcStatus.INJECTED_FAULT, None,
                            self._mpc.rollout(x0, u_plan, self._target), u_plan, False, 0,
                            math.nan)
 
@@ -395,7 +381,7 @@ class Controller:
             u_n = np.clip(self._target.u_ref, -self._u_limit_n, self._u_limit_n)
         return Source.LQR_FALLBACK, u_n, np.tile(u_n, (self._config.horizon, 1))
 
-    def _without_state(self, status: str, t0: float) -> StepResult:
+    def _without_state(self, status: MpcStatus, t0: float) -> StepResult:
         shifted = self._shifted_plan()
         if shifted is not None:
             u_n, x_plan, u_plan = shifted

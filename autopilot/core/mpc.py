@@ -26,7 +26,7 @@ interval misses the row's bounds, no input sequence meets the row (so the hard Q
 infeasible and is skipped). Rule for states the problem cannot help: when some row is out
 of reach at *every* stage 1..N (e.g. 500 m up climbing at 50 m/s, beyond what the thrust
 can undo in the horizon), no QP is solved; the solution is unusable with status
-``"unrecoverable: <row>"`` and the controller applies its safe command (next input of the
+``unrecoverable: <row>`` and the controller applies its safe command (next input of the
 previous plan, else the saturated LQR law): finite, within the limits, in microseconds.
 
 2. ``qp``: the condensed QP in ``V = [v_0 .. v_{N-1}]`` (2N variables) with the state rows
@@ -42,21 +42,23 @@ previous plan, else the saturated LQR law): finite, within the limits, in micros
    * state rows infeasible (the interval proof, else DAQP's) or a row multiplier above
      the L1 price: the QP with the state rows soft (DAQP soft rows, linear weight ``RELAXED_ROW_WEIGHT``,
      quadratic ``RELAXED_ROW_QUADRATIC``); no ellipsoid (it is out of reach within the
-     rows); ``relaxed = "state_limits"``.
+     rows); ``relaxed = Relaxed.STATE_LIMITS``.
    * rows feasible but the ellipsoid out of reach within them: the hard QP solution,
-     every limit met; ``relaxed = "terminal_set"``. Unreachability is proven before the
+     every limit met; ``relaxed = Relaxed.TERMINAL_SET``. Unreachability is proven before the
      cone is tried by a Lagrangian lower bound on ``min e_N'P e_N`` over the limits
      (:meth:`MpcSolver.reach_bound`; valid for any multipliers, which a DAQP solve of the
      MPC cost plus ``_REACH_WEIGHT 0.5 e_N'P e_N``, warm-started from the hard QP's working
      set, supplies): when it exceeds ``gamma (1 + TERMINAL_REL_TOLERANCE) +
      TERMINAL_ABS_FLOOR`` Clarabel is skipped; otherwise Clarabel decides (its proof of
-     primal infeasibility also gives ``relaxed = "terminal_set"``).
+     primal infeasibility also gives ``relaxed = Relaxed.TERMINAL_SET``).
 
 Every applied solution of paths 2-4 is verified: solver status optimal, finite, inputs
 clipped to the limits, states re-rolled exactly from the clipped inputs, every state row
 within ``STATE_TOLERANCE`` of its limit and ``e_N'P e_N <= gamma (1 +
 TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR``, except the one check a ``qp_relaxed``
 solution names as relaxed. A solution that fails is reported as unusable, never applied.
+Every status is a member of :class:`~autopilot.core.outcome.MpcStatus`, the solver's code
+(DAQP's exit flag, Clarabel's status) or the row out of reach included.
 
 One budget: ``time_limit_s`` is shared by every iterative stage (hard QP, reach QP, SOCP,
 soft QP). Each gets only the time left, passed as DAQP's ``time_limit`` (checked every 32
@@ -129,6 +131,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import Enum
 from typing import NamedTuple
 
 import clarabel
@@ -137,21 +140,18 @@ import numpy as np
 import scipy.sparse as sp
 
 from autopilot.core.model import N_INPUTS, N_STATES, ConstraintSet, DiscreteModel
+from autopilot.core.outcome import MpcStatus, Relaxed, Source
 from autopilot.core.targets import Target
 from autopilot.core.terminal_set import TerminalSet
 from autopilot.params import ControllerConfig
 
 __all__ = [
-    "BOTH_RELAXED_STATUS",
     "RELAXED_ROW_QUADRATIC",
     "RELAXED_ROW_WEIGHT",
-    "RELAXED_STATUS",
-    "TERMINAL_RELAXED_STATUS",
     "SOLVER_OVERRUN_S",
     "STATE_TOLERANCE",
     "TERMINAL_ABS_FLOOR",
     "TERMINAL_REL_TOLERANCE",
-    "UNRECOVERABLE_STATUS",
     "MpcSolution",
     "MpcSolver",
     "soft_penalty",
@@ -164,24 +164,42 @@ SOLVER_OVERRUN_S = 0.004  # kept back from each stage's limit: DAQP reads its cl
 # iterations, Clarabel every iteration; measured overruns up to 2.8 ms on a loaded 2-core machine
 RELAXED_ROW_WEIGHT = 1e5  # L1 price of a state-row violation, cost units per row unit
 RELAXED_ROW_QUADRATIC = 1e6  # quadratic price 0.5 q t^2 of a violation t, per row unit^2
-RELAXED_STATUS = "infeasible: state limits relaxed"
-BOTH_RELAXED_STATUS = "infeasible: state limits and terminal set relaxed"
-TERMINAL_RELAXED_STATUS = "infeasible: terminal set relaxed"
-UNRECOVERABLE_STATUS = "unrecoverable"  # a state row out of reach at every stage
 _ACTIVE_REL = 1e-4  # a terminal point this close to the boundary counts as active
 _REACH_WEIGHT = 1e4  # weight of 0.5 e_N'P e_N added to the MPC cost in the reach QP
 _ROUNDING_REL = 1e-12  # relative allowance for rounding in the evaluated reach bound
 _QP_ITER_LIMIT = 100_000  # DAQP working-set changes per solve: a guard, the budget ends solves
 
-_SOCP_ROW_PRICE = "socp_row_multiplier_above_price"  # the soft QP is solved instead
 _CLARABEL_OK = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
-_SOCP_INFEASIBLE = tuple(f"socp_{s}" for s in (clarabel.SolverStatus.PrimalInfeasible,
-                                               clarabel.SolverStatus.AlmostPrimalInfeasible))
+_CLARABEL_INFEASIBLE = (clarabel.SolverStatus.PrimalInfeasible,
+                        clarabel.SolverStatus.AlmostPrimalInfeasible)
+_CLARABEL_FAILURES = {
+    clarabel.SolverStatus.MaxIterations: MpcStatus.SOCP_MAX_ITERATIONS,
+    clarabel.SolverStatus.MaxTime: MpcStatus.SOCP_MAX_TIME,
+    clarabel.SolverStatus.NumericalError: MpcStatus.SOCP_NUMERICAL_ERROR,
+    clarabel.SolverStatus.InsufficientProgress: MpcStatus.SOCP_INSUFFICIENT_PROGRESS,
+    clarabel.SolverStatus.DualInfeasible: MpcStatus.SOCP_DUAL_INFEASIBLE,
+    clarabel.SolverStatus.AlmostDualInfeasible: MpcStatus.SOCP_ALMOST_DUAL_INFEASIBLE,
+    clarabel.SolverStatus.Unsolved: MpcStatus.SOCP_UNSOLVED,
+    clarabel.SolverStatus.CallbackTerminated: MpcStatus.SOCP_CALLBACK_TERMINATED,
+}
 _DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL, _DAQP_INFEASIBLE, _DAQP_TIME_LIMIT = 1, 2, -1, -7
 _DAQP_SOFT = 8  # sense flag: the row may be violated at the price of its slack weights
 _DAQP_ACTIVE_UPPER, _DAQP_ACTIVE_LOWER = 1, 3  # sense flags of a warm-start working set
-_DAQP_FAILURES = {-2: "cycling", -3: "unbounded", -4: "iteration_limit", -5: "nonconvex",
-                  -6: "overdetermined_initial", -8: "unsupported"}
+# Unusable exits of the hard QP (infeasible goes on to the soft QP) and of the soft QP.
+_QP_FAILURES = {-2: MpcStatus.QP_CYCLING, -3: MpcStatus.QP_UNBOUNDED, -4: MpcStatus.QP_ITERATION_LIMIT,
+                -5: MpcStatus.QP_NONCONVEX, -6: MpcStatus.QP_OVERDETERMINED_INITIAL,
+                -8: MpcStatus.QP_UNSUPPORTED}
+_QP_RELAXED_FAILURES = {
+    -1: MpcStatus.QP_RELAXED_INFEASIBLE, -2: MpcStatus.QP_RELAXED_CYCLING, -3: MpcStatus.QP_RELAXED_UNBOUNDED,
+    -4: MpcStatus.QP_RELAXED_ITERATION_LIMIT, -5: MpcStatus.QP_RELAXED_NONCONVEX,
+    -6: MpcStatus.QP_RELAXED_OVERDETERMINED_INITIAL, -8: MpcStatus.QP_RELAXED_UNSUPPORTED}
+
+
+class _SocpEnd(Enum):
+    """How the SOCP stage ended when it gives no solution of its own."""
+
+    PRIMAL_INFEASIBLE = "the terminal set is out of reach within the limits (Clarabel's proof)"
+    ROW_PRICE = "a state-row multiplier above the L1 price: the soft QP is solved instead"
 
 
 class _Checked(NamedTuple):
@@ -204,9 +222,9 @@ class MpcSolution:
     """
 
     usable: bool
-    source: str  # "lqr_unconstrained", "qp", "socp" or "qp_relaxed"; "" when unusable
-    status: str
-    relaxed: str | None  # "state_limits" or "terminal_set" for a qp_relaxed solution, else None
+    source: Source | None  # LQR_UNCONSTRAINED, QP, SOCP or QP_RELAXED; None when unusable
+    status: MpcStatus
+    relaxed: Relaxed | None  # what a QP_RELAXED solution gave up, else None
     x_plan: np.ndarray  # (N+1, 8)
     u_plan_n: np.ndarray  # (N, 2)
     terminal_active: bool
@@ -305,7 +323,8 @@ class MpcSolver:
         # Interval bound of S v over the input box: centre S_u (-u_ref), radius |S| u_limit.
         self._rows_u = rows @ np.kron(np.ones((horizon, 1)), np.eye(m))
         self._rows_radius = np.abs(rows) @ np.full(n_v, limits.u_limit_n)
-        self._row_names = limits.names
+        # The status naming each row (a row without a member fails here, at set-up).
+        self._unrecoverable = tuple(MpcStatus(f"unrecoverable: {name}") for name in limits.names)
         self._reach_sense = self._sense_hard.copy()
         self._qp_reach = daqp.Model()
         reach_hessian = hessian + _REACH_WEIGHT * self._reach_m.T @ self._reach_m
@@ -384,8 +403,8 @@ class MpcSolver:
         iterations = 0
         out_of_reach = self._rows_out_of_reach(target)
         if out_of_reach is not None and out_of_reach.all(axis=0).any():
-            name = self._row_names[int(np.flatnonzero(out_of_reach.all(axis=0))[0])]
-            return self._unusable(f"{UNRECOVERABLE_STATUS}: {name}", e_all, v_all, target, 0)
+            row = int(np.flatnonzero(out_of_reach.all(axis=0))[0])
+            return self._unusable(self._unrecoverable[row], e_all, v_all, target, 0)
         if not relaxed and out_of_reach is None:
             flag, v, used, lam = self._solve_qp(self._qp_hard, self._sense_hard, self._qp_f,
                                                 start_s, time_limit_s)
@@ -394,39 +413,45 @@ class MpcSolver:
                 flag = _DAQP_INFEASIBLE  # the soft problem's optimum breaks a row: solve it
             if flag != _DAQP_INFEASIBLE:
                 if flag != _DAQP_OPTIMAL:
-                    return self._unusable(_qp_status(flag, "qp"), e_all, v_all, target, iterations)
+                    status = _qp_status(flag, _QP_FAILURES, MpcStatus.QP_UNKNOWN_EXIT)
+                    return self._unusable(status, e_all, v_all, target, iterations)
                 checked = self._check(v, e0, terminal_bound)
-                if isinstance(checked, str) or not checked.state_ok:
-                    reason = checked if isinstance(checked, str) else "state_limit_violated"
-                    return self._unusable(f"qp_{reason}", e_all, v_all, target, iterations)
+                if checked is None or not checked.state_ok:
+                    status = (MpcStatus.QP_NON_FINITE_SOLUTION if checked is None
+                              else MpcStatus.QP_STATE_LIMIT_VIOLATED)
+                    return self._unusable(status, e_all, v_all, target, iterations)
                 if checked.terminal_ok:
-                    return self._accept("qp", "solved", None, checked, target, gamma, iterations)
+                    return self._accept(Source.QP, MpcStatus.SOLVED, None, checked, target, gamma,
+                                        iterations)
                 bound, used = self._reach_bound(e0, lam, start_s, time_limit_s)
                 iterations += used
                 if bound > terminal_bound:
-                    return self._accept("qp_relaxed", TERMINAL_RELAXED_STATUS, "terminal_set",
-                                        checked, target, gamma, iterations)
-                socp = self._terminal_socp(e0, gamma, terminal_bound, target, start_s,
-                                           time_limit_s, iterations, e_all, v_all)
-                if socp.status in _SOCP_INFEASIBLE:
-                    return self._accept("qp_relaxed", TERMINAL_RELAXED_STATUS, "terminal_set",
-                                        checked, target, gamma, socp.iterations)
-                if socp.status != _SOCP_ROW_PRICE:
+                    return self._accept(Source.QP_RELAXED, MpcStatus.TERMINAL_SET_RELAXED,
+                                        Relaxed.TERMINAL_SET, checked, target, gamma, iterations)
+                socp, iterations = self._terminal_socp(e0, gamma, terminal_bound, target, start_s,
+                                                       time_limit_s, iterations, e_all, v_all)
+                if socp is _SocpEnd.PRIMAL_INFEASIBLE:
+                    return self._accept(Source.QP_RELAXED, MpcStatus.TERMINAL_SET_RELAXED,
+                                        Relaxed.TERMINAL_SET, checked, target, gamma, iterations)
+                if isinstance(socp, MpcSolution):
                     return socp
-                iterations = socp.iterations
 
         flag, v, used, _ = self._solve_qp(self._qp_soft, self._sense_soft, self._qp_f, start_s,
                                           time_limit_s)
         iterations += used
         if flag not in (_DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL):
-            return self._unusable(_qp_status(flag, "qp_relaxed"), e_all, v_all, target, iterations)
+            status = _qp_status(flag, _QP_RELAXED_FAILURES, MpcStatus.QP_RELAXED_UNKNOWN_EXIT)
+            return self._unusable(status, e_all, v_all, target, iterations)
         checked = self._check(v, e0, terminal_bound)
-        if isinstance(checked, str):
-            return self._unusable(f"qp_relaxed_{checked}", e_all, v_all, target, iterations)
+        if checked is None:
+            return self._unusable(MpcStatus.QP_RELAXED_NON_FINITE_SOLUTION, e_all, v_all, target,
+                                  iterations)
         if relaxed and flag == _DAQP_OPTIMAL and checked.terminal_ok:
-            return self._accept("qp_relaxed", "solved", None, checked, target, gamma, iterations)
-        status = RELAXED_STATUS if checked.terminal_ok else BOTH_RELAXED_STATUS
-        return self._accept("qp_relaxed", status, "state_limits", checked, target, gamma,
+            return self._accept(Source.QP_RELAXED, MpcStatus.SOLVED, None, checked, target, gamma,
+                                iterations)
+        status = (MpcStatus.STATE_LIMITS_RELAXED if checked.terminal_ok
+                  else MpcStatus.STATE_LIMITS_AND_TERMINAL_SET_RELAXED)
+        return self._accept(Source.QP_RELAXED, status, Relaxed.STATE_LIMITS, checked, target, gamma,
                             iterations)
 
     def rows_out_of_reach(self, x0: np.ndarray, target: Target) -> np.ndarray:
@@ -544,37 +569,43 @@ class MpcSolver:
 
     def _terminal_socp(self, e0: np.ndarray, gamma: float, terminal_bound: float, target: Target,
                        start_s: float, time_limit_s: float | None, iterations: int,
-                       e_all: np.ndarray, v_all: np.ndarray) -> MpcSolution:
-        """Path 3, when the QP optimum leaves the terminal ellipsoid."""
+                       e_all: np.ndarray, v_all: np.ndarray) -> tuple[MpcSolution | _SocpEnd, int]:
+        """Path 3, when the QP optimum leaves the terminal ellipsoid; with the iterations so far."""
         remaining_s = (None if time_limit_s is None
                        else time_limit_s - (self._timer() - start_s) - SOLVER_OVERRUN_S)
         if remaining_s is not None and remaining_s <= 0.0:
-            return self._unusable("time_limit_reached", e_all, v_all, target, iterations)
+            return self._unusable(MpcStatus.TIME_LIMIT_REACHED, e_all, v_all, target,
+                                  iterations), iterations
         solution = self._solve_socp(e0, gamma, remaining_s)
         iterations += int(solution.iterations)
+        if solution.status in _CLARABEL_INFEASIBLE:
+            return _SocpEnd.PRIMAL_INFEASIBLE, iterations
         if solution.status not in _CLARABEL_OK:
-            return self._unusable(f"socp_{solution.status}", e_all, v_all, target, iterations)
+            status = _CLARABEL_FAILURES.get(solution.status, MpcStatus.SOCP_UNKNOWN_STATUS)
+            return self._unusable(status, e_all, v_all, target, iterations), iterations
         n_rows = self.horizon * self._n_h
         n_box = n_rows + self._n_v
         z = np.asarray(solution.z)[self._n_e:self._n_e + 2 * n_box]
         if max(z[:n_rows].max(), z[n_box:n_box + n_rows].max()) > RELAXED_ROW_WEIGHT:
-            return self._unusable(_SOCP_ROW_PRICE, e_all, v_all, target, iterations)
+            return _SocpEnd.ROW_PRICE, iterations
         checked = self._check(np.asarray(solution.x)[self._n_e:], e0, terminal_bound)
-        if isinstance(checked, str) or not checked.state_ok or not checked.terminal_ok:
-            reason = checked if isinstance(checked, str) else (
-                "state_limit_violated" if not checked.state_ok else "outside_terminal_set")
-            return self._unusable(f"socp_{reason}", e_all, v_all, target, iterations)
-        return self._accept("socp", "solved", None, checked, target, gamma, iterations)
+        if checked is None or not checked.state_ok or not checked.terminal_ok:
+            status = (MpcStatus.SOCP_NON_FINITE_SOLUTION if checked is None
+                      else MpcStatus.SOCP_STATE_LIMIT_VIOLATED if not checked.state_ok
+                      else MpcStatus.SOCP_OUTSIDE_TERMINAL_SET)
+            return self._unusable(status, e_all, v_all, target, iterations), iterations
+        return self._accept(Source.SOCP, MpcStatus.SOLVED, None, checked, target, gamma,
+                            iterations), iterations
 
     def _terminal_value(self, e_n: np.ndarray) -> float:
         r = self._terminal.p_sqrt_t @ e_n
         return float(r @ r)
 
-    def _check(self, v: np.ndarray, e0: np.ndarray, terminal_bound: float) -> _Checked | str:
+    def _check(self, v: np.ndarray, e0: np.ndarray, terminal_bound: float) -> _Checked | None:
         """Clip the inputs to their limits, re-roll the states exactly and check the state
-        rows and the terminal set; a string names a solution that cannot be used."""
+        rows and the terminal set; ``None`` for a non-finite solution."""
         if not np.all(np.isfinite(v)):
-            return "non_finite_solution"
+            return None
         n, m, horizon, n_h = N_STATES, N_INPUTS, self.horizon, self._n_h
         e0_v = self._e0_v
         e0_v[:n] = e0
@@ -594,7 +625,7 @@ class MpcSolver:
                 + soft_penalty(violation))
         return _Checked(e_all, v_clipped, cost, terminal, state_ok, terminal <= terminal_bound)
 
-    def _accept(self, source: str, status: str, relaxed: str | None, checked: _Checked,
+    def _accept(self, source: Source, status: MpcStatus, relaxed: Relaxed | None, checked: _Checked,
                 target: Target, gamma: float, iterations: int) -> MpcSolution:
         x_plan = checked.e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
         u_plan = checked.v.reshape(self.horizon, N_INPUTS) + target.u_ref
@@ -607,13 +638,14 @@ class MpcSolver:
                     cost: float) -> MpcSolution:
         x_plan = e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
         u_plan = v_all.reshape(self.horizon, N_INPUTS) + target.u_ref
-        return MpcSolution(True, "lqr_unconstrained", "solved", None, x_plan, u_plan, False, 0, cost)
+        return MpcSolution(True, Source.LQR_UNCONSTRAINED, MpcStatus.SOLVED, None, x_plan, u_plan,
+                           False, 0, cost)
 
-    def _unusable(self, status: str, e_all: np.ndarray, v_all: np.ndarray, target: Target,
+    def _unusable(self, status: MpcStatus, e_all: np.ndarray, v_all: np.ndarray, target: Target,
                   iterations: int) -> MpcSolution:
         x_plan = e_all.reshape(self.horizon + 1, N_STATES) + target.x_ref
         u_plan = v_all.reshape(self.horizon, N_INPUTS) + target.u_ref
-        return MpcSolution(False, "", status, None, x_plan, u_plan, False, iterations, float("nan"))
+        return MpcSolution(False, None, status, None, x_plan, u_plan, False, iterations, float("nan"))
 
     def _solve_socp(self, e0: np.ndarray, gamma: float,
                     time_limit_s: float | None) -> clarabel.DefaultSolution:
@@ -642,11 +674,12 @@ def soft_penalty(violation: np.ndarray) -> float:
                  + 0.5 * RELAXED_ROW_QUADRATIC * (violation * violation).sum())
 
 
-def _qp_status(flag: int, prefix: str) -> str:
-    """Status text of an unusable DAQP exit ``flag``, e.g. ``qp_iteration_limit``."""
+def _qp_status(flag: int, failures: dict[int, MpcStatus], unknown: MpcStatus) -> MpcStatus:
+    """Status of an unusable DAQP exit ``flag``: the time limit, else ``failures[flag]``, else
+    ``unknown``."""
     if flag == _DAQP_TIME_LIMIT:
-        return "time_limit_reached"
-    return f"{prefix}_{'infeasible' if flag == _DAQP_INFEASIBLE else _DAQP_FAILURES.get(flag, flag)}"
+        return MpcStatus.TIME_LIMIT_REACHED
+    return failures.get(flag, unknown)
 
 
 def _powers(a: np.ndarray, horizon: int) -> np.ndarray:

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from autopilot.core.controller import Source
+from autopilot.core.outcome import FallbackKind, MpcStatus, Source
 
 __all__ = ["CycleRecord", "HISTOGRAM_EDGES_MS", "TimingMonitor"]
 
@@ -53,9 +53,9 @@ class CycleRecord:
     compute_s: float
     response_s: float
     iterations: int
-    solver_status: str
+    solver_status: MpcStatus
     source: Source  # which path produced the input
-    fallback: str | None  # None when the optimal solution was applied
+    fallback: FallbackKind | None  # None when the optimal solution was applied
     loop_delay_s: float = 0.0  # measurement-to-actuation delay compensated (autopilot.core.delay)
     receive_s: float = 0.0  # reading and decoding the simulator link before the cycle
     send_s: float = 0.0  # encoding and sending the command
@@ -76,9 +76,9 @@ class TimingMonitor:
         self.periods_lost = 0
         self.consecutive_misses = 0
         self.max_consecutive_misses = 0
-        self.fallbacks: Counter[str] = Counter()
+        self.fallbacks: Counter[FallbackKind] = Counter()
         self.sources: Counter[Source] = Counter()
-        self.solver_status: Counter[str] = Counter()
+        self.solver_status: Counter[MpcStatus] = Counter()
         self.iterations_max = 0
 
     def record(self, rec: CycleRecord) -> bool:

@@ -34,6 +34,7 @@ def render_report(rep: dict[str, Any]) -> Group:
                    f"periods lost {rep['periods_lost']}, longest run {rep['max_consecutive_misses']})"),
         ("fallbacks", ", ".join(f"{k} {v}" for k, v in rep["fallbacks"].items()) or "none"),
         ("input sources", ", ".join(f"{k} {v}" for k, v in rep["sources"].items()) or "-"),
+        ("solver status", ", ".join(f"{k} {v}" for k, v in rep.get("solver_status", {}).items()) or "-"),
     ]
     if "stale_episodes" in rep:  # the autopilot's own counts (a bare TimingMonitor report has none)
         summary.append(("simulator link", f"stale {rep['stale_episodes']}x, restarts {rep.get('sim_restarts', 0)}, "
