@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from array import array
 
 import numpy as np
 import pytest
@@ -13,27 +14,27 @@ from autopilot.core.mpc import MpcSolver
 from autopilot.core.targets import TargetSelector
 from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
-from vehicle_sim.dynamics import rk4_step
+from vehicle_sim.dynamics import integrate
 
 TRUTH = VehicleParams()
 CFG = ControllerConfig()
 
 
 def _fly(step, x0, seconds, params=TRUTH, force=(0.0, 0.0)):
-    """Run the loop at 10 Hz, 1 ms RK4 between samples; returns samples and the worst angles."""
+    """Run the loop at 10 Hz, 1 ms RK4 between samples (the simulator's integrator); returns
+    samples and the worst angles over every integration step."""
     x = np.array(x0, dtype=float)
-    worst_psi = worst_rel = 0.0
     samples = []
+    steps = array("d")  # the state after every 1 ms step
     for _ in range(int(round(seconds / CFG.dt_s))):
         u = step(x)
         assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= CFG.input_limit_n)
         samples.append(x.copy())
-        for _ in range(100):
-            x = rk4_step(x, np.clip(u, -20, 20), params, 1e-3, force)
-            worst_psi = max(worst_psi, abs(x[2]))
-            worst_rel = max(worst_rel, abs(x[2] - x[3]))
+        thrust = tuple(float(v) for v in np.clip(u, -20, 20))
+        x = np.array(integrate(tuple(float(v) for v in x), thrust, params, 1e-3, 100, force, trace=steps))
     samples.append(x.copy())
-    return np.array(samples), worst_psi, worst_rel
+    every = np.frombuffer(steps, dtype=float).reshape(-1, 8)
+    return np.array(samples), float(np.max(np.abs(every[:, 2]))), float(np.max(np.abs(every[:, 2] - every[:, 3])))
 
 
 @pytest.mark.parametrize(("preset", "settle_s"), [("paper", 5.0), ("robust", 5.5)])
