@@ -11,10 +11,16 @@ cannot fall behind the tests.
 
 from __future__ import annotations
 
+import os
 import subprocess
 from collections.abc import Iterator
 
 import pytest
+
+# Under xdist the workers share the cores: one BLAS thread each, or OpenBLAS's spinning threads
+# spend CPU the other worker needs (set before any test module imports numpy).
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # Modules whose every test starts processes, and single tests in otherwise fast modules.
 PROCESS_MODULES = frozenset({
