@@ -75,6 +75,8 @@ def animate_flight(flight: Flight, out: Path, fps: float = 10.0) -> int:
                 trail.set_data(state[:k + 1, 0], state[:k + 1, 1])
                 label.set_text(f"t = {times[k]:6.1f} s")
                 writer.grab_frame()
+                if k == 0:  # the layout is the first frame's for every frame: only the artists move
+                    fig.set_layout_engine("none")
     except OSError as exc:
         raise UsageError(f"cannot write {out}: {exc.strerror}") from exc
     return int(times.size)

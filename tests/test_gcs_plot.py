@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from autopilot.core.controller import Controller
 from autopilot.links.flight_log import FlightLog
@@ -72,12 +73,14 @@ def test_the_load_hangs_a_tether_length_below_and_beside_the_drone(flight_log: P
     assert flight.config.psi_limit_rad == pytest.approx(np.pi / 6)
 
 
-def test_animate_writes_a_gif_with_one_frame_per_tenth_of_a_second(flight_log: Path, tmp_path: Path,
+def test_animate_writes_a_gif_with_one_frame_per_period_of_its_fps(flight_log: Path, tmp_path: Path,
                                                                    capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "flight.gif"
-    assert main(["animate", str(flight_log), str(out), "--fps", "10"]) == 0
-    assert "40 frames" in capsys.readouterr().out
+    assert main(["animate", str(flight_log), str(out), "--fps", "2"]) == 0  # 0, 0.5, .. 3.5 s of the 4 s log
+    assert "8 frames" in capsys.readouterr().out
     assert out.read_bytes()[:6] == b"GIF89a" and out.stat().st_size > 20_000
+    with Image.open(out) as gif:
+        assert gif.n_frames == 8 and gif.info["duration"] == 500  # ms per frame: plays in real time
 
 
 @pytest.mark.parametrize("content, message", [
