@@ -23,16 +23,19 @@ def state_rows(x: cp.Expression, psi_lim: float, rel_lim: float, box: float) -> 
 
 
 @functools.cache
-def _horizon_problem(ad_bytes: bytes, bd_bytes: bytes, n: int, m: int, horizon: int, limits: tuple[float, ...],
-                     objective: str, terminal_constraint: bool) -> tuple[cp.Problem, dict[str, cp.Parameter],
-                                                                         cp.Variable, cp.Variable]:
-    """One parametrised problem per model and limits, compiled once by cvxpy and re-solved with new data."""
+def _horizon_problem(ad_bytes: bytes, bd_bytes: bytes, weights_bytes: bytes, n: int, m: int, horizon: int,
+                     limits: tuple[float, ...], objective: str,
+                     terminal_constraint: bool) -> tuple[cp.Problem, dict[str, cp.Parameter], cp.Variable, cp.Variable]:
+    """One parametrised problem per model, weights and limits, compiled once by cvxpy (it is DPP: the
+    weights are constants, so no parameter multiplies another) and re-solved with new data."""
     ad = np.frombuffer(ad_bytes).reshape(n, n)
     bd = np.frombuffer(bd_bytes).reshape(n, m)
+    weights = np.frombuffer(weights_bytes)
+    q_half, r_half = weights[:n * n].reshape(n, n), weights[n * n:n * n + m * m].reshape(m, m)
+    p_half = weights[n * n + m * m:].reshape(n, n)
     psi_lim, rel_lim, box, u_lim = limits
     par = {"x0": cp.Parameter(n), "affine": cp.Parameter(n), "x_ref": cp.Parameter(n), "u_ref": cp.Parameter(m),
-           "gamma": cp.Parameter(nonneg=True), "q_half": cp.Parameter((n, n)), "r_half": cp.Parameter((m, m)),
-           "p_half": cp.Parameter((n, n))}
+           "gamma": cp.Parameter(nonneg=True)}
     x = cp.Variable((horizon + 1, n))
     u = cp.Variable((horizon, m))
     cons = [x[0] == par["x0"], x[1:] == x[:-1] @ ad.T + u @ bd.T + np.ones((horizon, 1)) @ cp.reshape(
@@ -41,9 +44,9 @@ def _horizon_problem(ad_bytes: bytes, bd_bytes: bytes, n: int, m: int, horizon: 
     e_x = x[:-1] - ones @ cp.reshape(par["x_ref"], (1, n), order="C")
     e_u = u - ones @ cp.reshape(par["u_ref"], (1, m), order="C")
     e_n = x[horizon] - par["x_ref"]
-    terminal = cp.sum_squares(par["p_half"] @ e_n)
+    terminal = cp.sum_squares(p_half @ e_n)
     if objective == "mpc":
-        cost = 0.5 * (cp.sum_squares(e_x @ par["q_half"]) + cp.sum_squares(e_u @ par["r_half"]) + terminal)
+        cost = 0.5 * (cp.sum_squares(e_x @ q_half) + cp.sum_squares(e_u @ r_half) + terminal)
         if terminal_constraint:
             cons.append(terminal <= par["gamma"])
     else:  # the terminal reach: the least terminal value any admissible input sequence gets
@@ -54,14 +57,13 @@ def _horizon_problem(ad_bytes: bytes, bd_bytes: bytes, n: int, m: int, horizon: 
 def _solve_horizon(ad, bd, cd, d_hat, x0, x_ref, u_ref, q, r, p, gamma, horizon, limits, objective,
                    terminal_constraint, tol):
     n, m = ad.shape[0], bd.shape[1]
+    weights = np.concatenate([_sqrt_psd(q).ravel(), _sqrt_psd(r).ravel(), _sqrt_psd(p).ravel()])
     prob, par, x, u = _horizon_problem(np.ascontiguousarray(ad, float).tobytes(),
-                                       np.ascontiguousarray(bd, float).tobytes(), n, m, horizon,
-                                       tuple(float(v) for v in limits), objective, terminal_constraint)
+                                       np.ascontiguousarray(bd, float).tobytes(), weights.tobytes(), n, m,
+                                       horizon, tuple(float(v) for v in limits), objective, terminal_constraint)
     par["x0"].value, par["affine"].value = np.asarray(x0, float), np.asarray(cd + d_hat, float)
     par["x_ref"].value, par["u_ref"].value = np.asarray(x_ref, float), np.asarray(u_ref, float)
     par["gamma"].value = float(gamma)
-    par["q_half"].value, par["r_half"].value = _sqrt_psd(q), _sqrt_psd(r)
-    par["p_half"].value = _sqrt_psd(p)
     prob.solve(solver=cp.CLARABEL, tol_gap_abs=tol, tol_gap_rel=tol, tol_feas=tol)
     if prob.status not in ("optimal", "optimal_inaccurate"):
         return None
