@@ -18,9 +18,9 @@ from collections.abc import Iterator
 import pytest
 
 # Under xdist the workers share the cores: one BLAS thread each, or OpenBLAS's spinning threads
-# spend CPU the other worker needs (set before any test module imports numpy).
+# spend CPU the other worker needs (imported before any test module imports numpy).
 if os.environ.get("PYTEST_XDIST_WORKER"):
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    import autopilot.ui.one_blas_thread  # noqa: F401
 
 # Modules whose every test starts processes, and single tests in otherwise fast modules.
 PROCESS_MODULES = frozenset({
