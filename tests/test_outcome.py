@@ -45,7 +45,7 @@ def _unconstrained() -> StepResult:
 def _qp() -> StepResult:
     ctl = Controller(TRUTH, UNGOVERNED)
     ctl.set_reference((5.0, 5.0))
-    return ctl.step(_state(x=-2.0, y=-2.0))
+    return ctl.step(_state(x=-9.0, y=-9.0))
 
 
 def _socp() -> StepResult:
