@@ -16,8 +16,9 @@ Targets are given at their times with :meth:`FlightLoop.reposition` (HOLD at the
 Compute takes no virtual time; each cycle's compute is measured by the controller's timer,
 this thread's CPU time (``time.thread_time``: what the cycle costs, without the preemption
 of a shared machine, which the real-time benchmarks measure), the solver gets no time
-limit (:class:`_Recorder`), and a cycle over the deadline is counted as a deadline overrun. The truth is recorded at every integration
-step, and the flight stops early once the vehicle is lost.
+limit (:class:`_Recorder`), and a cycle over the deadline is counted as a deadline overrun.
+The truth is recorded at every integration step, and the flight stops early once the
+vehicle is lost.
 """
 
 from __future__ import annotations
