@@ -21,23 +21,24 @@ step, and the flight stops early once the vehicle is lost.
 
 from __future__ import annotations
 
+import functools
 import gc
 import json
 import math
 from array import array
 from collections import Counter
-from collections.abc import MutableSequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from autopilot.core.controller import Controller, StepResult
+from autopilot.core.controller import Controller, ControllerDesign, StepResult, controller_design
 from autopilot.links.flight_log import FlightLog
 from autopilot.links.memory import memory_pair
 from autopilot.links.transport import MavlinkLink
 from autopilot.loop.flight import FlightLoop, FlightOptions
 from autopilot.loop.virtual import VirtualClock, run_virtual
+from autopilot.params import ControllerConfig, VehicleParams
 from campaign.memory_link import MemoryLink
 from campaign.spec import FlightSpec
 from vehicle_sim.disturbances import StateNoise, Wind
@@ -50,6 +51,12 @@ __all__ = ["VERDICTS", "Flight", "fly"]
 VERDICTS = ("arrived", "refused", "timed_out", "limit_violated", "left_box", "lost")
 
 
+@functools.lru_cache(maxsize=8)
+def design(belief: VehicleParams, config: ControllerConfig) -> ControllerDesign:
+    """The controller's set-up for ``belief`` and ``config``, made once per process and shared by its flights."""
+    return controller_design(belief, config)
+
+
 class _TracedSimulator(Simulator):
     """The simulator core, recording the truth after every integration step."""
 
@@ -57,7 +64,7 @@ class _TracedSimulator(Simulator):
         super().__init__(*args, **kwargs)
         self.trace = array("d", self._state)
 
-    def advance_steps(self, steps: int, trace: MutableSequence[float] | None = None) -> None:
+    def advance_steps(self, steps: int, trace: array[float] | None = None) -> None:
         super().advance_steps(steps, self.trace if trace is None else trace)
 
 
@@ -139,7 +146,8 @@ class Flight:
             clock=self.clock, wait=lambda timeout_s: None)
         self._log = FlightLog(flight_log, spec.belief, spec.controller) if flight_log is not None else None
         self.loop = FlightLoop(FlightOptions(), spec.belief, spec.controller, sim_link=ap_end, clock=self.clock,
-                               wait=lambda timeout_s: None, flight_log=self._log, log=lambda line: None)
+                               wait=lambda timeout_s: None, flight_log=self._log, log=lambda line: None,
+                               controller_design=design(spec.belief, spec.controller))
         self.recorder = _Recorder(self.loop.controller)
         self.refusal = ""
 

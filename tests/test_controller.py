@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from autopilot.core.controller import Controller, Source
+from autopilot.core.controller import Controller, ControllerError, Source, controller_design
 from autopilot.core.model import constraint_set, discretise, linearise
 from autopilot.core.mpc import MpcSolver
 from autopilot.core.targets import TargetSelector
@@ -46,6 +46,41 @@ def test_step_to_5_5_within_5_cm_and_angles_kept(preset: str, settle_s: float) -
     first = int(np.argmax(within))
     assert within[first] and first * CFG.dt_s <= settle_s and np.all(within[first:])
     assert worst_psi <= math.pi / 6 and worst_rel <= math.pi / 6
+
+
+def test_controllers_sharing_one_design_fly_as_a_controller_built_alone() -> None:
+    """The design holds no state: a controller built from it after another one flew (and while
+    that one still flies, interleaved) gives the commands of a controller that built its own."""
+    cfg = ControllerConfig.preset("robust")
+    design = controller_design(TRUTH, cfg)
+    start = np.zeros(8)
+    start[3] = -0.9  # the relaxed QP, then the constrained paths on the way back
+
+    def commands(ctl: Controller, other: Controller | None = None) -> list[bytes]:
+        assert ctl.set_reference((5.0, 5.0)).accepted
+        sources: set[Source] = set()
+
+        def step(x: np.ndarray) -> np.ndarray:
+            if other is not None:
+                other.step(x + 0.3)  # the other controller solves different problems in between
+            result = ctl.step(x)
+            sources.add(result.source)
+            out.append(result.u_n.tobytes() + result.x_plan.tobytes())
+            return result.u_n
+
+        out: list[bytes] = []
+        _fly(step, start, 4.0)
+        assert {Source.QP_RELAXED, Source.LQR_UNCONSTRAINED} <= sources
+        return out
+
+    alone = commands(Controller(TRUTH, cfg))
+    first = Controller(TRUTH, cfg, design=design)
+    assert commands(first) == alone
+    assert commands(Controller(TRUTH, cfg, design=design), other=first) == alone
+    with pytest.raises(ControllerError, match="another belief or configuration"):
+        Controller(TRUTH, ControllerConfig.preset("paper"), design=design)
+    with pytest.raises(ValueError, match="read-only"):
+        design.terminal.k[0, 0] = 1.0  # shared pieces cannot be changed by one controller
 
 
 def test_swung_load_is_flown_back_with_the_relaxed_qp() -> None:

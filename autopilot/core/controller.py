@@ -42,15 +42,15 @@ import numpy as np
 from autopilot.core.estimator import DisturbanceEstimator, ForceEstimator
 from autopilot.core.fault_injection import FaultPlan
 from autopilot.core.governor import governed_reference, governor_distance
-from autopilot.core.model import N_STATES, DiscreteModel, constraint_set, discretise, linearise
-from autopilot.core.mpc import MpcSolution, MpcSolver
+from autopilot.core.model import N_STATES, ConstraintSet, DiscreteModel, constraint_set, discretise, linearise
+from autopilot.core.mpc import MpcMatrices, MpcSolution, MpcSolver, mpc_matrices
 from autopilot.core.targets import Target, TargetSelector, TrimTargetSelector
 from autopilot.core.terminal_set import TerminalSet, terminal_set
 from autopilot.errors import ControllerError
 from autopilot.params import ControllerConfig, VehicleParams
 
-__all__ = ["INJECTED_FAULT_STATUS", "Controller", "ControllerError", "Source", "StepResult",
-           "TargetDecision"]
+__all__ = ["INJECTED_FAULT_STATUS", "Controller", "ControllerDesign", "ControllerError", "Source", "StepResult",
+           "TargetDecision", "controller_design"]
 
 INJECTED_FAULT_STATUS = "injected_fault"
 
@@ -101,26 +101,61 @@ class StepResult:
     total_s: float
 
 
+@dataclass(frozen=True, eq=False)
+class ControllerDesign:
+    """What a :class:`Controller` is built from that depends only on the belief and the
+    configuration: the discrete model, the limits, the terminal set and the MPC's matrices.
+    Immutable, so one design serves any number of controllers (a campaign makes it once
+    per worker process); each controller keeps its own state and solver workspaces."""
+
+    params: VehicleParams
+    config: ControllerConfig
+    model: DiscreteModel
+    limits: ConstraintSet
+    terminal: TerminalSet
+    mpc: MpcMatrices
+
+
+def controller_design(model_params: VehicleParams, config: ControllerConfig) -> ControllerDesign:
+    """The set-up of a :class:`Controller` for ``model_params`` and ``config``."""
+    model = discretise(linearise(model_params), config.dt_s)
+    limits = constraint_set(config, config.angle_margin_rad)
+    terminal = terminal_set(model, limits, config)
+    pieces = (model, limits, terminal, mpc_matrices(model, limits, terminal, config))
+    for piece in pieces:
+        for value in vars(piece).values():
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False  # shared by every controller built from the design
+    return ControllerDesign(model_params, config, *pieces)
+
+
 class Controller:
     """Offset-free MPC of the paper for one vehicle model and configuration."""
 
     def __init__(self, model_params: VehicleParams, config: ControllerConfig,
                  timer: Callable[[], float] = time.perf_counter,
-                 fault_plan: FaultPlan | None = None) -> None:
+                 fault_plan: FaultPlan | None = None, design: ControllerDesign | None = None) -> None:
+        """``design`` (from :func:`controller_design` for the same belief and configuration)
+        skips the set-up that depends on nothing else; the controller's state starts fresh."""
+        if design is None:
+            design = controller_design(model_params, config)
+        elif design.params != model_params or design.config != config:
+            raise ControllerError("the controller design was made for another belief or configuration")
         self._params = model_params
         self._fault_plan = fault_plan
         self._cycle = 0  # step() and coast() calls so far
         self._config = config
         self._timer = timer
-        self._model = discretise(linearise(model_params), config.dt_s)
-        self._limits = constraint_set(config, config.angle_margin_rad)
-        self._terminal = terminal_set(self._model, self._limits, config)
+        self._model = design.model
+        self._limits = design.limits
+        self._terminal = design.terminal
+        self._mpc_matrices = design.mpc
         self._selector: TargetSelector | TrimTargetSelector
         if config.disturbance_model == "force":
             self._selector = TrimTargetSelector(model_params, self._model, self._limits)
         else:
             self._selector = TargetSelector(self._model, self._limits)
-        self._mpc = MpcSolver(self._model, self._limits, self._terminal, config, timer)
+        self._mpc = MpcSolver(self._model, self._limits, self._terminal, config, timer, design.mpc)
         self._checker: MpcSolver | None = None  # own instance, so checks never disturb step()
         self._estimator = self._new_estimator(None)
         self._u_limit_n = config.input_limit_n
@@ -297,7 +332,7 @@ class Controller:
             return False
         if self._checker is None:
             self._checker = MpcSolver(self._model, self._limits, self._terminal, self._config,
-                                      self._timer)
+                                      self._timer, self._mpc_matrices)
         solution = self._checker.solve(x, self._target, self._gamma)
         return solution.usable and solution.relaxed is None
 

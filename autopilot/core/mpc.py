@@ -152,8 +152,10 @@ __all__ = [
     "TERMINAL_ABS_FLOOR",
     "TERMINAL_REL_TOLERANCE",
     "UNRECOVERABLE_STATUS",
+    "MpcMatrices",
     "MpcSolution",
     "MpcSolver",
+    "mpc_matrices",
     "soft_penalty",
 ]
 
@@ -214,18 +216,131 @@ class MpcSolution:
     cost: float  # the problem's objective, violation price included; NaN when unusable
 
 
+@dataclass(frozen=True, eq=False)
+class MpcMatrices:
+    """The matrices an :class:`MpcSolver` is built from: they depend only on the model, the
+    limits, the terminal set and the tuning, so :func:`mpc_matrices` computes them once and
+    any number of solvers can share them: a solver only reads them (each has its own buffers
+    and solver workspaces)."""
+
+    horizon: int
+    lqr: np.ndarray  # [e_all; v_all; c_all] = lqr e0 (path 1)
+    verify: np.ndarray  # [e_all; c_all] = verify [e0; v] (the exact re-roll)
+    q_weights: np.ndarray  # (8N,) stage weights of the reported cost
+    r_weights: np.ndarray  # (2N,)
+    hessian: np.ndarray  # (2N, 2N) of the condensed QP
+    rows: np.ndarray  # (9N, 2N) state rows S of the condensed QP
+    qp_e0: np.ndarray  # [F; free rows] e0: linear cost and row offsets
+    reach_r0: np.ndarray  # L'e_N = reach_r0 e0 + reach_m v
+    reach_m: np.ndarray
+    reach_f: np.ndarray  # linear cost of the reach QP per e0
+    reach_hessian: np.ndarray
+    rows_t: np.ndarray  # rows.T, contiguous
+    rows_u: np.ndarray  # rows summed per input over the stages
+    rows_radius: np.ndarray  # |S| u_limit_n
+    socp_p: sp.csc_matrix  # upper triangle of the SOCP cost
+    socp_a: sp.csc_matrix  # SOCP rows, Clarabel's A
+    n_box: int  # box rows of the SOCP
+
+
+def mpc_matrices(model: DiscreteModel, limits: ConstraintSet, terminal: TerminalSet,
+                 config: ControllerConfig) -> MpcMatrices:
+    """Every matrix of the MPC for one model, constraint set, terminal set and tuning."""
+    n, m, horizon = N_STATES, N_INPUTS, config.horizon
+    h = limits.h
+    n_h = h.shape[0]
+    n_e, n_v = (horizon + 1) * n, horizon * m
+
+    # Path 1: LQR rollout e_k = (Ad - Bd K)^k e0 -> [e_all; v_all; c_all] = G e0.
+    cl_powers = _powers(terminal.closed_loop, horizon)
+    lqr_v = -np.einsum("ij,kjl->kil", terminal.k, cl_powers[:horizon])
+    lqr_c = np.concatenate([np.einsum("ij,kjl->kil", h, cl_powers[1:]), lqr_v], axis=1)
+    lqr = np.vstack([cl_powers.reshape(n_e, n), lqr_v.reshape(n_v, n),
+                     lqr_c.reshape(horizon * (n_h + m), n)])
+
+    # Exact re-roll [e_all; c_all] = W [e0; v]: e_all = Phi e0 + Gamma v.
+    a_powers = _powers(model.ad, horizon)
+    t_blocks = np.zeros((horizon + 1, n, horizon, m))
+    for i in range(1, horizon + 1):
+        for j in range(i):
+            t_blocks[i, :, j, :] = a_powers[i - 1 - j] @ model.bd
+    t_e = t_blocks.reshape(n_e, n_v)
+    c_free = np.zeros((horizon, n_h + m, n))
+    c_free[:, :n_h, :] = np.einsum("ij,kjl->kil", h, a_powers[1:])
+    t_c = np.zeros((horizon, n_h + m, n_v))
+    t_c[:, :n_h, :] = np.einsum("ij,kjl->kil", h, t_e[n:].reshape(horizon, n, n_v))
+    t_c[:, n_h:, :] = np.eye(n_v).reshape(horizon, m, n_v)
+    verify = np.block([[a_powers.reshape(n_e, n), t_e],
+                       [c_free.reshape(horizon * (n_h + m), n), t_c.reshape(horizon * (n_h + m), n_v)]])
+
+    # Reported cost 0.5 (sum_k e_k'Q e_k + v_k'R v_k + e_N'P e_N).
+    q_diag, r_diag = np.asarray(config.q_diag), np.asarray(config.r_diag)
+    r_weights = np.tile(r_diag, horizon)
+
+    # Path 2: condensed QP in v. With e_1..e_N = Phi e0 + Gamma v, the cost is
+    # 0.5 v'H v + (F e0)'v + const and the state rows are S v within bounds that move
+    # with e0 and x_ref; the input limits are DAQP's simple bounds.
+    phi, gamma_mat = a_powers[1:].reshape(horizon * n, n), t_e[n:]
+    weights = np.tile(q_diag, (horizon, 1))
+    q_bar = sp.block_diag([sp.diags(weights[:-1].ravel()), terminal.p]).toarray()
+    hessian = gamma_mat.T @ q_bar @ gamma_mat + np.diag(r_weights)
+    rows = t_c[:, :n_h, :].reshape(horizon * n_h, n_v)
+    qp_e0 = np.vstack([gamma_mat.T @ q_bar @ phi, c_free[:, :n_h, :].reshape(-1, n)])
+    hessian = 0.5 * (hessian + hessian.T)
+
+    # Reach bound: L'e_N = R0 e0 + M v. The reach QP (the MPC cost plus
+    # _REACH_WEIGHT 0.5 e_N'P e_N, the same rows) supplies the multipliers of the bound.
+    reach_r0 = terminal.p_sqrt_t @ a_powers[horizon]
+    reach_m = terminal.p_sqrt_t @ t_e[-n:]
+    reach_hessian = hessian + _REACH_WEIGHT * reach_m.T @ reach_m
+
+    # Path 3: z = [e_0 .. e_N, v_0 .. v_{N-1}]; rows: dynamics with e_0 = e0, then the
+    # box rows H e_k (k = 1..N) and v_k, each within [lo, hi].
+    eye_n = sp.eye(horizon, format="csc")
+    p_qp = sp.block_diag([sp.kron(eye_n, sp.diags(q_diag)), sp.csc_matrix(terminal.p),
+                          sp.kron(eye_n, sp.diags(r_diag))], format="csc")
+    a_dyn = sp.hstack([sp.eye(n_e) - sp.kron(sp.eye(horizon + 1, k=-1), model.ad),
+                       -sp.kron(sp.vstack([sp.csc_matrix((1, horizon)), eye_n]), model.bd)])
+    a_box = sp.vstack([
+        sp.hstack([sp.csc_matrix((horizon * n_h, n)), sp.kron(eye_n, h),
+                   sp.csc_matrix((horizon * n_h, n_v))]),
+        sp.hstack([sp.csc_matrix((n_v, n_e)), sp.eye(n_v)]),
+    ])
+    # Clarabel form A z + s = b: zero cone (dynamics), nonnegative cone (hi - box,
+    # box - lo), second-order cone ([sqrt(gamma); L' e_N]).
+    a_cone = sp.hstack([sp.csc_matrix((n + 1, n_e - n)),
+                        sp.vstack([sp.csc_matrix((1, n)), -sp.csc_matrix(terminal.p_sqrt_t)]),
+                        sp.csc_matrix((n + 1, n_v))])
+    return MpcMatrices(
+        horizon=horizon, lqr=lqr, verify=verify, q_weights=np.tile(q_diag, horizon), r_weights=r_weights,
+        hessian=hessian, rows=rows, qp_e0=qp_e0, reach_r0=reach_r0, reach_m=reach_m,
+        reach_f=qp_e0[:n_v] + _REACH_WEIGHT * reach_m.T @ reach_r0, reach_hessian=reach_hessian,
+        rows_t=np.ascontiguousarray(rows.T), rows_u=rows @ np.kron(np.ones((horizon, 1)), np.eye(m)),
+        rows_radius=np.abs(rows) @ np.full(n_v, limits.u_limit_n),
+        socp_p=sp.triu(p_qp, format="csc"), socp_a=sp.vstack([a_dyn, a_box, -a_box, a_cone], format="csc"),
+        n_box=a_box.shape[0])
+
+
 class MpcSolver:
-    """The MPC for one model, tuning and constraint set; :meth:`solve` once per cycle."""
+    """The MPC for one model, tuning and constraint set; :meth:`solve` once per cycle.
+
+    ``matrices`` (from :func:`mpc_matrices` for the same arguments) skips computing them:
+    a campaign builds them once per process and every flight's solver shares them.
+    """
 
     def __init__(self, model: DiscreteModel, limits: ConstraintSet, terminal: TerminalSet,
-                 config: ControllerConfig, timer: Callable[[], float] = time.perf_counter) -> None:
+                 config: ControllerConfig, timer: Callable[[], float] = time.perf_counter,
+                 matrices: MpcMatrices | None = None) -> None:
+        if matrices is None:
+            matrices = mpc_matrices(model, limits, terminal, config)
+        elif matrices.horizon != config.horizon:
+            raise ValueError(f"matrices for horizon {matrices.horizon}, config has {config.horizon}")
         n, m, horizon = N_STATES, N_INPUTS, config.horizon
-        h = limits.h
-        n_h = h.shape[0]
+        n_h = limits.h.shape[0]
         self.horizon = horizon
         self._timer = timer
         self._terminal = terminal
-        self._h = h
+        self._h = limits.h
         self._n_h = n_h
         self._n_e = n_e = (horizon + 1) * n
         self._n_v = n_v = horizon * m
@@ -233,45 +348,11 @@ class MpcSolver:
         # centre +- half_width, the centre shifting with the target.
         self._half_width = np.concatenate([limits.h_limit, np.full(m, limits.u_limit_n)])
         self._centre = np.zeros(n_h + m)
-
-        # Path 1: LQR rollout e_k = (Ad - Bd K)^k e0 -> [e_all; v_all; c_all] = G e0.
-        cl_powers = _powers(terminal.closed_loop, horizon)
-        lqr_v = -np.einsum("ij,kjl->kil", terminal.k, cl_powers[:horizon])
-        lqr_c = np.concatenate([np.einsum("ij,kjl->kil", h, cl_powers[1:]), lqr_v], axis=1)
-        self._lqr = np.vstack([cl_powers.reshape(n_e, n), lqr_v.reshape(n_v, n),
-                               lqr_c.reshape(horizon * (n_h + m), n)])
-
-        # Exact re-roll [e_all; c_all] = W [e0; v]: e_all = Phi e0 + Gamma v.
-        a_powers = _powers(model.ad, horizon)
-        t_blocks = np.zeros((horizon + 1, n, horizon, m))
-        for i in range(1, horizon + 1):
-            for j in range(i):
-                t_blocks[i, :, j, :] = a_powers[i - 1 - j] @ model.bd
-        t_e = t_blocks.reshape(n_e, n_v)
-        c_free = np.zeros((horizon, n_h + m, n))
-        c_free[:, :n_h, :] = np.einsum("ij,kjl->kil", h, a_powers[1:])
-        t_c = np.zeros((horizon, n_h + m, n_v))
-        t_c[:, :n_h, :] = np.einsum("ij,kjl->kil", h, t_e[n:].reshape(horizon, n, n_v))
-        t_c[:, n_h:, :] = np.eye(n_v).reshape(horizon, m, n_v)
-        self._verify = np.block([[a_powers.reshape(n_e, n), t_e],
-                                 [c_free.reshape(horizon * (n_h + m), n),
-                                  t_c.reshape(horizon * (n_h + m), n_v)]])
+        self._lqr, self._verify = matrices.lqr, matrices.verify
         self._e0_v = np.zeros(n + n_v)
+        self._q_weights, self._r_weights = matrices.q_weights, matrices.r_weights
 
-        # Reported cost 0.5 (sum_k e_k'Q e_k + v_k'R v_k + e_N'P e_N).
-        q_diag, r_diag = np.asarray(config.q_diag), np.asarray(config.r_diag)
-        self._q_weights = np.tile(q_diag, horizon)
-        self._r_weights = np.tile(r_diag, horizon)
-
-        # Path 2: condensed QP in v. With e_1..e_N = Phi e0 + Gamma v, the cost is
-        # 0.5 v'H v + (F e0)'v + const and the state rows are S v within bounds that move
-        # with e0 and x_ref; the input limits are DAQP's simple bounds.
-        phi, gamma_mat = a_powers[1:].reshape(horizon * n, n), t_e[n:]
-        weights = np.tile(q_diag, (horizon, 1))
-        q_bar = sp.block_diag([sp.diags(weights[:-1].ravel()), terminal.p]).toarray()
-        hessian = gamma_mat.T @ q_bar @ gamma_mat + np.diag(self._r_weights)
-        rows = t_c[:, :n_h, :].reshape(horizon * n_h, n_v)
-        self._qp_e0 = np.vstack([gamma_mat.T @ q_bar @ phi, c_free[:, :n_h, :].reshape(-1, n)])
+        self._qp_e0 = matrices.qp_e0
         self._qp_upper = np.zeros(n_v + horizon * n_h)
         self._qp_lower = np.zeros(n_v + horizon * n_h)
         self._qp_f = np.zeros(n_v)
@@ -286,9 +367,9 @@ class MpcSolver:
         self._qp_hard = daqp.Model()
         self._qp_soft = daqp.Model()
         self._qp_time_limit = {self._qp_hard: 0.0, self._qp_soft: 0.0}
-        hessian = 0.5 * (hessian + hessian.T)
+        # Each DAQP model gets its own copies, so no solver can touch the shared matrices.
         for qp, sense in ((self._qp_hard, self._sense_hard), (self._qp_soft, sense_soft)):
-            qp.setup(hessian, self._qp_f, rows, np.ones(self._qp_upper.size),
+            qp.setup(matrices.hessian.copy(), self._qp_f, matrices.rows.copy(), np.ones(self._qp_upper.size),
                      -np.ones(self._qp_upper.size), sense)
             qp.settings = {"iter_limit": _QP_ITER_LIMIT, "time_limit": 0.0}
         weight = np.full(self._qp_upper.size, RELAXED_ROW_WEIGHT)
@@ -296,49 +377,24 @@ class MpcSolver:
         self._qp_soft.soft_weights(w_l=weight, w_u=weight, rho_l=inverse_quadratic,
                                    rho_u=inverse_quadratic)
 
-        # Reach bound: L'e_N = R0 e0 + M v. The reach QP (the MPC cost plus
-        # _REACH_WEIGHT 0.5 e_N'P e_N, the same rows) supplies the multipliers of the bound.
-        self._reach_r0 = terminal.p_sqrt_t @ a_powers[horizon]
-        self._reach_m = terminal.p_sqrt_t @ t_e[-n:]
-        self._reach_f = self._qp_e0[:n_v] + _REACH_WEIGHT * self._reach_m.T @ self._reach_r0
-        self._rows_t = np.ascontiguousarray(rows.T)
+        self._reach_r0, self._reach_m, self._reach_f = matrices.reach_r0, matrices.reach_m, matrices.reach_f
+        self._rows_t = matrices.rows_t
         # Interval bound of S v over the input box: centre S_u (-u_ref), radius |S| u_limit.
-        self._rows_u = rows @ np.kron(np.ones((horizon, 1)), np.eye(m))
-        self._rows_radius = np.abs(rows) @ np.full(n_v, limits.u_limit_n)
+        self._rows_u, self._rows_radius = matrices.rows_u, matrices.rows_radius
         self._row_names = limits.names
         self._reach_sense = self._sense_hard.copy()
         self._qp_reach = daqp.Model()
-        reach_hessian = hessian + _REACH_WEIGHT * self._reach_m.T @ self._reach_m
-        self._qp_reach.setup(0.5 * (reach_hessian + reach_hessian.T), self._qp_f, rows,
-                             np.ones(self._qp_upper.size), -np.ones(self._qp_upper.size),
+        self._qp_reach.setup(0.5 * (matrices.reach_hessian + matrices.reach_hessian.T), self._qp_f,
+                             matrices.rows.copy(), np.ones(self._qp_upper.size), -np.ones(self._qp_upper.size),
                              self._reach_sense)
         self._qp_reach.settings = {"iter_limit": _QP_ITER_LIMIT, "time_limit": 0.0}
         self._qp_time_limit[self._qp_reach] = 0.0
         self._reach_f_e0 = np.zeros(n_v)
 
-        # Path 3: z = [e_0 .. e_N, v_0 .. v_{N-1}]; rows: dynamics with e_0 = e0, then the
-        # box rows H e_k (k = 1..N) and v_k, each within [lo, hi].
-        eye_n = sp.eye(horizon, format="csc")
-        p_qp = sp.block_diag([sp.kron(eye_n, sp.diags(q_diag)), sp.csc_matrix(terminal.p),
-                              sp.kron(eye_n, sp.diags(r_diag))], format="csc")
-        a_dyn = sp.hstack([sp.eye(n_e) - sp.kron(sp.eye(horizon + 1, k=-1), model.ad),
-                           -sp.kron(sp.vstack([sp.csc_matrix((1, horizon)), eye_n]), model.bd)])
-        a_box = sp.vstack([
-            sp.hstack([sp.csc_matrix((horizon * n_h, n)), sp.kron(eye_n, h),
-                       sp.csc_matrix((horizon * n_h, n_v))]),
-            sp.hstack([sp.csc_matrix((n_v, n_e)), sp.eye(n_v)]),
-        ])
-        # Clarabel form A z + s = b: zero cone (dynamics), nonnegative cone (hi - box,
-        # box - lo), second-order cone ([sqrt(gamma); L' e_N]).
-        a_cone = sp.hstack([sp.csc_matrix((n + 1, n_e - n)),
-                            sp.vstack([sp.csc_matrix((1, n)), -sp.csc_matrix(terminal.p_sqrt_t)]),
-                            sp.csc_matrix((n + 1, n_v))])
-        self._socp_a = sp.vstack([a_dyn, a_box, -a_box, a_cone], format="csc")
-        self._socp_p = sp.triu(p_qp, format="csc")
-        n_box = a_box.shape[0]
-        self._socp_cones = [clarabel.ZeroConeT(n_e), clarabel.NonnegativeConeT(2 * n_box),
+        self._socp_a, self._socp_p = matrices.socp_a, matrices.socp_p
+        self._socp_cones = [clarabel.ZeroConeT(n_e), clarabel.NonnegativeConeT(2 * matrices.n_box),
                             clarabel.SecondOrderConeT(n + 1)]
-        self._b = np.zeros(n_e + 2 * n_box + n + 1)
+        self._b = np.zeros(n_e + 2 * matrices.n_box + n + 1)
         self._socp_settings = clarabel.DefaultSettings()
         self._socp_settings.verbose = False
         self._socp_settings.presolve_enable = False  # keeps the rows fixed, so b can be updated

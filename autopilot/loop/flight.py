@@ -78,7 +78,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from autopilot.core.controller import Controller, StepResult
+from autopilot.core.controller import Controller, ControllerDesign, StepResult
 from autopilot.core.delay import DelayCompensator
 from autopilot.core.fault_injection import FaultPlan
 from autopilot.core.model import linearise
@@ -181,7 +181,8 @@ class FlightLoop:
                  flight_log: RowSink | None = None, fault_plan: FaultPlan | None = None,
                  log: Callable[[str], None] | None = None, timer: Callable[[], float] = time.perf_counter,
                  recorder: Callable[[str, Mapping[str, Any], float], None] | None = None,
-                 gcs_recorder: Callable[[bytes], None] | None = None) -> None:
+                 gcs_recorder: Callable[[bytes], None] | None = None,
+                 controller_design: ControllerDesign | None = None) -> None:
         self.options = options
         self.model = model
         self.config = config
@@ -197,7 +198,7 @@ class FlightLoop:
         self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.system_id = options.system_id
         self.component_id = options.component_id
-        self.controller = Controller(model, config, timer=timer, fault_plan=fault_plan)
+        self.controller = Controller(model, config, timer=timer, fault_plan=fault_plan, design=controller_design)
         self.delay = DelayCompensator(linearise(model), np.full(2, model.hover_thrust_n),
                                       max_delay_s=2.0 * self.period_s)
         self.monitor = TimingMonitor(self.period_s, config.deadline_s)
