@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from array import array
 
 import numpy as np
 import pytest
@@ -51,7 +52,7 @@ def test_a_gust_integrated_in_one_call_equals_one_call_per_step() -> None:
     start = (0.5, -1.0, 0.1, -0.05, 0.3, 0.2, 0.01, -0.02)
     batched = Simulator(params, start, np.random.default_rng(5), wind=Wind((1.0, 0.5), 0.4, 1.0))
     batched.set_command((6.0, 5.0))
-    trace: list[float] = []
+    trace = array("d")
     batched.advance_steps(250, trace)
     rng = np.random.default_rng(5)
     reference = Simulator(params, start, rng, wind=Wind((1.0, 0.5), 0.4, 1.0))
@@ -62,7 +63,7 @@ def test_a_gust_integrated_in_one_call_equals_one_call_per_step() -> None:
         state = integrate(state, (6.0, 5.0), params, 1e-3, 1, force)
         steps.extend(state)
     assert tuple(batched.state) == state
-    assert trace == steps
+    assert trace.tolist() == steps
 
 
 def _comparable(row: dict) -> dict:

@@ -1,4 +1,5 @@
-"""Physics of the truth model: load pendulum period, free fall, RK4 convergence, hot path = reference."""
+"""Physics of the truth model: load pendulum period, free fall, RK4 convergence, hot path = reference,
+compiled hot path = its Python source bit for bit."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ import numpy as np
 import pytest
 
 from autopilot.params import VehicleParams
-from vehicle_sim.dynamics import integrate, rk4_step, simulate
+from vehicle_sim.disturbances import _gauss_markov
+from vehicle_sim.dynamics import _rk4_steps, integrate, rk4_step, simulate
 from vehicle_sim.sim import DEFAULT_STEP_S, Simulator
 
 P = VehicleParams()
@@ -25,6 +27,30 @@ def test_float_hot_path_equals_the_numpy_reference(seed: int) -> None:
         ref = rk4_step(ref, u, P, 2e-3, force)
     fast = integrate(tuple(x), (float(u[0]), float(u[1])), P, 2e-3, 200, force)
     np.testing.assert_allclose(fast, ref, rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_compiled_hot_path_gives_the_numbers_of_its_python_source(seed: int) -> None:
+    # numba compiles the loop without fastmath: the same IEEE operations in the same order and
+    # libm's sin and cos, so every step must equal the interpreted source bit for bit.
+    rng = np.random.default_rng(seed)
+    steps = 300
+    x = tuple(float(v) for v in rng.uniform(-1.0, 1.0, 8) * np.array([5, 5, 1.5, 3.0, 4, 4, 6, 8]))
+    scalars = (*x, *(float(v) for v in rng.uniform(-20.0, 20.0, 4)), 1.0, 0.1 * float(rng.uniform(0.5, 1.5)),
+               1.5, 9.81, 1.0, 0.8, 1e-3, steps)
+    forces = rng.normal(size=(steps, 2))
+    for gust in (forces, np.empty((0, 2))):
+        compiled_trace, python_trace = np.empty(8 * steps), np.empty(8 * steps)
+        compiled = _rk4_steps(*scalars, gust, compiled_trace)
+        interpreted = _rk4_steps.py_func(*scalars, gust, python_trace)
+        assert compiled == tuple(float(v) for v in interpreted)
+        assert compiled_trace.tobytes() == python_trace.tobytes()
+        assert compiled_trace[-8:].tolist() == list(compiled)
+    white = rng.standard_normal((steps, 2))
+    compiled_out, python_out = np.empty((steps, 2)), np.empty((steps, 2))
+    gust_end = _gauss_markov(white, 0.999, 0.02, 0.3, -0.1, 1.5, 0.5, compiled_out)
+    assert gust_end == _gauss_markov.py_func(white, 0.999, 0.02, 0.3, -0.1, 1.5, 0.5, python_out)
+    assert compiled_out.tobytes() == python_out.tobytes()
 
 
 def _zero_crossings(t: np.ndarray, v: np.ndarray) -> np.ndarray:

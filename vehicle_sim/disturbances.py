@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from autopilot.errors import TetheredError
@@ -73,17 +74,22 @@ class GustProcess:
         cx, cy = self._wind.constant_n
         return (cx + self._gust[0], cy + self._gust[1])
 
-    def forces_n(self, steps: int) -> list[tuple[float, float]]:
-        """Total force (N) for each of the next ``steps`` steps; the process moves on by ``steps``."""
+    def forces_n(self, steps: int) -> np.ndarray:
+        """Total force (N) for each of the next ``steps`` steps, (steps, 2); the process moves on by ``steps``."""
         cx, cy = self._wind.constant_n
-        a, b = self._a, self._b
-        gx, gy = self._gust
-        out = []
-        for wx, wy in self._rng.standard_normal((steps, 2)).tolist():
-            out.append((cx + gx, cy + gy))
-            gx, gy = a * gx + b * wx, a * gy + b * wy
-        self._gust = (gx, gy)
+        out = np.empty((steps, 2))
+        self._gust = _gauss_markov(self._rng.standard_normal((steps, 2)), self._a, self._b, *self._gust, cx, cy, out)
         return out
+
+
+@numba.njit(cache=True)
+def _gauss_markov(white: np.ndarray, a: float, b: float, gx: float, gy: float, cx: float, cy: float,
+                  out: np.ndarray) -> tuple[float, float]:  # pragma: no cover - compiled
+    """Fill ``out`` with the constant plus the gust at each step of ``white`` (steps, 2); the gust after them."""
+    for i in range(white.shape[0]):
+        out[i, 0], out[i, 1] = cx + gx, cy + gy
+        gx, gy = a * gx + b * white[i, 0], a * gy + b * white[i, 1]
+    return gx, gy
 
 
 @dataclass(frozen=True)

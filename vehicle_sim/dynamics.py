@@ -15,17 +15,21 @@ An external force ``(fx_n, fy_n)`` (wind, a push) acts on the vehicle as a whole
 the load angle equations unchanged.
 
 :func:`derivative` and :func:`rk4_step` are the readable reference on numpy arrays;
-:func:`integrate` is the simulator's hot path: the same RK4 stages on Python floats, with
-the terms that do not depend on the state hoisted out of the loop (x, y, vx and vy feed
-nothing back, so their stage values are never formed). It agrees with repeated
-:func:`rk4_step` to rounding.
+:func:`integrate` is the simulator's hot path: the same RK4 stages on scalars, with the
+terms that do not depend on the state hoisted out of the loop (x, y, vx and vy feed
+nothing back, so their stage values are never formed), compiled by numba (nopython, no
+fastmath: every operation is IEEE double in the source's order and ``sin``/``cos`` are
+libm's, so the numbers are those of the same source run by Python; ``tests/test_sim_dynamics.py``
+compares the two bit for bit).
+It agrees with repeated :func:`rk4_step` to rounding.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import MutableSequence
+from array import array
 
+import numba
 import numpy as np
 
 from autopilot.params import VehicleParams
@@ -78,44 +82,28 @@ def rk4_step(
     return state + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def integrate(
-    state: State,
-    thrust_n: tuple[float, float],
-    params: VehicleParams,
-    step_s: float,
-    steps: int,
-    force_n: tuple[float, float] = _NO_FORCE,
-    trace: MutableSequence[float] | None = None,
-    forces_n: list[tuple[float, float]] | None = None,
-) -> State:
-    """``steps`` RK4 steps of ``step_s`` from ``state`` with thrusts and force held; floats in, floats out.
-
-    No saturation here: the caller passes the thrusts that act. ``forces_n``, when given,
-    is the external force of each step (``steps`` of them, a gust), replacing ``force_n``;
-    the result is the same as one call per step. With ``trace``, the eight numbers of the
-    state after every step are appended to it (what a campaign checks its limits against).
-    """
-    x, y, psi, th, vx, vy, pd, td = state
-    f1, f2 = thrust_n
-    fx, fy = force_n
-    md, ml, lr = params.drone_mass_kg, params.load_mass_kg, params.tether_length_m
+@numba.njit(cache=True)
+def _rk4_steps(x: float, y: float, psi: float, th: float, vx: float, vy: float, pd: float, td: float,
+               f1: float, f2: float, fx: float, fy: float, md: float, ml: float, lr: float, g: float,
+               arm: float, inertia: float, h: float, steps: int, forces: np.ndarray,
+               trace: np.ndarray) -> State:  # pragma: no cover - compiled; tests call it through integrate
+    """The loop of :func:`integrate`, compiled: ``forces`` (steps, 2) N or empty (``fx``, ``fy``
+    held), ``trace`` (8 steps,) filled with the state after each step, or empty."""
     m = md + ml
     ft = f1 + f2
     # ax = gx - a sin(psi) - b cos(th) sin(psi - th) + k sin(th) th_dot^2
     # ay = gy + a cos(psi) + b sin(th) sin(psi + th) - k cos(th) th_dot^2
     # th_ddot = c sin(psi - th);  psi_ddot = ap (constant while the thrusts are held)
     a, b, k, c = ft / m, ft * ml / (md * m), lr * ml / m, ft / (lr * md)
-    g = params.gravity_m_s2
     gx, gy = fx / m, fy / m - g
-    ap = (f2 - f1) * params.arm_length_m / params.inertia_kg_m2
-    h = step_s
+    ap = (f2 - f1) * arm / inertia
     h2, h6 = 0.5 * h, h / 6.0
     hh6, h2ap, hap, hh2ap = h * h6, h2 * ap, h * ap, h * h2 * ap
     sin, cos = math.sin, math.cos
+    gusty, traced = forces.shape[0] > 0, trace.shape[0] > 0
     for i in range(steps):
-        if forces_n is not None:
-            fx, fy = forces_n[i]
-            gx, gy = fx / m, fy / m - g
+        if gusty:
+            gx, gy = forces[i, 0] / m, forces[i, 1] / m - g
         sp, cp, st, ct = sin(psi), cos(psi), sin(th), cos(th)
         u, v, q = sp * ct, cp * st, td * td
         tdd1 = c * (u - v)
@@ -149,9 +137,44 @@ def integrate(
         td += h6 * (tdd1 + 2.0 * (tdd2 + tdd3) + tdd4)
         psi += h * pd + hh2ap
         pd += hap
-        if trace is not None:
-            trace.extend((x, y, psi, th, vx, vy, pd, td))
+        if traced:
+            j = 8 * i
+            trace[j], trace[j + 1], trace[j + 2], trace[j + 3] = x, y, psi, th
+            trace[j + 4], trace[j + 5], trace[j + 6], trace[j + 7] = vx, vy, pd, td
     return (x, y, psi, th, vx, vy, pd, td)
+
+
+_NO_FORCES = np.empty((0, 2))
+_NO_TRACE = np.empty(0)
+
+
+def integrate(
+    state: State,
+    thrust_n: tuple[float, float],
+    params: VehicleParams,
+    step_s: float,
+    steps: int,
+    force_n: tuple[float, float] = _NO_FORCE,
+    trace: array[float] | None = None,
+    forces_n: np.ndarray | None = None,
+) -> State:
+    """``steps`` RK4 steps of ``step_s`` from ``state`` with thrusts and force held; floats in, floats out.
+
+    No saturation here: the caller passes the thrusts that act. ``forces_n`` (steps, 2), when
+    given, is the external force of each step (a gust), replacing ``force_n``; the result is
+    the same as one call per step. With ``trace`` (an ``array("d")``), the eight numbers of
+    the state after every step are appended to it (what a campaign checks its limits against).
+    """
+    forces = _NO_FORCES if forces_n is None else np.ascontiguousarray(forces_n, dtype=float).reshape(steps, 2)
+    out = _NO_TRACE if trace is None or steps <= 0 else np.empty(8 * steps)
+    x, y, psi, th, vx, vy, pd, td = (float(v) for v in state)
+    end = _rk4_steps(x, y, psi, th, vx, vy, pd, td, float(thrust_n[0]), float(thrust_n[1]),
+                     float(force_n[0]), float(force_n[1]), params.drone_mass_kg, params.load_mass_kg,
+                     params.tether_length_m, params.gravity_m_s2, params.arm_length_m, params.inertia_kg_m2,
+                     float(step_s), int(steps), forces, out)
+    if trace is not None:
+        trace.frombytes(out.tobytes())
+    return end
 
 
 def simulate(

@@ -16,7 +16,7 @@ as a first-order lag, discretised exactly and held within the step
 from __future__ import annotations
 
 import math
-from collections.abc import MutableSequence
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -138,10 +138,10 @@ class Simulator:
         """Integrate ``duration_s`` (a whole number of steps) with the held command or the failsafe law."""
         self.advance_steps(whole_steps(duration_s, self.step_s, "advance duration"))
 
-    def advance_steps(self, steps: int, trace: MutableSequence[float] | None = None) -> None:
+    def advance_steps(self, steps: int, trace: array[float] | None = None) -> None:
         """Integrate ``steps`` integration steps; see the module docstring for what acts in each.
 
-        With ``trace``, the eight numbers of the truth after every step are appended to it.
+        With ``trace`` (an ``array("d")``), the eight numbers of the truth after every step are appended to it.
         """
         if steps <= 0:
             return
