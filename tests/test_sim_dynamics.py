@@ -36,8 +36,8 @@ def test_the_compiled_hot_path_gives_the_numbers_of_its_python_source(seed: int)
     rng = np.random.default_rng(seed)
     steps = 300
     x = tuple(float(v) for v in rng.uniform(-1.0, 1.0, 8) * np.array([5, 5, 1.5, 3.0, 4, 4, 6, 8]))
-    scalars = (*x, *(float(v) for v in rng.uniform(-20.0, 20.0, 4)), 1.0, 0.1 * float(rng.uniform(0.5, 1.5)),
-               1.5, 9.81, 1.0, 0.8, 1e-3, steps)
+    f1, f2, fx, fy = (float(v) for v in rng.uniform(-20.0, 20.0, 4))
+    scalars = (x, (f1, f2), (fx, fy), (1.0, 0.1 * float(rng.uniform(0.5, 1.5)), 1.5, 9.81, 1.0, 0.8), 1e-3, steps)
     forces = rng.normal(size=(steps, 2))
     for gust in (forces, np.empty((0, 2))):
         compiled_trace, python_trace = np.empty(8 * steps), np.empty(8 * steps)

@@ -15,6 +15,7 @@ caller owns (seeded from ``--seed``), so a run is reproducible.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -105,12 +106,16 @@ class StateNoise:
         for name in ("position_m", "angle_rad", "velocity_m_s", "rate_rad_s"):
             _check_finite(f"noise std {name}", getattr(self, name), 0.0)
 
-    @property
+    @functools.cached_property
     def active(self) -> bool:
         return any((self.position_m, self.angle_rad, self.velocity_m_s, self.rate_rad_s))
 
     def std_vector(self) -> np.ndarray:
         """Per-component std in state order ``[x, y, psi, theta, vx, vy, psi_dot, theta_dot]``."""
+        return self._std.copy()
+
+    @functools.cached_property
+    def _std(self) -> np.ndarray:
         p, a, v, r = self.position_m, self.angle_rad, self.velocity_m_s, self.rate_rad_s
         return np.array([p, p, a, a, v, v, r, r])
 
@@ -118,4 +123,4 @@ class StateNoise:
         """A noisy copy of ``state``; draws nothing when the noise is off."""
         if not self.active:
             return np.array(state, dtype=float)
-        return np.asarray(state, dtype=float) + self.std_vector() * rng.standard_normal(8)
+        return np.asarray(state, dtype=float) + self._std * rng.standard_normal(8)

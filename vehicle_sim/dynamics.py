@@ -83,12 +83,16 @@ def rk4_step(
 
 
 @numba.njit(cache=True)
-def _rk4_steps(x: float, y: float, psi: float, th: float, vx: float, vy: float, pd: float, td: float,
-               f1: float, f2: float, fx: float, fy: float, md: float, ml: float, lr: float, g: float,
-               arm: float, inertia: float, h: float, steps: int, forces: np.ndarray,
-               trace: np.ndarray) -> State:  # pragma: no cover - compiled; tests call it through integrate
-    """The loop of :func:`integrate`, compiled: ``forces`` (steps, 2) N or empty (``fx``, ``fy``
-    held), ``trace`` (8 steps,) filled with the state after each step, or empty."""
+def _rk4_steps(state: State, thrust_n: tuple[float, float], force_n: tuple[float, float],
+               vehicle: tuple[float, float, float, float, float, float], h: float, steps: int,
+               forces: np.ndarray, trace: np.ndarray) -> State:  # pragma: no cover - compiled
+    """The loop of :func:`integrate`, compiled. ``vehicle`` is (drone mass, load mass, tether,
+    g, arm, inertia); ``forces`` (steps, 2) N or empty (``force_n`` held); ``trace`` (8 steps,)
+    is filled with the state after each step, or empty."""
+    x, y, psi, th, vx, vy, pd, td = state
+    f1, f2 = thrust_n
+    fx, fy = force_n
+    md, ml, lr, g, arm, inertia = vehicle
     m = md + ml
     ft = f1 + f2
     # ax = gx - a sin(psi) - b cos(th) sin(psi - th) + k sin(th) th_dot^2
@@ -167,11 +171,9 @@ def integrate(
     """
     forces = _NO_FORCES if forces_n is None else np.ascontiguousarray(forces_n, dtype=float).reshape(steps, 2)
     out = _NO_TRACE if trace is None or steps <= 0 else np.empty(8 * steps)
-    x, y, psi, th, vx, vy, pd, td = (float(v) for v in state)
-    end = _rk4_steps(x, y, psi, th, vx, vy, pd, td, float(thrust_n[0]), float(thrust_n[1]),
-                     float(force_n[0]), float(force_n[1]), params.drone_mass_kg, params.load_mass_kg,
-                     params.tether_length_m, params.gravity_m_s2, params.arm_length_m, params.inertia_kg_m2,
-                     float(step_s), int(steps), forces, out)
+    end = _rk4_steps(tuple(state), (float(thrust_n[0]), float(thrust_n[1])), (float(force_n[0]), float(force_n[1])),
+                     (params.drone_mass_kg, params.load_mass_kg, params.tether_length_m, params.gravity_m_s2,
+                      params.arm_length_m, params.inertia_kg_m2), float(step_s), int(steps), forces, out)
     if trace is not None:
         trace.frombytes(out.tobytes())
     return end

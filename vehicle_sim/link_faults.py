@@ -64,9 +64,12 @@ class FaultyChannel(Generic[T]):
 
     def due(self, now_s: float) -> list[T]:
         """Every queued item whose release time is at or before ``now_s``, oldest first."""
+        queue = self._queue
+        if not queue or queue[0][0] > now_s:
+            return []
         out = []
-        while self._queue and self._queue[0][0] <= now_s:
-            out.append(self._queue.popleft()[1])
+        while queue and queue[0][0] <= now_s:
+            out.append(queue.popleft()[1])
         self.passed += len(out)
         return out
 

@@ -261,22 +261,22 @@ class Runner:
 
     def next_wake_s(self) -> float:
         """When the loop next has something due on its clock (input wakes it earlier)."""
-        wakes = [self._next_heartbeat_s]
+        wake_s = self._next_heartbeat_s
         for channel in (self._up, self._down):
             release = channel.next_release_s()
-            if release is not None:
-                wakes.append(release)
+            if release is not None and release < wake_s:
+                wake_s = release
         deadline = self._watchdog.deadline_usec()
         if self.config.lockstep:
             if self._free_run_next_s is not None:
-                wakes.append(self._free_run_next_s)
+                wake_s = min(wake_s, self._free_run_next_s)
             else:
-                wakes.append(self._unit_sent_s + self.config.resend_interval_s)
+                wake_s = min(wake_s, self._unit_sent_s + self.config.resend_interval_s)
         else:
-            wakes.append(self._t0 + (self._unit_usec + self._period_usec) * 1e-6)
+            wake_s = min(wake_s, self._t0 + (self._unit_usec + self._period_usec) * 1e-6)
         if deadline is not None:
-            wakes.append(self._t0 + deadline * 1e-6)
-        return min(wakes)
+            wake_s = min(wake_s, self._t0 + deadline * 1e-6)
+        return wake_s
 
     def _pump(self, now_s: float) -> None:
         for received in self.link.poll():
@@ -301,18 +301,19 @@ class Runner:
 
     def _emit(self, now_s: float) -> None:
         """Emit a fresh unit of the current truth (noisy copy on the wire, truth in the log)."""
-        sample = self.sim.sample()
-        if self._log is not None:
-            self._log.write(sample)
-        if self._telemetry is not None and now_s >= self._next_truth_s:
-            self._telemetry.publish("truth", sample.as_dict())
-            self._next_truth_s = now_s + self.config.truth_period_s
-        emitted = self._noise.apply(np.array(sample.state), self._noise_rng) if self._noise.active \
-            else np.array(sample.state)
+        if self._log is not None or self._telemetry is not None:  # the full sample only where it is used
+            sample = self.sim.sample()
+            if self._log is not None:
+                self._log.write(sample)
+            if self._telemetry is not None and now_s >= self._next_truth_s:
+                self._telemetry.publish("truth", sample.as_dict())
+                self._next_truth_s = now_s + self.config.truth_period_s
+        truth, time_usec = self.sim.state, self.sim.time_usec
+        emitted = self._noise.apply(truth, self._noise_rng) if self._noise.active else truth
         latency_usec = self._actuation_latency_usec
-        self._unit = encode_state(self.link.mav, sample.time_usec, emitted,
+        self._unit = encode_state(self.link.mav, time_usec, emitted,
                                   None if latency_usec is None else latency_usec * 1e-6)
-        self._unit_usec = sample.time_usec
+        self._unit_usec = time_usec
         self.stats.units += 1
         self._send_unit(now_s)
 

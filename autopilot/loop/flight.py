@@ -491,7 +491,8 @@ class FlightLoop:
         self._new_units.clear()
         if schedule.next_release_s - now > _CHORE_GUARD_S:  # the rest waits until after the command
             limit_s = schedule.next_release_s - _CHORE_GUARD_S
-            self._shed_or_run("ground_input", limit_s, self._read_ground)
+            if self.ground is not None:
+                self._shed_or_run("ground_input", limit_s, self._read_ground)
             self._chores(self.clock(), limit_s)
 
     def _wake_lockstep(self, now_s: float) -> None:
@@ -517,7 +518,8 @@ class FlightLoop:
         if stale_why is not None:
             self._stale_event(stale_why)
         self._finish_cycle(rec, limit_s)
-        self._shed_or_run("ground_input", limit_s, self._read_ground)
+        if self.ground is not None:
+            self._shed_or_run("ground_input", limit_s, self._read_ground)
         self._chores(self.clock(), limit_s)
         if rec is not None:
             self.monitor.record_after_command(self.clock() - start_s)
@@ -676,13 +678,13 @@ class FlightLoop:
 
     def _next_chore_s(self) -> float:
         """When the next housekeeping item is due on the loop's clock."""
-        due = [self._next_sim_heartbeat_s, self._command.repeat_s, self.stale.next_check_s(),
-               self.modes.next_timeout_s()]
+        due = min(self._next_sim_heartbeat_s, self._command.repeat_s, self.stale.next_check_s(),
+                  self.modes.next_timeout_s())
         if self.ground is not None and self._streams is None:  # lockstep: streams are ticked at every wake
-            due.extend(s.next_s for s in self.ground.streams.values())
+            due = min(due, *(s.next_s for s in self.ground.streams.values()))
         if self._publishing:
-            due.append(self._next_report_s)
-        return min(due)
+            due = min(due, self._next_report_s)
+        return due
 
     # ---- the report ---------------------------------------------------------------------
     def report(self) -> dict[str, Any]:

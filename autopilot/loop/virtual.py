@@ -13,6 +13,7 @@ answer each other at once, so a lockstep flight passes at one instant of the vir
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Protocol
 
@@ -46,8 +47,20 @@ def run_virtual(clock: VirtualClock, loops: Sequence[StepLoop], endpoints: Seque
     The loops must have been started.
     """
     stop_s = clock.now_s + max_s
+    loops, endpoints = tuple(loops), tuple(endpoints)
+
+    def pending() -> bool:
+        for endpoint in endpoints:
+            if endpoint.pending():
+                return True
+        return False
+
     while not until():
-        due_s = min(loop.next_wake_s() for loop in loops)
+        due_s = math.inf
+        for loop in loops:
+            wake_s = loop.next_wake_s()
+            if wake_s < due_s:
+                due_s = wake_s
         if due_s > stop_s:  # nothing due before the end (inf: nothing due at all)
             clock.advance_to(stop_s)
             return
@@ -55,6 +68,6 @@ def run_virtual(clock: VirtualClock, loops: Sequence[StepLoop], endpoints: Seque
         for loop in loops:
             loop.wake()
         # Deliver what was sent at this instant; in lockstep the whole flight happens here.
-        while any(e.pending() for e in endpoints) and not until():
+        while pending() and not until():
             for loop in loops:
                 loop.wake()

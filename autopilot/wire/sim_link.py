@@ -83,7 +83,7 @@ def encode_state(mav: mavlink2.MAVLink, time_usec: int, state: np.ndarray,
 
     ``actuation_latency_s`` is None when no autopilot command is in force (sent as ``NO_COMMAND``).
     """
-    x, y, psi, theta, vx, vy, psi_dot, theta_dot = (float(v) for v in state)
+    x, y, psi, theta, vx, vy, psi_dot, theta_dot = np.asarray(state, dtype=float).tolist()
     north, east, down = frames.ned_from_planar_position(x, y)
     vn, ve, vd = frames.ned_from_planar_velocity(vx, vy)
     odom = mav.odometry_encode(
