@@ -83,7 +83,8 @@ class GustProcess:
         return out
 
 
-@numba.njit(cache=True)
+@numba.njit(numba.types.UniTuple(numba.float64, 2)(numba.float64[:, ::1], *[numba.float64] * 6, numba.float64[:, ::1]),
+           cache=True)  # compiled (or loaded from the cache) at import, as vehicle_sim.dynamics does
 def _gauss_markov(white: np.ndarray, a: float, b: float, gx: float, gy: float, cx: float, cy: float,
                   out: np.ndarray) -> tuple[float, float]:  # pragma: no cover - compiled
     """Fill ``out`` with the constant plus the gust at each step of ``white`` (steps, 2); the gust after them."""

@@ -82,7 +82,13 @@ def rk4_step(
     return state + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-@numba.njit(cache=True)
+_F8 = numba.types.UniTuple(numba.float64, 8)
+_F2 = numba.types.UniTuple(numba.float64, 2)
+
+
+# Compiled (or loaded from the cache) at import, so a real-time simulator never compiles mid-flight.
+@numba.njit(_F8(_F8, _F2, _F2, numba.types.UniTuple(numba.float64, 6), numba.float64, numba.int64,
+                numba.float64[:, ::1], numba.float64[::1]), cache=True)
 def _rk4_steps(state: State, thrust_n: tuple[float, float], force_n: tuple[float, float],
                vehicle: tuple[float, float, float, float, float, float], h: float, steps: int,
                forces: np.ndarray, trace: np.ndarray) -> State:  # pragma: no cover - compiled
