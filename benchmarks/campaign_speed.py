@@ -17,7 +17,8 @@ Usage: ``python benchmarks/campaign_speed.py [--json PATH] [--flights 200] [--lo
 (c) Where a flight's time goes, in this process: ``--wire-sample`` flights (median of each
     figure), each flown with the modelled wire and over real MAVLink bytes
     (``autopilot.links.memory``) in alternating order, and the set-up, the simulator's
-    integration and the controller's compute within the modelled flight.
+    integration, the controller's compute and the rest (runner, loop, link, event loop)
+    within the modelled flight.
 (d) The results file: the rows of (a) written and read back by pandas as Parquet, Feather,
     CSV and JSON lines (size, median write and read time over 5 repeats), which is how the
     campaign's format was chosen.
@@ -86,7 +87,9 @@ def _where_time_goes(spec: Any, count: int) -> dict[str, Any]:
     return {"flights": count, "modelled_wire_s": statistics.median(modelled), "real_bytes_s": statistics.median(real),
             "real_over_modelled": statistics.median(real) / statistics.median(modelled),
             "set_up_s": statistics.median(build_s), "integration_s": statistics.median(sim_s),
-            "controller_s": statistics.median(ctl_s)}
+            "controller_s": statistics.median(ctl_s),
+            "other_s": statistics.median(m - b - i - c for m, b, i, c in zip(modelled, build_s, sim_s, ctl_s,
+                                                                            strict=True))}
 
 
 def _formats(rows: list[dict[str, Any]], where: Path) -> dict[str, dict[str, float]]:
@@ -168,8 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     if where:
         table.add_row("one flight, modelled wire / real bytes (s)",
                       f"{where['modelled_wire_s']:.3f} / {where['real_bytes_s']:.3f}")
-        table.add_row("  of which set-up / integration / controller (s)",
-                      f"{where['set_up_s']:.3f} / {where['integration_s']:.3f} / {where['controller_s']:.3f}")
+        table.add_row("  of which set-up / integration / controller / the rest (s)",
+                      f"{where['set_up_s']:.3f} / {where['integration_s']:.3f} / {where['controller_s']:.3f} / "
+                      f"{where['other_s']:.3f}")
     for name, f in formats.items():
         table.add_row(f"results as {name}: KB, write / read ms",
                       f"{f['bytes'] / 1e3:.0f}, {f['write_s'] * 1e3:.1f} / {f['read_s'] * 1e3:.1f}")

@@ -56,8 +56,9 @@ def _step(scenario: str) -> tuple[Row, ...]:
 
 def _campaign_where(d: Data) -> str:
     w = d["where_time_goes"]
+    rest = f", {w['other_s']:.2f}" if "other_s" in w else ""
     return (f"{w['modelled_wire_s']:.2f} / {w['real_bytes_s']:.2f} s (x{w['real_over_modelled']:.2f}); "
-            f"{w['set_up_s']:.2f}, {w['integration_s']:.2f}, {w['controller_s']:.2f} s")
+            f"{w['set_up_s']:.2f}, {w['integration_s']:.2f}, {w['controller_s']:.2f}{rest} s")
 
 
 def _p(row: Data | None) -> str:
@@ -128,9 +129,9 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                Row("ratio baseline / ours", lambda d: f"x{d['ratio_baseline_over_ours']:.2f}"))),
     Benchmark("campaign_speed", "python benchmarks/campaign_speed.py --json docs/data/campaign_speed.json",
               "200 flights of 20 s from campaigns/envelope.toml in-process on a local Dask cluster (one worker "
-              "per core) against the first 20 of them flown one at a time as the three-process lockstep SITL "
-              "(as far as lockstep can fly them: at rest, the first target, no link faults), each also "
-              "cross-checked in-process",
+              "per core) against the first of them (`--lockstep-sample`, 5 by default; the count is in the "
+              "cross-check row) flown one at a time as the three-process lockstep SITL (as far as lockstep can "
+              "fly them: at rest, the first target, no link faults), each also cross-checked in-process",
               (Row("in-process flights/s (with the cluster's start)",
                    lambda d: f"{d['flights_per_s']:.2f} ({d['flights_per_s_with_startup']:.2f}) on {d['workers']} "
                              "workers", ">= 10"),
@@ -139,7 +140,8 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                Row("cross-check: same verdict / final within 1 mm / every command bit-identical",
                    lambda d: f"{d['crosscheck']['same_verdict']} / {d['crosscheck']['final_within_1mm']} / "
                              f"{d['crosscheck']['bit_identical']} of {d['crosscheck']['flights']}", "all"),
-               Row("one flight: modelled wire / real bytes; set-up, integration, controller", _campaign_where),
+               Row("one flight: modelled wire / real bytes; set-up, integration, controller, the rest",
+                   _campaign_where),
                Row("results file, 200 rows: Parquet / Feather / CSV / JSON lines (KB; write / read ms)",
                    lambda d: " / ".join(f"{d['formats'][k]['bytes'] / 1e3:.0f} ({d['formats'][k]['write_s'] * 1e3:.0f}"
                                         f" / {d['formats'][k]['read_s'] * 1e3:.0f})"

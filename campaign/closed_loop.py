@@ -17,6 +17,11 @@ Compute takes no virtual time; each cycle's compute is measured by the controlle
 timer, the solver gets no wall-clock limit (:class:`_Recorder`), and a cycle over the
 deadline is counted as a deadline overrun. The truth is recorded at every integration
 step, and the flight stops early once the vehicle is lost.
+
+What depends only on the belief and the controller configuration (the controller's
+:class:`~autopilot.core.controller.ControllerDesign`: model, limits, terminal set, MPC
+matrices) is made once per process by :func:`design` and shared, read-only, by the flights
+flown there; each flight's controller, estimator and solver workspaces start fresh.
 """
 
 from __future__ import annotations

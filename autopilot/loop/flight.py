@@ -61,6 +61,10 @@ check as any setpoint, and a refusal ends the mission in HOLD with the reason. H
 OFFBOARD interrupt a mission, and MISSION resumes it where it was; a mission changed or
 cleared while flying ends in HOLD where the vehicle is. RTL flies home and holds there.
 
+Set-up. ``controller_design`` (:func:`autopilot.core.controller.controller_design` for the
+loop's belief and configuration) lets many loops in one process share the controller's
+immutable set-up; each loop's controller still starts from a fresh state.
+
 Recording. Everything published as telemetry also goes to the optional ``recorder``
 (``(topic, payload, simulated time s)``, e.g. :meth:`autopilot.links.mcap_log.McapRecorder.record`).
 """
