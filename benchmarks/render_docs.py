@@ -56,9 +56,8 @@ def _step(scenario: str) -> tuple[Row, ...]:
 
 def _campaign_where(d: Data) -> str:
     w = d["where_time_goes"]
-    rest = f", {w['other_s']:.2f}" if "other_s" in w else ""
     return (f"{w['modelled_wire_s']:.2f} / {w['real_bytes_s']:.2f} s (x{w['real_over_modelled']:.2f}); "
-            f"{w['set_up_s']:.2f}, {w['integration_s']:.2f}, {w['controller_s']:.2f}{rest} s")
+            f"{w['set_up_s']:.2f}, {w['integration_s']:.2f}, {w['controller_s']:.2f}, {w['other_s']:.2f} s")
 
 
 def _p(row: Data | None) -> str:
