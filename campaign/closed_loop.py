@@ -46,10 +46,13 @@ from autopilot.loop.virtual import VirtualClock, run_virtual
 from autopilot.params import ControllerConfig, VehicleParams
 from campaign.memory_link import MemoryLink
 from campaign.spec import FlightSpec
+from vehicle_sim import compiled
 from vehicle_sim.disturbances import StateNoise, Wind
 from vehicle_sim.link_faults import FaultyChannel, LinkFaults
 from vehicle_sim.runner import COMPONENT_ID, Runner, RunnerConfig
 from vehicle_sim.sim import Simulator
+
+compiled.enable()  # the simulator's inner loops compiled in every process that flies campaign flights
 
 __all__ = ["VERDICTS", "Flight", "fly"]
 

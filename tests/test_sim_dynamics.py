@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from autopilot.params import VehicleParams
-from vehicle_sim.disturbances import _gauss_markov
-from vehicle_sim.dynamics import _rk4_steps, integrate, rk4_step, simulate
+from vehicle_sim.compiled import kernels
+from vehicle_sim.disturbances import gauss_markov
+from vehicle_sim.dynamics import integrate, rk4_step, rk4_steps, simulate
 from vehicle_sim.sim import DEFAULT_STEP_S, Simulator
 
 P = VehicleParams()
@@ -30,27 +31,27 @@ def test_float_hot_path_equals_the_numpy_reference(seed: int) -> None:
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_the_compiled_hot_path_gives_the_numbers_of_its_python_source(seed: int) -> None:
-    # numba compiles the loop without fastmath: the same IEEE operations in the same order and
-    # libm's sin and cos, so every step must equal the interpreted source bit for bit.
+def test_the_compiled_loops_give_the_numbers_of_their_interpreted_source(seed: int) -> None:
+    # numba compiles the loops without fastmath: the same IEEE operations in the same order and
+    # libm's sin and cos, so every step must equal the interpreted source (what vehicle-sim runs).
+    rk4, gust = kernels()
     rng = np.random.default_rng(seed)
     steps = 300
     x = tuple(float(v) for v in rng.uniform(-1.0, 1.0, 8) * np.array([5, 5, 1.5, 3.0, 4, 4, 6, 8]))
     f1, f2, fx, fy = (float(v) for v in rng.uniform(-20.0, 20.0, 4))
     scalars = (x, (f1, f2), (fx, fy), (1.0, 0.1 * float(rng.uniform(0.5, 1.5)), 1.5, 9.81, 1.0, 0.8), 1e-3, steps)
     forces = rng.normal(size=(steps, 2))
-    for gust in (forces, np.empty((0, 2))):
-        compiled_trace, python_trace = np.empty(8 * steps), np.empty(8 * steps)
-        compiled = _rk4_steps(*scalars, gust, compiled_trace)
-        interpreted = _rk4_steps.py_func(*scalars, gust, python_trace)
-        assert compiled == tuple(float(v) for v in interpreted)
-        assert compiled_trace.tobytes() == python_trace.tobytes()
-        assert compiled_trace[-8:].tolist() == list(compiled)
+    for gusts in (forces, np.empty((0, 2))):
+        compiled_trace, python_trace = np.empty(8 * steps), [0.0] * (8 * steps)
+        compiled = rk4(*scalars, gusts, compiled_trace)
+        assert compiled == rk4_steps(*scalars, gusts.tolist(), python_trace)
+        assert compiled_trace.tolist() == python_trace
+        assert python_trace[-8:] == list(compiled)
     white = rng.standard_normal((steps, 2))
-    compiled_out, python_out = np.empty((steps, 2)), np.empty((steps, 2))
-    gust_end = _gauss_markov(white, 0.999, 0.02, 0.3, -0.1, 1.5, 0.5, compiled_out)
-    assert gust_end == _gauss_markov.py_func(white, 0.999, 0.02, 0.3, -0.1, 1.5, 0.5, python_out)
-    assert compiled_out.tobytes() == python_out.tobytes()
+    rows = white.tolist()
+    gust_end = gust(white, 0.999, 0.02, 0.3, -0.1, 1.5, 0.5, white)  # in place, as GustProcess does
+    assert gust_end == gauss_markov(rows, 0.999, 0.02, 0.3, -0.1, 1.5, 0.5, rows)
+    assert white.tolist() == rows
 
 
 def _zero_crossings(t: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable, MutableSequence, Sequence
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from autopilot.errors import TetheredError
@@ -75,22 +75,35 @@ class GustProcess:
         cx, cy = self._wind.constant_n
         return (cx + self._gust[0], cy + self._gust[1])
 
-    def forces_n(self, steps: int) -> np.ndarray:
+    def forces_n(self, steps: int) -> Sequence[Sequence[float]]:
         """Total force (N) for each of the next ``steps`` steps, (steps, 2); the process moves on by ``steps``."""
         cx, cy = self._wind.constant_n
-        out = np.empty((steps, 2))
-        self._gust = _gauss_markov(self._rng.standard_normal((steps, 2)), self._a, self._b, *self._gust, cx, cy, out)
-        return out
+        white = self._rng.standard_normal((steps, 2))
+        if _compiled is None:
+            rows = white.tolist()
+            self._gust = gauss_markov(rows, self._a, self._b, *self._gust, cx, cy, rows)
+            return rows
+        self._gust = _compiled(white, self._a, self._b, *self._gust, cx, cy, white)
+        return white
 
 
-@numba.njit(numba.types.UniTuple(numba.float64, 2)(numba.float64[:, ::1], *[numba.float64] * 6, numba.float64[:, ::1]),
-           cache=True)  # compiled (or loaded from the cache) at import, as vehicle_sim.dynamics does
-def _gauss_markov(white: np.ndarray, a: float, b: float, gx: float, gy: float, cx: float, cy: float,
-                  out: np.ndarray) -> tuple[float, float]:  # pragma: no cover - compiled
-    """Fill ``out`` with the constant plus the gust at each step of ``white`` (steps, 2); the gust after them."""
-    for i in range(white.shape[0]):
-        out[i, 0], out[i, 1] = cx + gx, cy + gy
-        gx, gy = a * gx + b * white[i, 0], a * gy + b * white[i, 1]
+_compiled: Callable[..., tuple[float, float]] | None = None  # gauss_markov compiled (vehicle_sim.compiled)
+
+
+def use_compiled(kernel: Callable[..., tuple[float, float]]) -> None:
+    """Run :func:`gauss_markov` as ``kernel`` (its numba compilation) from now on, in this process."""
+    global _compiled
+    _compiled = kernel
+
+
+def gauss_markov(white: Sequence[Sequence[float]], a: float, b: float, gx: float, gy: float, cx: float, cy: float,
+                 out: MutableSequence[MutableSequence[float]]) -> tuple[float, float]:
+    """Write into ``out`` the constant plus the gust at each step of ``white`` (steps, 2; ``out`` may be
+    ``white`` itself: a row is read before it is written); returns the gust after them."""
+    for i in range(len(white)):
+        wx, wy = white[i][0], white[i][1]
+        out[i][0], out[i][1] = cx + gx, cy + gy
+        gx, gy = a * gx + b * wx, a * gy + b * wy
     return gx, gy
 
 

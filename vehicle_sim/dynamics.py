@@ -15,12 +15,11 @@ An external force ``(fx_n, fy_n)`` (wind, a push) acts on the vehicle as a whole
 the load angle equations unchanged.
 
 :func:`derivative` and :func:`rk4_step` are the readable reference on numpy arrays;
-:func:`integrate` is the simulator's hot path: the same RK4 stages on scalars, with the
-terms that do not depend on the state hoisted out of the loop (x, y, vx and vy feed
-nothing back, so their stage values are never formed), compiled by numba (nopython, no
-fastmath: every operation is IEEE double in the source's order and ``sin``/``cos`` are
-libm's, so the numbers are those of the same source run by Python; ``tests/test_sim_dynamics.py``
-compares the two bit for bit).
+:func:`integrate` is the simulator's hot path (:func:`rk4_steps`): the same RK4 stages on
+scalars, with the terms that do not depend on the state hoisted out of the loop (x, y, vx
+and vy feed nothing back, so their stage values are never formed). The programs run it
+interpreted; an in-process campaign runs it compiled by numba (:mod:`vehicle_sim.compiled`),
+with the same numbers.
 It agrees with repeated :func:`rk4_step` to rounding.
 """
 
@@ -28,8 +27,8 @@ from __future__ import annotations
 
 import math
 from array import array
+from collections.abc import Callable, MutableSequence, Sequence
 
-import numba
 import numpy as np
 
 from autopilot.params import VehicleParams
@@ -82,19 +81,13 @@ def rk4_step(
     return state + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-_F8 = numba.types.UniTuple(numba.float64, 8)
-_F2 = numba.types.UniTuple(numba.float64, 2)
-
-
-# Compiled (or loaded from the cache) at import, so a real-time simulator never compiles mid-flight.
-@numba.njit(_F8(_F8, _F2, _F2, numba.types.UniTuple(numba.float64, 6), numba.float64, numba.int64,
-                numba.float64[:, ::1], numba.float64[::1]), cache=True)
-def _rk4_steps(state: State, thrust_n: tuple[float, float], force_n: tuple[float, float],
-               vehicle: tuple[float, float, float, float, float, float], h: float, steps: int,
-               forces: np.ndarray, trace: np.ndarray) -> State:  # pragma: no cover - compiled
-    """The loop of :func:`integrate`, compiled. ``vehicle`` is (drone mass, load mass, tether,
-    g, arm, inertia); ``forces`` (steps, 2) N or empty (``force_n`` held); ``trace`` (8 steps,)
-    is filled with the state after each step, or empty."""
+def rk4_steps(state: State, thrust_n: tuple[float, float], force_n: tuple[float, float],
+              vehicle: tuple[float, float, float, float, float, float], h: float, steps: int,
+              forces: Sequence[Sequence[float]], trace: MutableSequence[float]) -> State:
+    """The loop of :func:`integrate`: interpreted by the programs, compiled by numba in a campaign
+    (:mod:`vehicle_sim.compiled`). ``vehicle`` is (drone mass, load mass, tether, g, arm,
+    inertia); ``forces`` (steps, 2) N or empty (``force_n`` held); ``trace`` (8 steps) is
+    filled with the state after each step, or empty."""
     x, y, psi, th, vx, vy, pd, td = state
     f1, f2 = thrust_n
     fx, fy = force_n
@@ -110,10 +103,10 @@ def _rk4_steps(state: State, thrust_n: tuple[float, float], force_n: tuple[float
     h2, h6 = 0.5 * h, h / 6.0
     hh6, h2ap, hap, hh2ap = h * h6, h2 * ap, h * ap, h * h2 * ap
     sin, cos = math.sin, math.cos
-    gusty, traced = forces.shape[0] > 0, trace.shape[0] > 0
+    gusty, traced = len(forces) > 0, len(trace) > 0
     for i in range(steps):
         if gusty:
-            gx, gy = forces[i, 0] / m, forces[i, 1] / m - g
+            gx, gy = forces[i][0] / m, forces[i][1] / m - g
         sp, cp, st, ct = sin(psi), cos(psi), sin(th), cos(th)
         u, v, q = sp * ct, cp * st, td * td
         tdd1 = c * (u - v)
@@ -156,6 +149,13 @@ def _rk4_steps(state: State, thrust_n: tuple[float, float], force_n: tuple[float
 
 _NO_FORCES = np.empty((0, 2))
 _NO_TRACE = np.empty(0)
+_compiled: Callable[..., State] | None = None  # rk4_steps compiled, once vehicle_sim.compiled.enable() ran
+
+
+def use_compiled(kernel: Callable[..., State]) -> None:
+    """Run :func:`rk4_steps` as ``kernel`` (its numba compilation) from now on, in this process."""
+    global _compiled
+    _compiled = kernel
 
 
 def integrate(
@@ -166,7 +166,7 @@ def integrate(
     steps: int,
     force_n: tuple[float, float] = _NO_FORCE,
     trace: array[float] | None = None,
-    forces_n: np.ndarray | None = None,
+    forces_n: Sequence[Sequence[float]] | None = None,
 ) -> State:
     """``steps`` RK4 steps of ``step_s`` from ``state`` with thrusts and force held; floats in, floats out.
 
@@ -175,11 +175,18 @@ def integrate(
     the same as one call per step. With ``trace`` (an ``array("d")``), the eight numbers of
     the state after every step are appended to it (what a campaign checks its limits against).
     """
+    args = (tuple(state), (float(thrust_n[0]), float(thrust_n[1])), (float(force_n[0]), float(force_n[1])),
+            (params.drone_mass_kg, params.load_mass_kg, params.tether_length_m, params.gravity_m_s2,
+             params.arm_length_m, params.inertia_kg_m2), float(step_s), int(steps))
+    if _compiled is None:
+        out_list = [0.0] * (8 * steps) if trace is not None and steps > 0 else []
+        end = rk4_steps(*args, () if forces_n is None else forces_n, out_list)
+        if trace is not None:
+            trace.extend(out_list)
+        return end
     forces = _NO_FORCES if forces_n is None else np.ascontiguousarray(forces_n, dtype=float).reshape(steps, 2)
     out = _NO_TRACE if trace is None or steps <= 0 else np.empty(8 * steps)
-    end = _rk4_steps(tuple(state), (float(thrust_n[0]), float(thrust_n[1])), (float(force_n[0]), float(force_n[1])),
-                     (params.drone_mass_kg, params.load_mass_kg, params.tether_length_m, params.gravity_m_s2,
-                      params.arm_length_m, params.inertia_kg_m2), float(step_s), int(steps), forces, out)
+    end = _compiled(*args, forces, out)
     if trace is not None:
         trace.frombytes(out.tobytes())
     return end
