@@ -1,4 +1,5 @@
-"""Physics of the truth model: load pendulum period, free fall, RK4 convergence, hot path = reference."""
+"""Physics of the truth model: load pendulum period, free fall, RK4 convergence, hot path = reference,
+compiled hot path = its Python source bit for bit."""
 
 from __future__ import annotations
 
@@ -8,7 +9,9 @@ import numpy as np
 import pytest
 
 from autopilot.params import VehicleParams
-from vehicle_sim.dynamics import integrate, rk4_step, simulate
+from vehicle_sim.compiled import kernels
+from vehicle_sim.disturbances import gauss_markov
+from vehicle_sim.dynamics import integrate, rk4_step, rk4_steps, simulate
 from vehicle_sim.sim import DEFAULT_STEP_S, Simulator
 
 P = VehicleParams()
@@ -25,6 +28,30 @@ def test_float_hot_path_equals_the_numpy_reference(seed: int) -> None:
         ref = rk4_step(ref, u, P, 2e-3, force)
     fast = integrate(tuple(x), (float(u[0]), float(u[1])), P, 2e-3, 200, force)
     np.testing.assert_allclose(fast, ref, rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_compiled_loops_give_the_numbers_of_their_interpreted_source(seed: int) -> None:
+    # numba compiles the loops without fastmath: the same IEEE operations in the same order and
+    # libm's sin and cos, so every step must equal the interpreted source (what vehicle-sim runs).
+    rk4, gust = kernels()
+    rng = np.random.default_rng(seed)
+    steps = 300
+    x = tuple(float(v) for v in rng.uniform(-1.0, 1.0, 8) * np.array([5, 5, 1.5, 3.0, 4, 4, 6, 8]))
+    f1, f2, fx, fy = (float(v) for v in rng.uniform(-20.0, 20.0, 4))
+    scalars = (x, (f1, f2), (fx, fy), (1.0, 0.1 * float(rng.uniform(0.5, 1.5)), 1.5, 9.81, 1.0, 0.8), 1e-3, steps)
+    forces = rng.normal(size=(steps, 2))
+    for gusts in (forces, np.empty((0, 2))):
+        compiled_trace, python_trace = np.empty(8 * steps), [0.0] * (8 * steps)
+        compiled = rk4(*scalars, gusts, compiled_trace)
+        assert compiled == rk4_steps(*scalars, gusts.tolist(), python_trace)
+        assert compiled_trace.tolist() == python_trace
+        assert python_trace[-8:] == list(compiled)
+    white = rng.standard_normal((steps, 2))
+    rows = white.tolist()
+    gust_end = gust(white, 0.999, 0.02, 0.3, -0.1, 1.5, 0.5, white)  # in place, as GustProcess does
+    assert gust_end == gauss_markov(rows, 0.999, 0.02, 0.3, -0.1, 1.5, 0.5, rows)
+    assert white.tolist() == rows
 
 
 def _zero_crossings(t: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -15,7 +15,9 @@ caller owns (seeded from ``--seed``), so a run is reproducible.
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable, MutableSequence, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,17 +75,36 @@ class GustProcess:
         cx, cy = self._wind.constant_n
         return (cx + self._gust[0], cy + self._gust[1])
 
-    def forces_n(self, steps: int) -> list[tuple[float, float]]:
-        """Total force (N) for each of the next ``steps`` steps; the process moves on by ``steps``."""
+    def forces_n(self, steps: int) -> Sequence[Sequence[float]]:
+        """Total force (N) for each of the next ``steps`` steps, (steps, 2); the process moves on by ``steps``."""
         cx, cy = self._wind.constant_n
-        a, b = self._a, self._b
-        gx, gy = self._gust
-        out = []
-        for wx, wy in self._rng.standard_normal((steps, 2)).tolist():
-            out.append((cx + gx, cy + gy))
-            gx, gy = a * gx + b * wx, a * gy + b * wy
-        self._gust = (gx, gy)
-        return out
+        white = self._rng.standard_normal((steps, 2))
+        if _compiled is None:
+            rows = white.tolist()
+            self._gust = gauss_markov(rows, self._a, self._b, *self._gust, cx, cy, rows)
+            return rows
+        self._gust = _compiled(white, self._a, self._b, *self._gust, cx, cy, white)
+        return white
+
+
+_compiled: Callable[..., tuple[float, float]] | None = None  # gauss_markov compiled (vehicle_sim.compiled)
+
+
+def use_compiled(kernel: Callable[..., tuple[float, float]]) -> None:
+    """Run :func:`gauss_markov` as ``kernel`` (its numba compilation) from now on, in this process."""
+    global _compiled
+    _compiled = kernel
+
+
+def gauss_markov(white: Sequence[Sequence[float]], a: float, b: float, gx: float, gy: float, cx: float, cy: float,
+                 out: MutableSequence[MutableSequence[float]]) -> tuple[float, float]:
+    """Write into ``out`` the constant plus the gust at each step of ``white`` (steps, 2; ``out`` may be
+    ``white`` itself: a row is read before it is written); returns the gust after them."""
+    for i in range(len(white)):
+        wx, wy = white[i][0], white[i][1]
+        out[i][0], out[i][1] = cx + gx, cy + gy
+        gx, gy = a * gx + b * wx, a * gy + b * wy
+    return gx, gy
 
 
 @dataclass(frozen=True)
@@ -99,12 +120,16 @@ class StateNoise:
         for name in ("position_m", "angle_rad", "velocity_m_s", "rate_rad_s"):
             _check_finite(f"noise std {name}", getattr(self, name), 0.0)
 
-    @property
+    @functools.cached_property
     def active(self) -> bool:
         return any((self.position_m, self.angle_rad, self.velocity_m_s, self.rate_rad_s))
 
     def std_vector(self) -> np.ndarray:
         """Per-component std in state order ``[x, y, psi, theta, vx, vy, psi_dot, theta_dot]``."""
+        return self._std.copy()
+
+    @functools.cached_property
+    def _std(self) -> np.ndarray:
         p, a, v, r = self.position_m, self.angle_rad, self.velocity_m_s, self.rate_rad_s
         return np.array([p, p, a, a, v, v, r, r])
 
@@ -112,4 +137,4 @@ class StateNoise:
         """A noisy copy of ``state``; draws nothing when the noise is off."""
         if not self.active:
             return np.array(state, dtype=float)
-        return np.asarray(state, dtype=float) + self.std_vector() * rng.standard_normal(8)
+        return np.asarray(state, dtype=float) + self._std * rng.standard_normal(8)

@@ -61,6 +61,10 @@ check as any setpoint, and a refusal ends the mission in HOLD with the reason. H
 OFFBOARD interrupt a mission, and MISSION resumes it where it was; a mission changed or
 cleared while flying ends in HOLD where the vehicle is. RTL flies home and holds there.
 
+Set-up. ``controller_design`` (:func:`autopilot.core.controller.controller_design` for the
+loop's belief and configuration) lets many loops in one process share the controller's
+immutable set-up; each loop's controller still starts from a fresh state.
+
 Recording. Everything published as telemetry also goes to the optional ``recorder``
 (``(topic, payload, simulated time s)``, e.g. :meth:`autopilot.links.mcap_log.McapRecorder.record`).
 """
@@ -78,7 +82,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from autopilot.core.controller import Controller, StepResult
+from autopilot.core.controller import Controller, ControllerDesign, StepResult
 from autopilot.core.delay import DelayCompensator
 from autopilot.core.fault_injection import FaultPlan
 from autopilot.links.transport import Address, Received
@@ -181,7 +185,8 @@ class FlightLoop:
                  flight_log: RowSink | None = None, fault_plan: FaultPlan | None = None,
                  log: Callable[[str], None] | None = None, timer: Callable[[], float] = time.perf_counter,
                  recorder: Callable[[str, Mapping[str, Any], float], None] | None = None,
-                 gcs_recorder: Callable[[bytes], None] | None = None) -> None:
+                 gcs_recorder: Callable[[bytes], None] | None = None,
+                 controller_design: ControllerDesign | None = None) -> None:
         self.options = options
         self.model = model
         self.config = config
@@ -197,7 +202,7 @@ class FlightLoop:
         self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.system_id = options.system_id
         self.component_id = options.component_id
-        self.controller = Controller(model, config, timer=timer, fault_plan=fault_plan)
+        self.controller = Controller(model, config, timer=timer, fault_plan=fault_plan, design=controller_design)
         self.delay = DelayCompensator(model, np.full(2, model.hover_thrust_n),
                                       max_delay_s=_COMPENSATED_PERIODS * self.period_s)
         self.monitor = TimingMonitor(self.period_s, config.deadline_s)
@@ -490,7 +495,8 @@ class FlightLoop:
         self._new_units.clear()
         if schedule.next_release_s - now > _CHORE_GUARD_S:  # the rest waits until after the command
             limit_s = schedule.next_release_s - _CHORE_GUARD_S
-            self._shed_or_run("ground_input", limit_s, self._read_ground)
+            if self.ground is not None:
+                self._shed_or_run("ground_input", limit_s, self._read_ground)
             self._chores(self.clock(), limit_s)
 
     def _wake_lockstep(self, now_s: float) -> None:
@@ -516,7 +522,8 @@ class FlightLoop:
         if stale_why is not None:
             self._stale_event(stale_why)
         self._finish_cycle(rec, limit_s)
-        self._shed_or_run("ground_input", limit_s, self._read_ground)
+        if self.ground is not None:
+            self._shed_or_run("ground_input", limit_s, self._read_ground)
         self._chores(self.clock(), limit_s)
         if rec is not None:
             self.monitor.record_after_command(self.clock() - start_s)
@@ -677,13 +684,13 @@ class FlightLoop:
 
     def _next_chore_s(self) -> float:
         """When the next housekeeping item is due on the loop's clock."""
-        due = [self._next_sim_heartbeat_s, self._command.repeat_s, self.stale.next_check_s(),
-               self.modes.next_timeout_s()]
+        due = min(self._next_sim_heartbeat_s, self._command.repeat_s, self.stale.next_check_s(),
+                  self.modes.next_timeout_s())
         if self.ground is not None and self._streams is None:  # lockstep: streams are ticked at every wake
-            due.extend(s.next_s for s in self.ground.streams.values())
+            due = min(due, *(s.next_s for s in self.ground.streams.values()))
         if self._publishing:
-            due.append(self._next_report_s)
-        return min(due)
+            due = min(due, self._next_report_s)
+        return due
 
     # ---- the report ---------------------------------------------------------------------
     def report(self) -> dict[str, Any]:
