@@ -49,7 +49,7 @@ def _step(scenario: str) -> tuple[Row, ...]:
         Row(f"{scenario}: baseline p99, ratio p99",
             lambda d: f"{s(d)['baseline']['p99_ms']:.0f} ms, x{s(d)['ratio_p99']:.0f}", ">= 100"),
         Row(f"{scenario}: fallbacks, max abs(psi - theta), settle (5 cm)",
-            lambda d: f"{sum(s(d)['fallbacks'].values())}, {s(d)['max_abs_psi_minus_theta_rad']:.2f} rad, "
+            lambda d: f"{s(d)['fallbacks']}, {s(d)['max_abs_psi_minus_theta_rad']:.2f} rad, "
                       f"{s(d)['settle_s']} s"),
     )
 
@@ -104,10 +104,10 @@ def _wcet() -> tuple[Row, ...]:
 
 BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark("controller_step",
-              "python benchmarks/controller_step.py --repeats 1 --json docs/data/controller_step.json",
+              "python benchmarks/controller_step.py --repeats 3 --json docs/data/controller_step.json",
               "the full cycle (estimator, OTS, gamma, MPC) of the default (robust) preset over 150 closed-loop "
               "steps on the nonlinear model; the baseline rebuilds a cvxpy problem every step and solves it with "
-              "Clarabel, as the paper's code does; one repeat",
+              "Clarabel, as the paper's code does; median of 3 repeats",
               _step("nominal") + _step("stress")),
     Benchmark("controller_wcet",
               "python benchmarks/controller_wcet.py --baseline MAIN_CHECKOUT --json docs/data/controller_wcet.json",
