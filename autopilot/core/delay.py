@@ -18,8 +18,8 @@ and the state measured at ``t_k`` is propagated to the instant the command being
 will act, ``t_k + link latency + age_k + median response``, through the commands that take
 effect in between: each segment by the belief's nonlinear dynamics
 (:func:`~autopilot.core.model.predict`) under the held thrusts and the estimated external
-force. The hover linearisation without the force was measured 0.7 m/s wrong over 200 ms
-in a 4 N wind, and the envelope's delayed flights in strong wind were the ones lost.
+force: the hover linearisation without the force drifts off within a couple of periods in
+a strong wind, and the envelope's delayed flights in strong wind were the ones lost.
 A lost state unit only makes ``age_k`` larger, which is measured. In lockstep the
 simulator waits for each answer, the delay is zero and nothing is predicted.
 """
