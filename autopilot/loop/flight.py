@@ -38,8 +38,8 @@ time (:mod:`autopilot.loop.stream_clock`), as PX4 lockstep does.
 Loop delay. In real time the state handed to the controller is the measured one predicted
 to the instant its command will act, through the commands still in flight
 (:mod:`autopilot.core.delay`, from the actuation latency the simulator reports), and every
-command is sent a second time ``_REPEAT_AFTER_S`` later, so a lost command acts a few
-milliseconds late rather than a period late. Lockstep has no loop delay.
+command is sent ``_REPEATS`` more times, ``_REPEAT_AFTER_S`` apart, so a lost command acts
+a few milliseconds late rather than a period late (the delay prediction assumes it acts). Lockstep has no loop delay.
 
 Garbage collection. :meth:`FlightLoop.start` freezes start-up objects out of the collector,
 and automatic collection is paused inside a cycle, so a collection triggered by message
@@ -109,7 +109,8 @@ M = mavlink2
 _SEND_MARGIN_S = 0.5e-3  # kept back from the solver's time limit for the send itself
 _EVENT_REPEAT_S = 2.0  # the same event (by key) is not repeated more often than this
 _PLAN_INTERVAL_S = 0.05  # loop-clock time between plan messages: every cycle at 10 Hz
-_REPEAT_AFTER_S = 0.005  # real time: each command is sent a second time this much later
+_REPEAT_AFTER_S = 0.005  # real time: each command is sent again this much later, ...
+_REPEATS = 2  # ... this many times: at 20 % loss a command is then lost 0.8 % of the time, not 4 %
 _CHORE_GUARD_S = 3e-3  # no housekeeping this close before a release, so it cannot delay the cycle
 _COMPENSATED_PERIODS = 4  # the longest loop delay predicted over, in periods (longer is warned of and counted)
 _POLL_LIMIT = 16  # datagrams read per link per wake-up, so a flood cannot delay a release
@@ -159,20 +160,24 @@ class FlightOptions:
 
 
 class _CommandRepeat:
-    """The last command, its repeat time (real time) and the unit it answered (lockstep re-sends)."""
+    """The last command, its next repeat time (real time) and the unit it answered (lockstep re-sends)."""
 
     def __init__(self) -> None:
         self.unit_usec = -1
         self.msg: mavlink2.MAVLink_message | None = None
         self.repeat_s = math.inf
+        self._left = 0
 
     def sent(self, unit_usec: int, msg: mavlink2.MAVLink_message, repeat_s: float) -> None:
+        """File the command just sent; its copies follow from ``repeat_s`` (inf: none, lockstep)."""
         self.unit_usec, self.msg, self.repeat_s = unit_usec, msg, repeat_s
+        self._left = _REPEATS if math.isfinite(repeat_s) else 0
 
     def due(self, now_s: float) -> mavlink2.MAVLink_message | None:
         if now_s < self.repeat_s:
             return None
-        self.repeat_s = math.inf
+        self._left -= 1
+        self.repeat_s = now_s + _REPEAT_AFTER_S if self._left > 0 else math.inf
         return self.msg
 
 
@@ -662,7 +667,7 @@ class FlightLoop:
                                                         M.MAV_STATE_ACTIVE))
         repeat = self._command.due(now_s)
         if repeat is not None:
-            self.sim.send(repeat)  # once more: a lost command then acts 5 ms late, not a period
+            self.sim.send(repeat)  # again: a lost command then acts 5 or 10 ms late, not a period
         ground = self.ground
         if ground is not None:
             stream_s = now_s if self._streams is None else self._streams.on_wall(now_s)
