@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from oracles import mpc_oracle, terminal_reach_oracle
 
 from autopilot.core.model import constraint_set, discretise, linearise
-from autopilot.core.mpc import TERMINAL_ABS_FLOOR, TERMINAL_REL_TOLERANCE, MpcSolver
+from autopilot.core.mpc import TERMINAL_ABS_FLOOR, TERMINAL_REL_TOLERANCE, MpcSolver, _secular_root
 from autopilot.core.targets import TargetSelector
 from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
@@ -91,6 +93,57 @@ def test_active_terminal_set_at_short_horizon() -> None:
         assert e_n @ terminal.p @ e_n <= gamma * (1 + 1e-6) + 1e-9
         active += sol.terminal_active and sol.source == "socp"
     assert active >= 1
+
+
+def test_terminal_multiplier_search_gives_the_conic_optimum() -> None:
+    """Where the QP optimum leaves the ellipsoid, the multiplier search's plan is the optimum
+    of the terminal-constrained problem (an independent cvxpy solve with the ellipsoid as a
+    quadratic constraint), on the ellipsoid, and found without Clarabel, the last resort."""
+    cfg, model, terminal, mpc, selector = _setup(horizon=25)
+    clarabel_calls = []
+    solve_socp = mpc._solve_socp
+    mpc._solve_socp = lambda *args: clarabel_calls.append(args) or solve_socp(*args)
+    rng = np.random.default_rng(31)
+    compared = 0
+    for x0 in _random_states(rng, 400):
+        target = selector.solve(tuple(rng.uniform(-8, 8, 2)), np.zeros(8)).target
+        gamma = rng.uniform(0.02, 1.0) * terminal.gamma(target.x_ref, target.u_ref)
+        sol = mpc.solve(x0, target, gamma)
+        if sol.source != "socp":
+            continue
+        oracle = mpc_oracle(model.ad, model.bd, model.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
+                            np.diag(cfg.q_diag), np.diag(cfg.r_diag), terminal.p, gamma, cfg.horizon)
+        assert oracle is not None
+        assert sol.cost == pytest.approx(oracle[1], rel=1e-6)
+        np.testing.assert_allclose(sol.u_plan_n[0], oracle[0], atol=1e-4)
+        e_n = sol.x_plan[-1] - target.x_ref
+        assert e_n @ terminal.p @ e_n == pytest.approx(gamma, rel=1e-6)
+        assert sol.terminal_active
+        compared += 1
+        if compared >= 20:
+            break
+    assert compared >= 20 and not clarabel_calls
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(0.0, 1e6), min_size=8, max_size=8),
+       st.lists(st.floats(1e-6, 1e3), min_size=8, max_size=8), st.floats(1e-8, 1.0))
+def test_secular_root_is_the_root_from_the_feasible_side(g: list[float], a2: list[float],
+                                                          share: float) -> None:
+    g_arr, a2_arr = np.array(g), np.array(a2)
+    gamma = share * float(a2_arr.sum())
+
+    def phi(mu: float) -> float:
+        return float(np.sum(a2_arr / (1.0 + mu * g_arr) ** 2))
+
+    mu = _secular_root(g_arr, a2_arr, gamma)
+    flat = float(a2_arr[g_arr <= 1e-12 * g_arr.max()].sum())
+    if mu is None:
+        assert flat >= gamma * (1 - 1e-12)
+        return
+    assert mu >= 0.0 and phi(mu) <= gamma * (1 + 1e-12)
+    if mu > 0.0:
+        assert phi(mu * (1 - 1e-9)) >= gamma * (1 - 1e-9)  # no smaller multiplier reaches it
 
 
 def test_zero_time_limit_leaves_only_the_closed_form() -> None:

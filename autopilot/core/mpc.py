@@ -34,9 +34,17 @@ previous plan, else the saturated LQR law): finite, within the limits, in micros
    limits as simple bounds and the 9 state rows of each stage as ``S V`` within bounds that
    move with ``e0`` and ``x_ref``; one call of DAQP (dual active set, exact to machine
    precision). If it meets the ellipsoid it is the optimum.
-3. ``socp``: otherwise the ellipsoid binds: the sparse problem with the second-order cone
-   ``|L'e_N| <= sqrt(gamma)`` (``P = L L'``), solved by Clarabel (built once, a cycle
-   updates ``b``).
+3. ``socp``: otherwise the ellipsoid binds. Its optimum is that of the hard QP with
+   ``mu 0.5 e_N'P e_N`` added, for the multiplier ``mu >= 0`` at which ``e_N'P e_N =
+   gamma``; the multiplier search (:meth:`MpcSolver._terminal_search`) finds it. On a
+   fixed working set the weighted QP is an equality-constrained one, ``L'e_N = (I + mu
+   G)^{-1} r_W`` (``P = L L'``, ``G`` 8 x 8), and ``mu`` is the root of a scalar secular
+   equation; a working set whose solution there meets every constraint with multipliers of
+   the right sign satisfies the problem's optimality conditions, so that solution is the
+   optimum, exactly. DAQP supplies the working sets: the reach QP first, then the weighted
+   QP at the candidate multiplier (within a bracket the weighted solves keep). Clarabel, on
+   the sparse problem with the cone ``|L'e_N| <= sqrt(gamma)`` (built once, a cycle
+   updates ``b``), decides only when six working sets give no verified answer.
 4. ``qp_relaxed``: the same problem where path 2 or 3 cannot give its optimum:
 
    * state rows infeasible (the interval proof, else DAQP's) or a row multiplier above
@@ -44,13 +52,13 @@ previous plan, else the saturated LQR law): finite, within the limits, in micros
      quadratic ``RELAXED_ROW_QUADRATIC``); no ellipsoid (it is out of reach within the
      rows); ``relaxed = Relaxed.STATE_LIMITS``.
    * rows feasible but the ellipsoid out of reach within them: the hard QP solution,
-     every limit met; ``relaxed = Relaxed.TERMINAL_SET``. Unreachability is proven before the
-     cone is tried by a Lagrangian lower bound on ``min e_N'P e_N`` over the limits
-     (:meth:`MpcSolver.reach_bound`; valid for any multipliers, which a DAQP solve of the
-     MPC cost plus ``_REACH_WEIGHT 0.5 e_N'P e_N``, warm-started from the hard QP's working
-     set, supplies): when it exceeds ``gamma (1 + TERMINAL_REL_TOLERANCE) +
-     TERMINAL_ABS_FLOOR`` Clarabel is skipped; otherwise Clarabel decides (its proof of
-     primal infeasibility also gives ``relaxed = Relaxed.TERMINAL_SET``).
+     every limit met; ``relaxed = Relaxed.TERMINAL_SET``. Unreachability is proven by a
+     Lagrangian lower bound on ``min e_N'P e_N`` over the limits
+     (:meth:`MpcSolver.reach_bound`; valid for any multipliers, which every weighted QP of
+     the multiplier search supplies, the first being the reach QP, weight ``_REACH_WEIGHT``,
+     warm-started from the hard QP's working set): when it exceeds ``gamma (1 +
+     TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR``; else, should the search end
+     undecided, by Clarabel's proof of primal infeasibility.
 
 Every applied solution of paths 2-4 is verified: solver status optimal, finite, inputs
 clipped to the limits, states re-rolled exactly from the clipped inputs, every state row
@@ -60,8 +68,8 @@ solution names as relaxed. A solution that fails is reported as unusable, never 
 Every status is a member of :class:`~autopilot.core.outcome.MpcStatus`, the solver's code
 (DAQP's exit flag, Clarabel's status) or the row out of reach included.
 
-One budget: ``time_limit_s`` is shared by every iterative stage (hard QP, reach QP, SOCP,
-soft QP). Each gets only the time left, passed as DAQP's ``time_limit`` (checked every 32
+One budget: ``time_limit_s`` is shared by every iterative stage (hard QP, the weighted QPs of
+the multiplier search, SOCP, soft QP). Each gets only the time left, passed as DAQP's ``time_limit`` (checked every 32
 iterations) or Clarabel's; the time is checked again before each stage starts, and a stage
 that finds it spent is not started (status ``time_limit_reached``); ``SOLVER_OVERRUN_S`` of
 each limit is kept back for the solvers' coarse clocks. No stage ends on an
@@ -128,6 +136,7 @@ collector changes nothing), which is nearer what a loop that shares its core see
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -137,6 +146,7 @@ from typing import NamedTuple
 import clarabel
 import daqp
 import numpy as np
+import scipy.linalg
 import scipy.sparse as sp
 
 from autopilot.core.model import N_INPUTS, N_STATES, ConstraintSet, DiscreteModel
@@ -170,7 +180,12 @@ _ACTIVE_REL = 1e-4  # a terminal point this close to the boundary counts as acti
 _REACH_WEIGHT = 1e4  # weight of 0.5 e_N'P e_N added to the MPC cost in the reach QP
 _ROUNDING_REL = 1e-12  # relative allowance for rounding in the evaluated reach bound
 _QP_ITER_LIMIT = 100_000  # DAQP working-set changes per solve: a guard, the budget ends solves
+_TERMINAL_ROUNDS = 6  # working sets the multiplier search tries before Clarabel decides
+_MAX_WEIGHT = 1e6  # largest weight of the multiplier search (DAQP's accuracy, and the bound is tight)
+_KKT_TOLERANCE = 1e-8  # accepted violation of a constraint (its unit) or wrong-signed multiplier share
+_SECULAR_REL = 1e-12  # relative width at which the bracket of the terminal multiplier is final
 
+(_posv,) = scipy.linalg.get_lapack_funcs(("posv",), (np.zeros(1),))
 _CLARABEL_OK = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
 _CLARABEL_INFEASIBLE = (clarabel.SolverStatus.PrimalInfeasible,
                         clarabel.SolverStatus.AlmostPrimalInfeasible)
@@ -200,8 +215,10 @@ _QP_RELAXED_FAILURES = {
 class _SocpEnd(Enum):
     """How the SOCP stage ended when it gives no solution of its own."""
 
-    PRIMAL_INFEASIBLE = "the terminal set is out of reach within the limits (Clarabel's proof)"
+    PRIMAL_INFEASIBLE = "the terminal set is out of reach within the limits (proven)"
     ROW_PRICE = "a state-row multiplier above the L1 price: the soft QP is solved instead"
+    UNDECIDED = "the multiplier search found no verified working set: Clarabel decides"
+    TIME_LIMIT = "the budget was spent"
 
 
 class _Checked(NamedTuple):
@@ -248,6 +265,10 @@ class MpcMatrices:
     r_weights: np.ndarray  # (2N,)
     hessian: np.ndarray  # (2N, 2N) of the condensed QP
     rows: np.ndarray  # (9N, 2N) state rows S of the condensed QP
+    constraints: np.ndarray  # (2N + 9N, 2N): C = [I; S], DAQP's order (bounds, then rows)
+    constraints_hinv: np.ndarray  # C H^-1, for the working-set KKT systems of path 3
+    constraints_gram: np.ndarray  # C H^-1 C'
+    hinv_reach: np.ndarray  # H^-1 M', (2N, 8), with L'e_N = reach_r0 e0 + M v
     qp_e0: np.ndarray  # [F; free rows] e0: linear cost and row offsets
     reach_r0: np.ndarray  # L'e_N = reach_r0 e0 + reach_m v
     reach_m: np.ndarray
@@ -311,6 +332,11 @@ def mpc_matrices(model: DiscreteModel, limits: ConstraintSet, terminal: Terminal
     reach_r0 = terminal.p_sqrt_t @ a_powers[horizon]
     reach_m = terminal.p_sqrt_t @ t_e[-n:]
     reach_hessian = hessian + _REACH_WEIGHT * reach_m.T @ reach_m
+    # Path 3's working-set systems: C = [I; S], the QP's constraints in DAQP's order.
+    constraints = np.vstack([np.eye(n_v), rows])
+    hinv = scipy.linalg.cho_solve(scipy.linalg.cho_factor(hessian), np.eye(n_v))
+    constraints_hinv = constraints @ hinv
+    hinv_reach = hinv @ reach_m.T
 
     # Path 3: z = [e_0 .. e_N, v_0 .. v_{N-1}]; rows: dynamics with e_0 = e0, then the
     # box rows H e_k (k = 1..N) and v_k, each within [lo, hi].
@@ -331,7 +357,9 @@ def mpc_matrices(model: DiscreteModel, limits: ConstraintSet, terminal: Terminal
                         sp.csc_matrix((n + 1, n_v))])
     return MpcMatrices(
         horizon=horizon, lqr=lqr, verify=verify, q_weights=np.tile(q_diag, horizon), r_weights=r_weights,
-        hessian=hessian, rows=rows, qp_e0=qp_e0, reach_r0=reach_r0, reach_m=reach_m,
+        hessian=hessian, rows=rows, constraints=constraints, constraints_hinv=constraints_hinv,
+        constraints_gram=constraints_hinv @ constraints.T, hinv_reach=hinv_reach, qp_e0=qp_e0,
+        reach_r0=reach_r0, reach_m=reach_m,
         reach_f=qp_e0[:n_v] + _REACH_WEIGHT * reach_m.T @ reach_r0, reach_hessian=reach_hessian,
         rows_t=np.ascontiguousarray(rows.T), rows_u=rows @ np.kron(np.ones((horizon, 1)), np.eye(m)),
         rows_radius=np.abs(rows) @ np.full(n_v, limits.u_limit_n),
@@ -409,6 +437,23 @@ class MpcSolver:
         self._qp_reach.settings = {"iter_limit": _QP_ITER_LIMIT, "time_limit": 0.0}
         self._qp_time_limit[self._qp_reach] = 0.0
         self._reach_f_e0 = np.zeros(n_v)
+        # Path 3's multiplier search: the hard QP with mu 0.5 |L'e_N|^2 added, for any mu.
+        self._hessian = matrices.hessian
+        self._reach_gram = matrices.reach_m.T @ matrices.reach_m
+        self._constraints, self._constraints_hinv = matrices.constraints, matrices.constraints_hinv
+        self._hinv = matrices.constraints_hinv[:n_v]  # the first rows of C are I
+        self._constraints_gram, self._hinv_reach = matrices.constraints_gram, matrices.hinv_reach
+        self._constraints_reach = matrices.constraints_hinv @ matrices.reach_m.T  # C H^-1 M'
+        self._free = np.zeros((n_v, n + 1))  # H^-1 [-f, -M']
+        self._free[:, 1:] = -matrices.hinv_reach
+        self._weighted_sense = self._sense_hard.copy()
+        self._qp_weighted = daqp.Model()
+        self._qp_weighted.setup(matrices.hessian.copy(), self._qp_f, matrices.rows.copy(),
+                                np.ones(self._qp_upper.size), -np.ones(self._qp_upper.size),
+                                self._weighted_sense)
+        self._qp_weighted.settings = {"iter_limit": _QP_ITER_LIMIT, "time_limit": 0.0}
+        self._qp_time_limit[self._qp_weighted] = 0.0
+        self._weighted_f = np.zeros(n_v)
 
         self._socp_a, self._socp_p = matrices.socp_a, matrices.socp_p
         self._socp_cones = [clarabel.ZeroConeT(n_e), clarabel.NonnegativeConeT(2 * matrices.n_box),
@@ -479,11 +524,15 @@ class MpcSolver:
                 if checked.terminal_ok:
                     return self._accept(Source.QP, MpcStatus.SOLVED, None, checked, target, gamma,
                                         iterations)
-                bound, used = self._reach_bound(e0, lam, start_s, time_limit_s)
-                iterations += used
-                if bound > terminal_bound:
+                search, iterations = self._terminal_search(e0, gamma, terminal_bound, target, lam,
+                                                           start_s, time_limit_s, iterations)
+                if isinstance(search, MpcSolution):
+                    return search
+                if search is _SocpEnd.PRIMAL_INFEASIBLE:
                     return self._accept(Source.QP_RELAXED, MpcStatus.TERMINAL_SET_RELAXED,
                                         Relaxed.TERMINAL_SET, checked, target, gamma, iterations)
+                if search is _SocpEnd.TIME_LIMIT:
+                    return self._unusable(MpcStatus.TIME_LIMIT_REACHED, e_all, v_all, target, iterations)
                 socp, iterations = self._terminal_socp(e0, gamma, terminal_bound, target, start_s,
                                                        time_limit_s, iterations, e_all, v_all)
                 if socp is _SocpEnd.PRIMAL_INFEASIBLE:
@@ -598,19 +647,20 @@ class MpcSolver:
         ``(y, mu)``, so it is rigorous whatever the solver returns; the reach QP, warm-started
         from the working set of ``warm_lam``, makes it tight.
         """
-        sense = self._reach_sense
-        sense[:] = 0
-        sense[warm_lam > 0.0] = _DAQP_ACTIVE_UPPER
-        sense[warm_lam < 0.0] = _DAQP_ACTIVE_LOWER
-        n_v = self._n_v
+        sense = _warm_sense(self._reach_sense, warm_lam)
         np.matmul(self._reach_f, e0, out=self._reach_f_e0)
         flag, v, used, lam = self._solve_qp(self._qp_reach, sense, self._reach_f_e0, start_s,
                                             time_limit_s)
         if flag != _DAQP_OPTIMAL:
             return 0.0, used
-        r0 = self._reach_r0 @ e0
+        return self._bound(self._reach_r0 @ e0, v, lam, _REACH_WEIGHT), used
+
+    def _bound(self, r0: np.ndarray, v: np.ndarray, lam: np.ndarray, weight: float) -> float:
+        """The lower bound of :meth:`_reach_bound` from the solution ``v`` and multipliers
+        ``lam`` of the hard QP with ``weight 0.5 |L'e_N|^2`` added, ``r0 = L'A^N e0``."""
+        n_v = self._n_v
         y = 2.0 * (r0 + self._reach_m @ v)
-        mu = (2.0 / _REACH_WEIGHT) * lam[n_v:]
+        mu = (2.0 / weight) * lam[n_v:]
         mu_hi, mu_lo = np.maximum(mu, 0.0), np.maximum(-mu, 0.0)
         hi_h, lo_h = self._qp_upper[n_v:], self._qp_lower[n_v:]
         hi_v, lo_v = self._qp_upper[:n_v], self._qp_lower[:n_v]
@@ -621,7 +671,115 @@ class MpcSolver:
                  + float(np.abs(box).sum()))
         a = sum(terms) - _ROUNDING_REL * scale
         yy = float(y @ y)
-        return (a * a / yy if a > 0.0 and yy > 0.0 else 0.0), used
+        return a * a / yy if a > 0.0 and yy > 0.0 else 0.0
+
+    def _terminal_search(self, e0: np.ndarray, gamma: float, terminal_bound: float, target: Target,
+                         lam: np.ndarray, start_s: float, time_limit_s: float | None,
+                         iterations: int) -> tuple[MpcSolution | _SocpEnd, int]:
+        """Path 3 by its multiplier, from the hard QP's multipliers ``lam``; with the iterations so far.
+
+        The optimum of the terminal-constrained problem is the optimum of the hard QP with
+        ``mu 0.5 |L'e_N|^2`` added, for the multiplier ``mu >= 0`` at which it meets
+        ``|L'e_N|^2 = gamma``. On a fixed working set that QP is an equality-constrained one,
+        its solution affine in ``w = mu L'e_N`` and ``L'e_N = (I + mu G)^{-1} r_W`` (``G``
+        positive semidefinite, 8 x 8), so ``mu`` is the root of a scalar secular equation
+        (:func:`_secular_root`). A working set whose solution at its root meets every
+        constraint with multipliers of the right sign satisfies the optimality conditions of
+        the problem: that is the optimum, exactly. Otherwise DAQP re-solves the weighted QP
+        (first at ``_REACH_WEIGHT``, whose multipliers also give :meth:`_bound`; then at the
+        candidate ``mu``) and its working set is tried next; any of those solves whose bound
+        exceeds ``gamma`` proves the terminal set out of reach. After ``_TERMINAL_ROUNDS``
+        working sets, Clarabel decides.
+        """
+        r0 = self._reach_r0 @ e0
+        mu_low, mu_high = 0.0, math.inf  # bracket of the multiplier: the hard QP leaves the set
+        for round_ in range(_TERMINAL_ROUNDS):
+            candidate = self._working_set_candidate(lam, r0, gamma)
+            if candidate is not None and candidate[2]:
+                checked = self._check(candidate[1], e0, terminal_bound)
+                if checked is not None and checked.state_ok and checked.terminal_ok:
+                    return self._accept(Source.SOCP, MpcStatus.SOLVED, None, checked, target, gamma,
+                                        iterations), iterations
+            if round_ == 0:
+                weight = _REACH_WEIGHT
+            elif candidate is not None and mu_low < candidate[0] < mu_high:
+                weight = candidate[0]
+            elif math.isinf(mu_high):
+                weight = 100.0 * mu_low
+            else:
+                weight = math.sqrt(mu_low * mu_high) if mu_low > 0.0 else 0.01 * mu_high
+            weight = min(weight, _MAX_WEIGHT)
+            if weight <= mu_low:
+                break  # the largest weight leaves the set and proves nothing
+            if weight == _REACH_WEIGHT:
+                flag, v, used, lam_next = self._solve_qp(
+                    self._qp_reach, _warm_sense(self._reach_sense, lam),
+                    np.matmul(self._reach_f, e0, out=self._reach_f_e0), start_s, time_limit_s)
+            else:
+                flag, v, used, lam_next = self._solve_weighted(weight, r0, lam, start_s, time_limit_s)
+            iterations += used
+            if flag == _DAQP_TIME_LIMIT:
+                return _SocpEnd.TIME_LIMIT, iterations
+            if flag != _DAQP_OPTIMAL:
+                break
+            if self._bound(r0, v, lam_next, weight) > terminal_bound:
+                return _SocpEnd.PRIMAL_INFEASIBLE, iterations
+            if self._terminal_value_of(r0, v) > gamma:
+                mu_low = weight
+            else:
+                mu_high = weight
+            lam = lam_next
+        return _SocpEnd.UNDECIDED, iterations
+
+    def _solve_weighted(self, weight: float, r0: np.ndarray, lam: np.ndarray, start_s: float,
+                        time_limit_s: float | None) -> tuple[int, np.ndarray, int, np.ndarray]:
+        """The hard QP with ``weight 0.5 |L'e_N|^2`` added, warm-started from ``lam``'s working set."""
+        qp = self._qp_weighted
+        qp.update(H=self._hessian + weight * self._reach_gram)
+        np.matmul(self._reach_m.T, r0, out=self._weighted_f)
+        self._weighted_f *= weight
+        self._weighted_f += self._qp_f
+        return self._solve_qp(qp, _warm_sense(self._weighted_sense, lam), self._weighted_f, start_s,
+                              time_limit_s)
+
+    def _working_set_candidate(self, lam: np.ndarray, r0: np.ndarray,
+                               gamma: float) -> tuple[float, np.ndarray, bool] | None:
+        """The terminal multiplier and plan ``v`` on the working set of ``lam`` (nonzero
+        entries, at the bound of their sign), and whether they satisfy the optimality
+        conditions; ``None`` when no multiplier reaches the ellipsoid on it (or its rows are
+        dependent)."""
+        active = np.flatnonzero(lam)
+        side = lam[active] > 0.0
+        free = self._free  # the solution with no constraint active: H^-1 [-f, -M']
+        free[:, 0] = self._hinv @ -self._qp_f
+        if active.size:
+            # H V + C_W' Lambda = [-f, -M'], C_W V = [b_W, 0]: Lambda from the Schur complement.
+            rhs = np.empty((active.size, free.shape[1]))
+            np.matmul(self._constraints_hinv[active], -self._qp_f, out=rhs[:, 0])
+            rhs[:, 1:] = -self._constraints_reach[active]
+            rhs[:, 0] -= np.where(side, self._qp_upper[active], self._qp_lower[active])
+            _, multipliers, info = _posv(self._constraints_gram[np.ix_(active, active)], rhs, lower=1)
+            if info != 0:
+                return None  # dependent rows
+            plan = free - self._constraints_hinv[active].T @ multipliers
+        else:
+            multipliers, plan = np.zeros((0, free.shape[1])), free
+        r_w = r0 + self._reach_m @ plan[:, 0]
+        g_mat = -self._reach_m @ plan[:, 1:]
+        g, basis = np.linalg.eigh(0.5 * (g_mat + g_mat.T))
+        coords = basis.T @ r_w
+        mu = _secular_root(np.maximum(g, 0.0), coords * coords, gamma)
+        if mu is None:
+            return None
+        w = mu * (basis @ (coords / (1.0 + mu * np.maximum(g, 0.0))))
+        v = plan[:, 0] + plan[:, 1:] @ w
+        lam_w = multipliers[:, 0] + multipliers[:, 1:] @ w
+        signed = np.where(side, lam_w, -lam_w)
+        dual_ok = bool(np.all(signed >= -_KKT_TOLERANCE * (1.0 + np.abs(lam_w).max(initial=0.0))))
+        values = self._constraints @ v
+        primal_ok = bool(np.all(values <= self._qp_upper + _KKT_TOLERANCE)
+                         and np.all(values >= self._qp_lower - _KKT_TOLERANCE))
+        return mu, v, dual_ok and primal_ok
 
     def _terminal_socp(self, e0: np.ndarray, gamma: float, terminal_bound: float, target: Target,
                        start_s: float, time_limit_s: float | None, iterations: int,
@@ -652,6 +810,11 @@ class MpcSolver:
             return self._unusable(status, e_all, v_all, target, iterations), iterations
         return self._accept(Source.SOCP, MpcStatus.SOLVED, None, checked, target, gamma,
                             iterations), iterations
+
+    def _terminal_value_of(self, r0: np.ndarray, v: np.ndarray) -> float:
+        """``e_N'P e_N`` of the input deviations ``v`` (unclipped), ``r0 = L'A^N e0``."""
+        r = r0 + self._reach_m @ v
+        return float(r @ r)
 
     def _terminal_value(self, e_n: np.ndarray) -> float:
         r = self._terminal.p_sqrt_t @ e_n
@@ -728,6 +891,54 @@ def soft_penalty(violation: np.ndarray) -> float:
     """Price of the state-row violations ``violation`` (>= 0, row units) in the MPC cost."""
     return float(RELAXED_ROW_WEIGHT * violation.sum()
                  + 0.5 * RELAXED_ROW_QUADRATIC * (violation * violation).sum())
+
+
+def _warm_sense(sense: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """``sense`` (hard rows) set to the working set of the multipliers ``lam``, in place."""
+    sense[:] = 0
+    sense[lam > 0.0] = _DAQP_ACTIVE_UPPER
+    sense[lam < 0.0] = _DAQP_ACTIVE_LOWER
+    return sense
+
+
+def _secular_root(g: np.ndarray, a2: np.ndarray, gamma: float) -> float | None:
+    """The ``mu >= 0`` with ``phi(mu) = sum_i a2_i / (1 + mu g_i)^2 = gamma`` (``g >= 0``),
+    from the side where ``phi <= gamma``; ``0.0`` when ``phi(0) <= gamma``, ``None`` when
+    ``phi`` stays above ``gamma`` (the ``a2`` of the ``g = 0`` directions alone reach it).
+
+    ``phi`` decreases; Newton's method on ``phi^(-1/2)`` (nearly affine in ``mu``: exactly
+    so with one direction) within a bracket that bisection keeps shrinking when a step
+    leaves it. Eight terms: plain floats are faster than arrays here."""
+    pairs = [(float(gi), float(ai)) for gi, ai in zip(g, a2, strict=True)]
+    if sum(a for _, a in pairs) <= gamma:
+        return 0.0
+    g_max = max(gi for gi, _ in pairs)
+    if sum(a for gi, a in pairs if gi <= 1e-12 * g_max) >= gamma * (1.0 - _SECULAR_REL):
+        return None  # (to rounding: the root would be at infinity)
+    target = gamma ** -0.5
+    low, high, mu = 0.0, math.inf, 0.0
+    for _ in range(200):
+        value = slope = 0.0
+        for gi, a in pairs:
+            scale = 1.0 / (1.0 + mu * gi)
+            term = a * scale * scale
+            value += term
+            slope -= 2.0 * term * gi * scale
+        if value <= gamma:
+            high = mu
+            if value >= gamma * (1.0 - _SECULAR_REL):
+                break
+        else:
+            low = mu
+        if high < math.inf and high - low <= _SECULAR_REL * high:
+            break
+        # Newton on h = phi^(-1/2) - gamma^(-1/2), h' = -0.5 phi^(-3/2) phi'; nudged past a
+        # stall just left of the root, bisected (or widened) when it leaves the bracket
+        step = (target - value ** -0.5) / (-0.5 * value ** -1.5 * slope) if slope < 0.0 else math.inf
+        mu = max(mu + step, low * (1.0 + _SECULAR_REL))
+        if not low < mu < high:
+            mu = 0.5 * (low + high) if high < math.inf else max(10.0 * low, 1.0 / gamma)
+    return high if high < math.inf else None
 
 
 def _qp_status(flag: int, failures: dict[int, MpcStatus], unknown: MpcStatus) -> MpcStatus:
