@@ -3,7 +3,8 @@
     python benchmarks/soak.py [--minutes M] [--seed S] [--json PATH]
 
 Starts vehicle-sim and autopilot on fresh loopback ports, and a busy-loop subprocess pinned
-to the last core. It streams OFFBOARD setpoints at 10 Hz; every 10 s the target moves to a
+to the last core. It streams OFFBOARD setpoints at 10 Hz; once the autopilot has acknowledged
+OFFBOARD and reports a position (start-up, at most 30 s), every 10 s the target moves to a
 point drawn uniformly (seeded ``numpy`` Generator) from the admissible box |x|, |y| <= 5 m.
 A target is reached when LOCAL_POSITION_NED is within 0.1 m of it at the end of its 10 s.
 Prints and (with --json) writes: targets reached, deadline misses, compute p99 (ms), and the
@@ -35,6 +36,7 @@ from autopilot.wire.mavlink import mavlink2 as M
 ROOT = Path(__file__).resolve().parent.parent
 
 TARGET_PERIOD_S = 10.0
+STARTUP_LIMIT_S = 30.0  # bound on the programs' start-up, before the first window
 BOX_M = 5.0
 TOLERANCE_M = 0.1
 POSITION_ONLY = 0b0000_1101_1111_1000
@@ -110,6 +112,11 @@ def soak(minutes: float, seed: int, workdir: Path) -> dict:
     rss_start_mb = rss_end_mb = math.nan
     try:
         proc = psutil.Process(ap.pid)
+        ready_by_s = time.monotonic() + STARTUP_LIMIT_S  # the windows start once OFFBOARD flies
+        while not (station.offboard_acked and station.position_m is not None):
+            if time.monotonic() >= ready_by_s:
+                raise RuntimeError(f"soak: no OFFBOARD flight within {STARTUP_LIMIT_S:g} s of start")
+            station.pump((0.0, 0.0), time.monotonic() + 0.1)
         for k in range(windows):
             target = (float(rng.uniform(-BOX_M, BOX_M)), float(rng.uniform(-BOX_M, BOX_M)))
             targets.append(target)
