@@ -181,9 +181,11 @@ _REACH_WEIGHT = 1e4  # weight of 0.5 e_N'P e_N added to the MPC cost in the reac
 _ROUNDING_REL = 1e-12  # relative allowance for rounding in the evaluated reach bound
 _QP_ITER_LIMIT = 100_000  # DAQP working-set changes per solve: a guard, the budget ends solves
 _TERMINAL_ROUNDS = 6  # working sets the multiplier search tries before Clarabel decides
-_MAX_WEIGHT = 1e6  # largest weight of the multiplier search (DAQP's accuracy, and the bound is tight)
+_MAX_WEIGHT = 1e7  # largest weight of the multiplier search (DAQP fails at 1e8 here; the bound is tight)
 _KKT_TOLERANCE = 1e-8  # accepted violation of a constraint (its unit) or wrong-signed multiplier share
 _SECULAR_REL = 1e-12  # relative width at which the bracket of the terminal multiplier is final
+_PRIMAL_STEPS = 12  # corrections of one working set by the multiplier search (KKT solves)
+_ON_SET_REL = 1e-9  # a weighted QP's optimum this close inside the ellipsoid's boundary is path 3's
 
 (_posv,) = scipy.linalg.get_lapack_funcs(("posv",), (np.zeros(1),))
 _CLARABEL_OK = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
@@ -724,7 +726,15 @@ class MpcSolver:
                 break
             if self._bound(r0, v, lam_next, weight) > terminal_bound:
                 return _SocpEnd.PRIMAL_INFEASIBLE, iterations
-            if self._terminal_value_of(r0, v) > gamma:
+            terminal = self._terminal_value_of(r0, v)
+            if gamma * (1.0 - _ON_SET_REL) <= terminal <= terminal_bound:
+                # The weighted QP's optimum minimises the MPC cost over every plan that meets
+                # the limits and ends within |L'e_N|^2 <= terminal: on the set, to tolerance.
+                checked = self._check(v, e0, terminal_bound)
+                if checked is not None and checked.state_ok and checked.terminal_ok:
+                    return self._accept(Source.SOCP, MpcStatus.SOLVED, None, checked, target, gamma,
+                                        iterations), iterations
+            if terminal > gamma:
                 mu_low = weight
             else:
                 mu_high = weight
@@ -744,12 +754,45 @@ class MpcSolver:
 
     def _working_set_candidate(self, lam: np.ndarray, r0: np.ndarray,
                                gamma: float) -> tuple[float, np.ndarray, bool] | None:
-        """The terminal multiplier and plan ``v`` on the working set of ``lam`` (nonzero
-        entries, at the bound of their sign), and whether they satisfy the optimality
+        """The terminal multiplier and plan ``v`` from the working set of ``lam`` (its nonzero
+        entries, each at the bound of its sign), and whether they satisfy the optimality
         conditions; ``None`` when no multiplier reaches the ellipsoid on it (or its rows are
-        dependent)."""
+        dependent).
+
+        A working set that fails is corrected, up to ``_PRIMAL_STEPS`` times, as a primal
+        active-set method would: the most violated constraint joins it, else the constraint
+        with the most wrong-signed multiplier leaves; each try is one small KKT solve, a
+        fraction of a DAQP re-solve with a new Hessian."""
         active = np.flatnonzero(lam)
         side = lam[active] > 0.0
+        best: tuple[float, np.ndarray, bool] | None = None
+        for _ in range(_PRIMAL_STEPS):
+            solved = self._on_working_set(active, side, r0, gamma)
+            if solved is None:
+                return best
+            mu, v, lam_w = solved
+            signed = np.where(side, lam_w, -lam_w)
+            wrong = signed < -_KKT_TOLERANCE * (1.0 + np.abs(lam_w).max(initial=0.0))
+            values = self._constraints @ v
+            excess = np.maximum(values - self._qp_upper, self._qp_lower - values)
+            violated = excess > _KKT_TOLERANCE
+            if not (wrong.any() or violated.any()):
+                return mu, v, True
+            best = (mu, v, False)
+            if violated.any():
+                joining = int(np.argmax(excess))
+                active = np.append(active, joining)
+                side = np.append(side, values[joining] > self._qp_upper[joining])
+            else:
+                leaving = int(np.argmin(signed))
+                active, side = np.delete(active, leaving), np.delete(side, leaving)
+        return best
+
+    def _on_working_set(self, active: np.ndarray, side: np.ndarray, r0: np.ndarray,
+                        gamma: float) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """Multiplier, plan and working-set multipliers of the weighted QP with the constraints
+        ``active`` held at their bounds (upper where ``side``), at the multiplier that puts
+        ``e_N`` on the ellipsoid; ``None`` when none does or the rows are dependent."""
         free = self._free  # the solution with no constraint active: H^-1 [-f, -M']
         free[:, 0] = self._hinv @ -self._qp_f
         if active.size:
@@ -767,19 +810,13 @@ class MpcSolver:
         r_w = r0 + self._reach_m @ plan[:, 0]
         g_mat = -self._reach_m @ plan[:, 1:]
         g, basis = np.linalg.eigh(0.5 * (g_mat + g_mat.T))
+        g = np.maximum(g, 0.0)
         coords = basis.T @ r_w
-        mu = _secular_root(np.maximum(g, 0.0), coords * coords, gamma)
+        mu = _secular_root(g, coords * coords, gamma)
         if mu is None:
             return None
-        w = mu * (basis @ (coords / (1.0 + mu * np.maximum(g, 0.0))))
-        v = plan[:, 0] + plan[:, 1:] @ w
-        lam_w = multipliers[:, 0] + multipliers[:, 1:] @ w
-        signed = np.where(side, lam_w, -lam_w)
-        dual_ok = bool(np.all(signed >= -_KKT_TOLERANCE * (1.0 + np.abs(lam_w).max(initial=0.0))))
-        values = self._constraints @ v
-        primal_ok = bool(np.all(values <= self._qp_upper + _KKT_TOLERANCE)
-                         and np.all(values >= self._qp_lower - _KKT_TOLERANCE))
-        return mu, v, dual_ok and primal_ok
+        w = mu * (basis @ (coords / (1.0 + mu * g)))
+        return mu, plan[:, 0] + plan[:, 1:] @ w, multipliers[:, 0] + multipliers[:, 1:] @ w
 
     def _terminal_socp(self, e0: np.ndarray, gamma: float, terminal_bound: float, target: Target,
                        start_s: float, time_limit_s: float | None, iterations: int,
@@ -904,14 +941,15 @@ def _warm_sense(sense: np.ndarray, lam: np.ndarray) -> np.ndarray:
 def _secular_root(g: np.ndarray, a2: np.ndarray, gamma: float) -> float | None:
     """The ``mu >= 0`` with ``phi(mu) = sum_i a2_i / (1 + mu g_i)^2 = gamma`` (``g >= 0``),
     from the side where ``phi <= gamma``; ``0.0`` when ``phi(0) <= gamma``, ``None`` when
-    ``phi`` stays above ``gamma`` (the ``a2`` of the ``g = 0`` directions alone reach it).
+    ``phi`` stays above ``gamma`` (the ``a2`` of the ``g = 0`` directions alone reach it);
+    ``0.0`` also when ``phi(0)`` exceeds ``gamma`` only by rounding.
 
     ``phi`` decreases; Newton's method on ``phi^(-1/2)`` (nearly affine in ``mu``: exactly
     so with one direction) within a bracket that bisection keeps shrinking when a step
     leaves it. Eight terms: plain floats are faster than arrays here."""
     pairs = [(float(gi), float(ai)) for gi, ai in zip(g, a2, strict=True)]
-    if sum(a for _, a in pairs) <= gamma:
-        return 0.0
+    if sum(a for _, a in pairs) <= gamma * (1.0 + _SECULAR_REL):
+        return 0.0  # on the ellipsoid already, to rounding
     g_max = max(gi for gi, _ in pairs)
     if sum(a for gi, a in pairs if gi <= 1e-12 * g_max) >= gamma * (1.0 - _SECULAR_REL):
         return None  # (to rounding: the root would be at infinity)
@@ -935,7 +973,7 @@ def _secular_root(g: np.ndarray, a2: np.ndarray, gamma: float) -> float | None:
         # Newton on h = phi^(-1/2) - gamma^(-1/2), h' = -0.5 phi^(-3/2) phi'; nudged past a
         # stall just left of the root, bisected (or widened) when it leaves the bracket
         step = (target - value ** -0.5) / (-0.5 * value ** -1.5 * slope) if slope < 0.0 else math.inf
-        mu = max(mu + step, low * (1.0 + _SECULAR_REL))
+        mu = max(mu + step, low + _SECULAR_REL * max(low, 1.0 / g_max))
         if not low < mu < high:
             mu = 0.5 * (low + high) if high < math.inf else max(10.0 * low, 1.0 / gamma)
     return high if high < math.inf else None
