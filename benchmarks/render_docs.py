@@ -145,6 +145,21 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                    lambda d: " / ".join(f"{d['formats'][k]['bytes'] / 1e3:.0f} ({d['formats'][k]['write_s'] * 1e3:.0f}"
                                         f" / {d['formats'][k]['read_s'] * 1e3:.0f})"
                                         for k in ("parquet", "feather", "csv", "jsonl"))))),
+    Benchmark("soak", "python benchmarks/soak.py --minutes 10 --json docs/data/soak.json",
+              "vehicle-sim and the autopilot in real time for 10 minutes, a new random target in |x|, |y| <= 5 m "
+              "every 10 s, while a busy loop spins on the last core (the autopilot under SCHED_FIFO, as it asks "
+              "by default)",
+              (Row("deadline misses (overruns, slips), cycles",
+                   lambda d: f"{d['misses']} ({d['overruns']}, {d['slips']}), {d['cycles']}", "0"),
+               Row("targets reached within 0.1 m (worst final error); OFFBOARD drops",
+                   lambda d: f"{d['targets_reached']} of {d['targets']} ({d['final_error_m_max']:.3f} m); "
+                             f"{d['offboard_drops']}"),
+               Row("compute p99 / max; response p99 / max",
+                   lambda d: f"{d['compute_ms']['p99']:.2f} / {d['compute_ms']['max']:.2f} ms; "
+                             f"{d['response_ms']['p99']:.2f} / {d['response_ms']['max']:.2f} ms"),
+               Row("autopilot RSS growth after the first window", lambda d: f"{d['rss_growth_mb']:+.1f} MB"),
+               Row("1-minute load average before / after",
+                   lambda d: " / ".join(f"{v:.1f}" for v in d["loadavg_1min"])))),
     Benchmark("sitl_flight", "python benchmarks/sitl_flight.py --baseline /tmp/speed-base --json "
               "docs/data/sitl_flight.json",
               "the three programs as processes, flying (5, 5), (-5, 8), (0, 0); the baseline is the tree before "

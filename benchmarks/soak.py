@@ -4,11 +4,13 @@
 
 Starts vehicle-sim and autopilot on fresh loopback ports, and a busy-loop subprocess pinned
 to the last core. It streams OFFBOARD setpoints at 10 Hz; once the autopilot has acknowledged
-OFFBOARD and reports a position (start-up, at most 30 s), every 10 s the target moves to a
+OFFBOARD and reports a position (start-up, at most 30 s; OFFBOARD is asked for again, and
+the drop counted, whenever its HEARTBEAT shows another mode), every 10 s the target moves to a
 point drawn uniformly (seeded ``numpy`` Generator) from the admissible box |x|, |y| <= 5 m.
 A target is reached when LOCAL_POSITION_NED is within 0.1 m of it at the end of its 10 s.
-Prints and (with --json) writes: targets reached, deadline misses, compute p99 (ms), and the
-autopilot's RSS growth (MB) between the end of the first window and the end of the run.
+Prints and (with --json) writes: targets reached, deadline misses, compute p99 (ms), the
+autopilot's RSS growth (MB) between the end of the first window and the end of the run, and
+the 1-minute load average before and after (the machine is shared).
 Every process it starts is stopped (SIGINT, then SIGKILL by pid) at the end.
 """
 
@@ -32,6 +34,7 @@ import psutil
 
 from autopilot.links.transport import MavlinkLink, open_endpoint
 from autopilot.wire.mavlink import mavlink2 as M
+from autopilot.wire.modes import FlightMode, mode_from_heartbeat
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -70,7 +73,8 @@ class Station:
         self.link = MavlinkLink(open_endpoint(f"udpout:127.0.0.1:{port}"), 255, 190)
         self.mav = self.link.mav
         self.position_m: tuple[float, float] | None = None
-        self.offboard_acked = False
+        self.mode: FlightMode | None = None  # the autopilot's, from its HEARTBEAT
+        self.offboard_drops = 0  # times the autopilot left OFFBOARD after it had flown it
         self._next_s = 0.0
 
     def pump(self, target_m: tuple[float, float], until_s: float) -> None:
@@ -80,7 +84,7 @@ class Station:
                 self.link.send(self.mav.set_position_target_local_ned_encode(
                     0, 1, 1, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY, target_m[0], 0.0, -target_m[1],
                     0, 0, 0, 0, 0, 0, 0, 0))
-                if not self.offboard_acked:
+                if self.mode is not FlightMode.OFFBOARD:  # as a companion computer would: ask again
                     self.link.send(self.mav.heartbeat_encode(6, 8, 0, 0, 0))
                     self.link.send(self.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
                                                                 M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0))
@@ -90,12 +94,16 @@ class Station:
                     msg = rec.msg
                     if msg.get_type() == "LOCAL_POSITION_NED":
                         self.position_m = (msg.x, -msg.z)
-                    elif msg.get_type() == "COMMAND_ACK" and msg.command == M.MAV_CMD_DO_SET_MODE:
-                        self.offboard_acked = msg.result == M.MAV_RESULT_ACCEPTED
+                    elif msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == 1:
+                        mode = mode_from_heartbeat(msg.custom_mode)
+                        if self.mode is FlightMode.OFFBOARD and mode is not FlightMode.OFFBOARD:
+                            self.offboard_drops += 1
+                        self.mode = mode
 
 
 def soak(minutes: float, seed: int, workdir: Path) -> dict:
     rng = np.random.default_rng(seed)
+    load_before = os.getloadavg()[0]
     sim_port, gcs_port = _free_port(), _free_port()
     zenoh = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
     report_path = workdir / "report.json"
@@ -113,7 +121,7 @@ def soak(minutes: float, seed: int, workdir: Path) -> dict:
     try:
         proc = psutil.Process(ap.pid)
         ready_by_s = time.monotonic() + STARTUP_LIMIT_S  # the windows start once OFFBOARD flies
-        while not (station.offboard_acked and station.position_m is not None):
+        while not (station.mode is FlightMode.OFFBOARD and station.position_m is not None):
             if time.monotonic() >= ready_by_s:
                 raise RuntimeError(f"soak: no OFFBOARD flight within {STARTUP_LIMIT_S:g} s of start")
             station.pump((0.0, 0.0), time.monotonic() + 0.1)
@@ -138,7 +146,8 @@ def soak(minutes: float, seed: int, workdir: Path) -> dict:
             "slips": report["slips"], "deadline_ms": report["deadline_ms"], "cycles": report["cycles"],
             "compute_ms": report["compute"], "response_ms": report["response"],
             "rss_start_mb": rss_start_mb, "rss_end_mb": rss_end_mb, "rss_growth_mb": rss_end_mb - rss_start_mb,
-            "fallbacks": report["fallbacks"], "cpu_hog_core": cores - 1,
+            "fallbacks": report["fallbacks"], "cpu_hog_core": cores - 1, "offboard_drops": station.offboard_drops,
+            "loadavg_1min": [load_before, os.getloadavg()[0]],
             "windows": [{"target_m": t, "final_error_m": e} for t, e in zip(targets, errors_m, strict=False)]}
 
 
@@ -156,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{result['targets']} (worst final error {result['final_error_m_max']:.3f} m), misses {result['misses']} "
           f"at {result['deadline_ms']:g} ms (overruns {result['overruns']}, slips {result['slips']}), "
           f"compute p99 {result['compute_ms']['p99']:.2f} ms (max {result['compute_ms']['max']:.2f}), "
-          f"response p99 {result['response_ms']['p99']:.2f} ms, cycles {result['cycles']}, RSS "
+          f"response p99 {result['response_ms']['p99']:.2f} ms, cycles {result['cycles']}, "
+          f"OFFBOARD drops {result['offboard_drops']}, fallbacks {result['fallbacks']}, RSS "
           f"{result['rss_start_mb']:.1f} -> {result['rss_end_mb']:.1f} MB (growth {result['rss_growth_mb']:+.2f} MB)")
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
