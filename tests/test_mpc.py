@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from oracles import mpc_oracle, terminal_reach_oracle
 
@@ -126,6 +126,7 @@ def test_terminal_multiplier_search_gives_the_conic_optimum() -> None:
 
 
 @settings(max_examples=300, deadline=None)
+@example(g=[0.0] * 7 + [1.0], a2=[1.0] * 5 + [1.2821881013672396, 1.43756319008736, 874.0], share=1.0)
 @given(st.lists(st.floats(0.0, 1e6), min_size=8, max_size=8),
        st.lists(st.floats(1e-6, 1e3), min_size=8, max_size=8), st.floats(1e-8, 1.0))
 def test_secular_root_is_the_root_from_the_feasible_side(g: list[float], a2: list[float],

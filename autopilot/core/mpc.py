@@ -184,7 +184,7 @@ _TERMINAL_ROUNDS = 6  # working sets the multiplier search tries before Clarabel
 _MAX_WEIGHT = 1e7  # largest weight of the multiplier search (DAQP fails at 1e8 here; the bound is tight)
 _KKT_TOLERANCE = 1e-8  # accepted violation of a constraint (its unit) or wrong-signed multiplier share
 _SECULAR_REL = 1e-12  # relative width at which the bracket of the terminal multiplier is final
-_PRIMAL_STEPS = 12  # corrections of one working set by the multiplier search (KKT solves)
+_PRIMAL_STEPS = 6  # KKT solves the multiplier search may spend on one of its later working sets
 _ON_SET_REL = 1e-9  # a weighted QP's optimum this close inside the ellipsoid's boundary is path 3's
 
 (_posv,) = scipy.linalg.get_lapack_funcs(("posv",), (np.zeros(1),))
@@ -696,7 +696,7 @@ class MpcSolver:
         r0 = self._reach_r0 @ e0
         mu_low, mu_high = 0.0, math.inf  # bracket of the multiplier: the hard QP leaves the set
         for round_ in range(_TERMINAL_ROUNDS):
-            candidate = self._working_set_candidate(lam, r0, gamma)
+            candidate = self._working_set_candidate(lam, r0, gamma, 1 if round_ < 2 else _PRIMAL_STEPS)
             if candidate is not None and candidate[2]:
                 checked = self._check(candidate[1], e0, terminal_bound)
                 if checked is not None and checked.state_ok and checked.terminal_ok:
@@ -752,21 +752,23 @@ class MpcSolver:
         return self._solve_qp(qp, _warm_sense(self._weighted_sense, lam), self._weighted_f, start_s,
                               time_limit_s)
 
-    def _working_set_candidate(self, lam: np.ndarray, r0: np.ndarray,
-                               gamma: float) -> tuple[float, np.ndarray, bool] | None:
+    def _working_set_candidate(self, lam: np.ndarray, r0: np.ndarray, gamma: float,
+                               steps: int = 1) -> tuple[float, np.ndarray, bool] | None:
         """The terminal multiplier and plan ``v`` from the working set of ``lam`` (its nonzero
         entries, each at the bound of its sign), and whether they satisfy the optimality
         conditions; ``None`` when no multiplier reaches the ellipsoid on it (or its rows are
         dependent).
 
-        A working set that fails is corrected, up to ``_PRIMAL_STEPS`` times, as a primal
+        A working set that fails is corrected, up to ``steps - 1`` times, as a primal
         active-set method would: the most violated constraint joins it, else the constraint
         with the most wrong-signed multiplier leaves; each try is one small KKT solve, a
-        fraction of a DAQP re-solve with a new Hessian."""
+        fraction of a DAQP re-solve with a new Hessian. The search corrects only the working
+        sets of weighted QPs solved at a candidate multiplier (near the optimum's, they lack
+        a few constraints); those of the hard and the reach QP are too far off for it."""
         active = np.flatnonzero(lam)
         side = lam[active] > 0.0
         best: tuple[float, np.ndarray, bool] | None = None
-        for _ in range(_PRIMAL_STEPS):
+        for _ in range(steps):
             solved = self._on_working_set(active, side, r0, gamma)
             if solved is None:
                 return best
