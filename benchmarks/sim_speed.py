@@ -1,6 +1,6 @@
 """How fast the simulator runs: simulated seconds per wall second.
 
-(a) ``dynamics_rtf``: the truth core alone (``Simulator.advance``) at the default RK4 step,
+(a) ``dynamics_rtf``: the truth core alone (``Simulator.advance``, then the truth read) at the default RK4 step,
     hover command held, 10 Hz chunks. Target >= 500.
 (b) ``lockstep_rtf``: ``python -m vehicle_sim --lockstep`` over real loopback UDP against a
     scripted peer that answers every state unit at once, 10 Hz control. Measured by the
@@ -41,6 +41,7 @@ def dynamics_rtf(sim_seconds: float = 20.0, repeats: int = 3) -> float:
         start = time.perf_counter()
         for _ in range(round(sim_seconds / 0.1)):
             sim.advance(0.1)
+            sim.sample()  # the truth read each chunk, as the runner reads it (integration waits until then)
         best = max(best, sim_seconds / (time.perf_counter() - start))
     return best
 

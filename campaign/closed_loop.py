@@ -17,8 +17,8 @@ Compute takes no virtual time; each cycle's compute is measured by the controlle
 this thread's CPU time (``time.thread_time``: what the cycle costs, without the preemption
 of a shared machine, which the real-time benchmarks measure), the solver gets no time
 limit (:class:`_Recorder`), and a cycle over the deadline is counted as a deadline overrun.
-The truth is recorded at every integration step, and the flight stops early once the
-vehicle is lost.
+The truth is recorded at every integration step (the simulator's ``record``), and the flight
+stops early once the vehicle is lost.
 
 What depends only on the belief and the controller configuration (the controller's
 :class:`~autopilot.core.controller.ControllerDesign`: model, limits, terminal set, MPC
@@ -33,7 +33,6 @@ import gc
 import json
 import math
 import time
-from array import array
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -67,17 +66,6 @@ VERDICTS = ("arrived", "refused", "timed_out", "limit_violated", "left_box", "lo
 def design(belief: VehicleParams, config: ControllerConfig) -> ControllerDesign:
     """The controller's set-up for ``belief`` and ``config``, made once per process and shared by its flights."""
     return controller_design(belief, config)
-
-
-class _TracedSimulator(Simulator):
-    """The simulator core, recording the truth after every integration step."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.trace = array("d", self._state)
-
-    def advance_steps(self, steps: int, trace: array[float] | None = None) -> None:
-        super().advance_steps(steps, self.trace if trace is None else trace)
 
 
 class _Recorder:
@@ -147,9 +135,8 @@ class Flight:
         else:
             ap_end, sim_end = MemoryLink.pair((1, 1), (1, COMPONENT_ID))
             self._endpoints = (ap_end, sim_end)
-        self.sim = _TracedSimulator(spec.truth, spec.start, gust_rng, step_s=spec.step_s,
-                                    thruster_tau_s=spec.thruster_tau_s,
-                                    wind=Wind(spec.wind_n, spec.gust_std_n, spec.gust_tau_s))
+        self.sim = Simulator(spec.truth, spec.start, gust_rng, step_s=spec.step_s, thruster_tau_s=spec.thruster_tau_s,
+                             wind=Wind(spec.wind_n, spec.gust_std_n, spec.gust_tau_s), record=True)
         self.runner = Runner(
             self.sim, sim_end, RunnerConfig(rate_hz=spec.state_rate_hz, control_period_s=spec.controller.dt_s),
             noise=StateNoise(*spec.noise), noise_rng=noise_rng,

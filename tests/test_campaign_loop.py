@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from array import array
 
 import numpy as np
 import pytest
@@ -47,23 +46,25 @@ def test_quantisation_is_what_packing_and_parsing_the_frames_gives() -> None:
         assert not np.array_equal(unit_model.state, state)  # the wire does round
 
 
-def test_a_gust_integrated_in_one_call_equals_one_call_per_step() -> None:
+def test_a_gust_advanced_in_pieces_and_integrated_when_read_equals_one_call_per_step() -> None:
     params = VehicleParams()
     start = (0.5, -1.0, 0.1, -0.05, 0.3, 0.2, 0.01, -0.02)
-    batched = Simulator(params, start, np.random.default_rng(5), wind=Wind((1.0, 0.5), 0.4, 1.0))
+    batched = Simulator(params, start, np.random.default_rng(5), wind=Wind((1.0, 0.5), 0.4, 1.0), record=True)
     batched.set_command((6.0, 5.0))
-    trace = array("d")
-    batched.advance_steps(250, trace)
+    for steps in (1, 0, 7, 100, 42, 100):  # advanced in pieces, integrated when read (twice)
+        batched.advance_steps(steps)
+        if steps == 7:
+            assert len(batched.trace) == 8 * (1 + 8)
     rng = np.random.default_rng(5)
     reference = Simulator(params, start, rng, wind=Wind((1.0, 0.5), 0.4, 1.0))
     forces = reference._gust.forces_n(250)  # noqa: SLF001 - the same gust draws, one step at a time
     state = start
-    steps = []
+    steps = list(start)
     for force in forces:
         state = integrate(state, (6.0, 5.0), params, 1e-3, 1, force)
         steps.extend(state)
     assert tuple(batched.state) == state
-    assert trace.tolist() == steps
+    assert batched.trace.tolist() == steps
 
 
 def _comparable(row: dict) -> dict:

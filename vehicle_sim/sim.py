@@ -5,6 +5,12 @@
 failsafe law on or off, and calls :meth:`Simulator.advance`. Simulated time is kept in
 integer microseconds, so it is exact, monotonic and never reused.
 
+Advancing moves simulated time at once; the steps themselves are integrated when the truth is
+next needed (read, sampled, or its command or failsafe law changed), in one call however many
+pieces they were advanced in. The numbers are those of one call per step (RK4 and the gust
+are per step), so a loop that advances at every wake-up pays for integration only when it
+looks at the vehicle.
+
 Each integration step: the command (the held one, or :func:`~vehicle_sim.failsafe.attitude_hold`
 of the state at the start of the step while the failsafe is on) is saturated at the
 truth's thrust limit; with a thruster time constant ``tau`` the applied thrust follows it
@@ -79,7 +85,9 @@ class Simulator:
         step_s: float = DEFAULT_STEP_S,
         thruster_tau_s: float = 0.0,
         wind: Wind = Wind(),
+        record: bool = False,
     ) -> None:
+        """``record`` keeps the truth at every integration step in :attr:`trace`."""
         if not (math.isfinite(step_s) and 0.0 < step_s <= 0.1):
             raise SimulatorError(f"integration step {step_s!r} s must lie in (0, 0.1]")
         step_usec = step_s * 1e6
@@ -97,6 +105,8 @@ class Simulator:
         self._wind = wind
         self._gust = GustProcess(wind, step_s, rng) if wind.gusty else None
         self._state: State = start  # type: ignore[assignment]
+        self._trace = array("d", start) if record else None
+        self._owed = 0  # steps advanced but not yet integrated
         self.time_usec = 0
         hover = params.hover_thrust_n
         self._command: tuple[float, float] = (hover, hover)
@@ -110,7 +120,16 @@ class Simulator:
     @property
     def state(self) -> np.ndarray:
         """A copy of the truth state."""
+        self._catch_up()
         return np.array(self._state)
+
+    @property
+    def trace(self) -> array[float]:
+        """With ``record``: the start state, then the eight numbers of the truth after every step so far."""
+        if self._trace is None:
+            raise SimulatorError("this simulator does not record a trace (Simulator(..., record=True))")
+        self._catch_up()
+        return self._trace
 
     def set_command(self, thrust_n: tuple[float, float] | np.ndarray) -> None:
         """Hold ``thrust_n`` (N; saturated at the thrust limit) from the next step; leaves failsafe."""
@@ -118,17 +137,20 @@ class Simulator:
         u1, u2 = (float(v) for v in thrust_n)
         if not (math.isfinite(u1) and math.isfinite(u2)):
             raise SimulatorError(f"actuator command ({u1}, {u2}) N is not finite")
+        self._catch_up()
         self._command = (min(max(u1, -limit), limit), min(max(u2, -limit), limit))
         self.failsafe = False
 
     def set_failsafe(self) -> None:
         """Fly the failsafe law from the next step until the next :meth:`set_command`."""
+        self._catch_up()
         self.failsafe = True
 
     def _force(self) -> tuple[float, float]:
         return self._gust.force_n if self._gust is not None else self._wind.constant_n
 
     def sample(self) -> TruthSample:
+        self._catch_up()
         x, y, _, theta = self._state[:4]
         lr = self.params.tether_length_m
         return TruthSample(self.time_usec, self._state, self._thrust, self._force(), self.failsafe,
@@ -138,29 +160,32 @@ class Simulator:
         """Integrate ``duration_s`` (a whole number of steps) with the held command or the failsafe law."""
         self.advance_steps(whole_steps(duration_s, self.step_s, "advance duration"))
 
-    def advance_steps(self, steps: int, trace: array[float] | None = None) -> None:
-        """Integrate ``steps`` integration steps; see the module docstring for what acts in each.
+    def advance_steps(self, steps: int) -> None:
+        """Advance ``steps`` integration steps (integrated when next needed; see the module docstring)."""
+        if steps > 0:
+            self._owed += steps
+            self.time_usec += steps * self.step_usec
 
-        With ``trace`` (an ``array("d")``), the eight numbers of the truth after every step are appended to it.
-        """
-        if steps <= 0:
+    def _catch_up(self) -> None:
+        """Integrate the steps advanced since the truth was last needed; see the module docstring for each step."""
+        steps, self._owed = self._owed, 0
+        if steps == 0:
             return
-        p, h = self.params, self.step_s
+        p, h, trace = self.params, self.step_s, self._trace
         if not self.failsafe and self._lag == 0.0:
             self._thrust = self._command
             forces = self._gust.forces_n(steps) if self._gust is not None else None
             self._state = integrate(self._state, self._command, p, h, steps, self._wind.constant_n, trace, forces)
-        else:
-            forces = self._gust.forces_n(steps) if self._gust is not None else [self._wind.constant_n] * steps
-            lag = self._lag
-            state, thrust = self._state, self._thrust
-            for force in forces:
-                command = attitude_hold(state[2], state[6], p) if self.failsafe else self._command
-                if lag == 0.0:
-                    thrust = command
-                state = integrate(state, thrust, p, h, 1, force, trace)
-                if lag > 0.0:
-                    thrust = (command[0] + (thrust[0] - command[0]) * lag,
-                              command[1] + (thrust[1] - command[1]) * lag)
-            self._state, self._thrust = state, thrust
-        self.time_usec += steps * self.step_usec
+            return
+        forces = self._gust.forces_n(steps) if self._gust is not None else [self._wind.constant_n] * steps
+        lag = self._lag
+        state, thrust = self._state, self._thrust
+        for force in forces:
+            command = attitude_hold(state[2], state[6], p) if self.failsafe else self._command
+            if lag == 0.0:
+                thrust = command
+            state = integrate(state, thrust, p, h, 1, force, trace)
+            if lag > 0.0:
+                thrust = (command[0] + (thrust[0] - command[0]) * lag,
+                          command[1] + (thrust[1] - command[1]) * lag)
+        self._state, self._thrust = state, thrust
