@@ -19,6 +19,7 @@ import functools
 import math
 from collections.abc import Callable, MutableSequence, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -59,7 +60,12 @@ class Wind:
 
 
 class GustProcess:
-    """The gust of a :class:`Wind`, sampled once per integration step of ``step_s``."""
+    """The gust of a :class:`Wind`, sampled once per integration step of ``step_s``.
+
+    The force does not depend on the vehicle, so it is drawn ahead in blocks of
+    :data:`BLOCK_STEPS` steps (the same draws, in the same order, as one step at a time)
+    and handed out in whatever pieces the simulator integrates.
+    """
 
     def __init__(self, wind: Wind, step_s: float, rng: np.random.Generator) -> None:
         self._wind = wind
@@ -67,16 +73,34 @@ class GustProcess:
         self._a = math.exp(-step_s / wind.gust_tau_s)
         self._b = wind.gust_std_n * math.sqrt(1.0 - self._a * self._a)
         gx, gy = wind.gust_std_n * rng.standard_normal(2)
-        self._gust = (float(gx), float(gy))
+        self._gust = (float(gx), float(gy))  # after the block drawn so far
+        self._block: Any = _NO_BLOCK  # total force of each step drawn ahead, (n, 2)
+        self._used = 0  # steps of the block handed out
 
     @property
     def force_n(self) -> tuple[float, float]:
         """Total external force (N) acting during the current step."""
+        if self._used < len(self._block):
+            fx, fy = self._block[self._used]
+            return (float(fx), float(fy))
         cx, cy = self._wind.constant_n
         return (cx + self._gust[0], cy + self._gust[1])
 
     def forces_n(self, steps: int) -> Sequence[Sequence[float]]:
         """Total force (N) for each of the next ``steps`` steps, (steps, 2); the process moves on by ``steps``."""
+        start, end = self._used, self._used + steps
+        if end <= len(self._block):
+            self._used = end
+            return self._block[start:end]  # type: ignore[no-any-return]
+        rest = self._block[start:]
+        self._block, self._used = self._draw(max(BLOCK_STEPS, steps - len(rest))), steps - len(rest)
+        fresh = self._block[:self._used]
+        if not len(rest):
+            return fresh  # type: ignore[no-any-return]
+        return np.concatenate((rest, fresh)) if _compiled is not None else rest + fresh  # type: ignore[no-any-return]
+
+    def _draw(self, steps: int) -> Any:
+        """The next ``steps`` steps of force (an array compiled, else a list of rows)."""
         cx, cy = self._wind.constant_n
         white = self._rng.standard_normal((steps, 2))
         if _compiled is None:
@@ -87,6 +111,8 @@ class GustProcess:
         return white
 
 
+BLOCK_STEPS = 1024  # gust steps drawn at a time (1 s at the default 1 ms step)
+_NO_BLOCK: list[list[float]] = []
 _compiled: Callable[..., tuple[float, float]] | None = None  # gauss_markov compiled (vehicle_sim.compiled)
 
 
