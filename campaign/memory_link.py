@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import struct
 from collections import deque
-from typing import Any
 
 from autopilot.links.transport import Received
 from autopilot.wire.mavlink import mavlink2, new_mav
@@ -22,43 +21,46 @@ from autopilot.wire.mavlink import mavlink2, new_mav
 __all__ = ["MemoryLink"]
 
 _ADDRESS = ("memory", 0)
-_FLOAT_FIELDS: dict[str, tuple[tuple[str, int], ...]] = {}  # message type -> (field, array length or 0)
-_PACKERS: dict[int, struct.Struct] = {}
 
 
-def _float_fields(msg: mavlink2.MAVLink_message) -> tuple[tuple[str, int], ...]:
-    kind = msg.get_type()
-    fields = _FLOAT_FIELDS.get(kind)
-    if fields is None:
-        fields = _FLOAT_FIELDS[kind] = tuple(
-            (name, len(value) if isinstance(value, list) else 0)
-            for name, ftype in zip(msg.fieldnames, msg.fieldtypes, strict=True) if ftype == "float"
-            for value in (getattr(msg, name),))
-    return fields
+class _Plan:
+    """Where a message type's float fields are: scalar names, array names with their slice of the flat list."""
+
+    def __init__(self, msg: mavlink2.MAVLink_message) -> None:
+        scalars: list[str] = []
+        arrays: list[tuple[str, int]] = []
+        for name, ftype in zip(msg.fieldnames, msg.fieldtypes, strict=True):
+            if ftype == "float":
+                value = getattr(msg, name)
+                if isinstance(value, list):
+                    arrays.append((name, len(value)))
+                else:
+                    scalars.append(name)
+        self.scalars = tuple(scalars)
+        at = len(scalars)
+        self.arrays: tuple[tuple[str, int, int], ...] = ()
+        for name, length in arrays:
+            self.arrays += ((name, at, at + length),)
+            at += length
+        self.packer = struct.Struct(f"<{at}f")
+
+
+_PLANS: dict[type, _Plan] = {}  # message class -> its plan
 
 
 def quantised(msg: mavlink2.MAVLink_message) -> mavlink2.MAVLink_message:
     """``msg`` with every float field (and float array element) rounded to float32, in place."""
-    fields = _float_fields(msg)
-    flat: list[float] = []
-    for name, length in fields:
-        value: Any = getattr(msg, name)
-        if length:
-            flat.extend(value)
-        else:
-            flat.append(value)
-    packer = _PACKERS.get(len(flat))
-    if packer is None:
-        packer = _PACKERS[len(flat)] = struct.Struct(f"<{len(flat)}f")
-    rounded = packer.unpack(packer.pack(*flat))
-    i = 0
-    for name, length in fields:
-        if length:
-            setattr(msg, name, list(rounded[i:i + length]))
-            i += length
-        else:
-            setattr(msg, name, rounded[i])
-            i += 1
+    plan = _PLANS.get(type(msg))
+    if plan is None:
+        plan = _PLANS[type(msg)] = _Plan(msg)
+    fields = vars(msg)
+    flat = [fields[name] for name in plan.scalars]
+    for name, _, _ in plan.arrays:
+        flat += fields[name]
+    rounded = plan.packer.unpack(plan.packer.pack(*flat))
+    fields.update(zip(plan.scalars, rounded, strict=False))  # the scalars come first; the arrays follow
+    for name, start, stop in plan.arrays:
+        fields[name] = list(rounded[start:stop])
     return msg
 
 
@@ -85,8 +87,11 @@ class MemoryLink:
     def poll(self, limit: int | None = None) -> list[Received]:
         """Every message sent by the other end since the last call (``limit`` is ignored: no flood here)."""
         del limit
-        out = list(self.inbox)
-        self.inbox.clear()
+        inbox = self.inbox
+        if not inbox:
+            return []
+        out = list(inbox)
+        inbox.clear()
         return out
 
     def send(self, msg: mavlink2.MAVLink_message) -> None:

@@ -41,7 +41,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 from autopilot.errors import TetheredError
 from autopilot.wire.datagram import split_datagram
@@ -320,8 +320,9 @@ def open_endpoint(text: str) -> Endpoint:
     return TcpClient(spec)
 
 
-@dataclass(frozen=True)
-class Received:
+class Received(NamedTuple):
+    """One parsed message and the address it came from (a tuple: cheap to make for every message)."""
+
     msg: mavlink2.MAVLink_message
     addr: Address
 
