@@ -185,8 +185,8 @@ def _first_settled(ok: np.ndarray, start: int, window: int) -> int | None:
         window = 1
     if ok.size < window:
         return None
-    run = np.convolve(ok.astype(np.int32), np.ones(window, dtype=np.int32), mode="valid")
-    hits = np.flatnonzero(run == window)
+    count = np.concatenate(([0], np.cumsum(ok, dtype=np.int64)))  # count[i]: True values before i
+    hits = np.flatnonzero(count[window:] - count[:-window] == window)
     return start + int(hits[0]) if hits.size else None
 
 

@@ -675,7 +675,7 @@ class FlightLoop:
                 self._shed_or_run("ground_streams", limit_s, lambda: ground.tick(stream_s))
         self._check_stale(now_s)
         self.modes.tick(now_s)
-        if self.mode is not self._shown_mode and self.ground is not None:
+        if self.ground is not None and self.mode is not self._shown_mode:
             self._shown_mode = self.mode
             self.ground.mission_progress(())  # MISSION_CURRENT shows active / paused at once
         if self._publishing and now_s >= self._next_report_s:

@@ -47,27 +47,29 @@ def run_virtual(clock: VirtualClock, loops: Sequence[StepLoop], endpoints: Seque
     The loops must have been started.
     """
     stop_s = clock.now_s + max_s
-    loops, endpoints = tuple(loops), tuple(endpoints)
+    next_wakes = tuple(loop.next_wake_s for loop in loops)  # bound once: this loop runs thousands of times
+    wakes = tuple(loop.wake for loop in loops)
+    pendings = tuple(endpoint.pending for endpoint in endpoints)
 
     def pending() -> bool:
-        for endpoint in endpoints:
-            if endpoint.pending():
+        for endpoint_pending in pendings:
+            if endpoint_pending():
                 return True
         return False
 
     while not until():
         due_s = math.inf
-        for loop in loops:
-            wake_s = loop.next_wake_s()
+        for next_wake_s in next_wakes:
+            wake_s = next_wake_s()
             if wake_s < due_s:
                 due_s = wake_s
         if due_s > stop_s:  # nothing due before the end (inf: nothing due at all)
             clock.advance_to(stop_s)
             return
         clock.advance_to(due_s)
-        for loop in loops:
-            loop.wake()
+        for wake in wakes:
+            wake()
         # Deliver what was sent at this instant; in lockstep the whole flight happens here.
         while pending() and not until():
-            for loop in loops:
-                loop.wake()
+            for wake in wakes:
+                wake()

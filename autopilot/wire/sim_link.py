@@ -166,10 +166,14 @@ def encode_actuator(
     Raises ``ValueError`` for a non-finite thrust: nothing non-finite is ever sent.
     """
     u = np.asarray(thrust_n, dtype=float)
-    if u.shape != (2,) or not np.all(np.isfinite(u)):
+    if u.shape != (2,):
+        raise ValueError(f"actuator command {u!r} is not two finite thrusts")
+    u1, u2 = u.tolist()
+    if not (math.isfinite(u1) and math.isfinite(u2)):
         raise ValueError(f"actuator command {u!r} is not two finite thrusts")
     controls = [0.0] * 16
-    controls[0], controls[1] = (float(v) for v in np.clip(u / thrust_limit_n, -1.0, 1.0))
+    controls[0] = min(max(u1 / thrust_limit_n, -1.0), 1.0)
+    controls[1] = min(max(u2 / thrust_limit_n, -1.0), 1.0)
     return mav.hil_actuator_controls_encode(
         time_usec, controls, mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, LOCKSTEP_FLAG if lockstep else 0
     )
@@ -185,5 +189,4 @@ def decode_actuator(
     c0, c1 = msg.controls[0], msg.controls[1]
     if not (math.isfinite(c0) and math.isfinite(c1)):
         return None, "non_finite"
-    u = np.clip(np.array([c0, c1], dtype=float), -1.0, 1.0) * thrust_limit_n
-    return u, "ok"
+    return np.array([min(max(c0, -1.0), 1.0) * thrust_limit_n, min(max(c1, -1.0), 1.0) * thrust_limit_n]), "ok"
