@@ -61,8 +61,8 @@ def pitch_from_quaternion(q: tuple[float, float, float, float] | list[float]) ->
     The planar vehicle never rolls or yaws, so the x and z parts are ignored; unlike an
     Euler extraction this stays exact past +-pi/2 (a vehicle that has flipped).
     """
-    w, _, y, _ = (float(v) for v in q)
-    angle = 2.0 * math.atan2(y, w)
+    w, _, y, _ = q
+    angle = 2.0 * math.atan2(float(y), float(w))
     return math.atan2(math.sin(angle), math.cos(angle))
 
 

@@ -97,6 +97,13 @@ def encode_state(mav: mavlink2.MAVLink, time_usec: int, state: np.ndarray,
     return [odom, load]
 
 
+def _all_finite(values: tuple[float, ...] | list[float]) -> bool:
+    for value in values:
+        if not math.isfinite(value):
+            return False
+    return True
+
+
 class StateAssembler:
     """Joins ODOMETRY and DEBUG_VECT ``LOAD`` halves with equal ``time_usec`` into units.
 
@@ -121,8 +128,9 @@ class StateAssembler:
             if msg.frame_id != mavlink2.MAV_FRAME_LOCAL_NED or msg.child_frame_id != mavlink2.MAV_FRAME_LOCAL_NED:
                 self._reject("odometry_frame")
                 return None
-            values = (msg.x, msg.z, frames.pitch_from_quaternion(msg.q), msg.vx, msg.vz, msg.pitchspeed)
-            if not all(math.isfinite(v) for v in values) or not all(math.isfinite(v) for v in msg.q):
+            q = msg.q
+            values = (msg.x, msg.z, frames.pitch_from_quaternion(q), msg.vx, msg.vz, msg.pitchspeed)
+            if not (_all_finite(values) and _all_finite(q)):
                 self._reject("non_finite")
                 return None
             north, down, _, vn, vd, rate = values
