@@ -1,7 +1,8 @@
 """Runs a campaign's flights on Dask: an embedded LocalCluster by default, or an existing scheduler.
 
-Flights go out in small batches (one task flies several, so the scheduler's per-task cost
-stays small beside a flight) and come back in any order; each row depends only on the
+Flights go out in batches (one task flies several, so the scheduler's per-task cost stays
+small beside a flight) that shrink towards the end of the campaign, so that the workers
+finish together, and come back in any order; each row depends only on the
 campaign seed and the flight's index, so the results are the same whatever the engine and
 the number of workers. The rows gathered so far are written every ``checkpoint_s`` and on
 the way out, so Ctrl-C (``KeyboardInterrupt``) keeps every finished flight; with
@@ -25,7 +26,8 @@ from campaign.spec import CampaignSpec
 
 __all__ = ["RunOutcome", "fly_batch", "run_campaign"]
 
-_TASKS_PER_WORKER = 8  # batches in flight per worker: enough to balance, few enough to keep latency low
+_SHARE = 4  # each batch is at most 1 / (_SHARE x workers) of the flights not yet batched ...
+_MAX_BATCH = 16  # ... and at most this many flights: the progress bar still moves
 
 
 def fly_batch(spec: CampaignSpec, indices: list[int]) -> list[dict[str, Any]]:
@@ -42,8 +44,18 @@ class RunOutcome:
 
 
 def _batches(indices: list[int], workers: int) -> list[list[int]]:
-    size = max(1, min(16, math.ceil(len(indices) / max(1, workers * _TASKS_PER_WORKER))))
-    return [indices[i:i + size] for i in range(0, len(indices), size)]
+    """Batches that shrink towards the end (guided self-scheduling), down to one flight.
+
+    Dask runs them in the order submitted, so the last ones are short and no worker idles
+    long while another flies a large last batch.
+    """
+    out: list[list[int]] = []
+    start = 0
+    while start < len(indices):
+        size = max(1, min(_MAX_BATCH, math.ceil((len(indices) - start) / max(1, workers * _SHARE))))
+        out.append(indices[start:start + size])
+        start += size
+    return out
 
 
 def _client(scheduler: str | None, workers: int) -> tuple[Any, Any]:
