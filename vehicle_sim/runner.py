@@ -262,12 +262,10 @@ class Runner:
     def next_wake_s(self) -> float:
         """When the loop next has something due on its clock (input wakes it earlier)."""
         wake_s = self._next_heartbeat_s
-        release = self._up.next_release_s()
-        if release is not None and release < wake_s:
-            wake_s = release
-        release = self._down.next_release_s()
-        if release is not None and release < wake_s:
-            wake_s = release
+        for channel in (self._up, self._down):
+            release = channel.next_release_s()
+            if release is not None and release < wake_s:
+                wake_s = release
         deadline = self._watchdog.deadline_usec()
         if self.config.lockstep:
             if self._free_run_next_s is not None:
