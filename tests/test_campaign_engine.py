@@ -225,12 +225,19 @@ def test_a_real_dask_scheduler_with_two_workers_gives_the_same_rows(spec_file: P
                 proc.wait(timeout=10)
 
 
+def _default_sigint() -> None:
+    """Ctrl-C's default action in the child: a suite started in the background of a shell
+    without job control inherits SIGINT ignored, and Python then keeps it ignored."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.process
 def test_ctrl_c_on_the_command_keeps_finished_flights_and_exits_130(spec_file: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "campaign", "run", str(spec_file), "--flights", "40",
                              "--workers", "1", "--out", str(out), "--no-figures"],
-                            cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=_default_sigint)
     try:
         assert proc.stdout is not None
         seen = b""
