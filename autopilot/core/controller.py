@@ -145,6 +145,7 @@ class Controller:
         self._checker: MpcSolver | None = None  # own instance, so checks never disturb step()
         self._estimator = self._new_estimator(None)
         self._u_limit_n = config.input_limit_n
+        self._tilt_limit_rad = float(self._limits.h_limit[2])  # the psi row
         self._reference_m = (0.0, 0.0)
         solution = self._selector.solve(self._reference_m, self._estimator.estimate)
         if not solution.admissible or solution.target is None:
@@ -197,9 +198,8 @@ class Controller:
     def external_force_n(self) -> tuple[float, float]:
         """The estimated external force on the vehicle ``(fx_n, fy_n)``, N; zero with the
         paper's ``"state"`` estimate, which is no force."""
-        if self._config.disturbance_model == "force":
-            fx, fy = self._estimator.estimate
-            return float(fx), float(fy)
+        if isinstance(self._estimator, ForceEstimator):
+            return self._estimator.force_n
         return 0.0, 0.0
 
     @property
@@ -256,7 +256,8 @@ class Controller:
         x0 = np.asarray(state, dtype=float)
         if x0.shape != (N_STATES,):
             raise ControllerError(f"state has shape {x0.shape}; expected ({N_STATES},)")
-        if not np.all(np.isfinite(x0)):
+        x_m, y_m = float(x0[0]), float(x0[1])
+        if not all(map(math.isfinite, x0.tolist())):
             self._estimator.invalidate()
             return self._without_state(MpcStatus.NON_FINITE_STATE, t0)
 
@@ -265,9 +266,9 @@ class Controller:
         else:
             estimate = self._estimator.update(x0)
         t1 = self._timer()
-        distance_m = governor_distance(self._config.governor_distance_m, self._target.x_ref[2],
-                                       self._limits.h_limit[2])
-        reference = governed_reference((x0[0], x0[1]), self._reference_m, distance_m)
+        distance_m = governor_distance(self._config.governor_distance_m, float(self._target.x_ref[2]),
+                                       self._tilt_limit_rad)
+        reference = governed_reference((x_m, y_m), self._reference_m, distance_m)
         solution = self._selector.solve(reference, estimate)
         if solution.target is not None:
             self._d_hat = self._selector.equivalent_disturbance(solution.target, estimate)
@@ -287,18 +288,19 @@ class Controller:
         t3 = self._timer()
 
         fallback: FallbackKind | None
-        if mpc.usable and mpc.source is not None and np.all(np.isfinite(mpc.u_plan_n[0])):
-            u_n = np.clip(mpc.u_plan_n[0], -self._u_limit_n, self._u_limit_n)
+        u1_n, u2_n = mpc.u_plan_n[0].tolist()
+        if mpc.usable and mpc.source is not None and math.isfinite(u1_n) and math.isfinite(u2_n):
+            u_n = self._clipped(u1_n, u2_n)
             self._store_plan(mpc.x_plan, mpc.u_plan_n)
             source, x_plan, u_plan = mpc.source, mpc.x_plan, mpc.u_plan_n
             fallback = None if mpc.relaxed is None else Fallback.relaxed(mpc.relaxed)
         else:
-            source, u_n, u_plan = safe
-            if source is Source.PREVIOUS_PLAN:
-                self._plan_index += 1
+            source, u_n = safe
+            shifted = self._shifted_plan() if source is Source.PREVIOUS_PLAN else None
+            u_plan = np.tile(u_n, (self._config.horizon, 1)) if shifted is None else shifted[2]
             x_plan = self._mpc.rollout(x0, u_plan, self._target)
             fallback = mpc.status
-        if not np.all(np.isfinite(u_n)):  # never NaN to an actuator, whatever went wrong above
+        if not (math.isfinite(u_n[0]) and math.isfinite(u_n[1])):  # never NaN to an actuator
             u_n = np.full(2, min(self._params.hover_thrust_n, self._u_limit_n))
             source, fallback = Source.LQR_FALLBACK, Fallback.NON_FINITE_COMMAND
             u_plan = np.tile(u_n, (self._config.horizon, 1))
@@ -375,8 +377,9 @@ class Controller:
                            math.nan)
 
     def _set_target(self, target: Target) -> None:
-        if not ((target.x_ref == self._target.x_ref).all()
-                and (target.u_ref == self._target.u_ref).all()):
+        """Make ``target`` the active one; gamma is re-sized only when the steady state changed."""
+        if not (target is self._target or (target.x_ref.tolist() == self._target.x_ref.tolist()
+                                           and target.u_ref.tolist() == self._target.u_ref.tolist())):
             self._gamma = self._terminal.gamma(target.x_ref, target.u_ref)
         self._target = target
 
@@ -402,20 +405,26 @@ class Controller:
         u_plan = self._plan_u[idx_u]
         return np.clip(u_plan[0], -self._u_limit_n, self._u_limit_n), self._plan_x[idx_x], u_plan
 
-    def _safe_command(self, x0: np.ndarray) -> tuple[Source, np.ndarray, np.ndarray]:
-        """The fallback, ready before the MPC starts: source, command (N) and input plan.
-        The stored plan is not advanced (the caller does that when it applies it)."""
-        shifted = self._peek_shifted_plan()
-        if shifted is not None:
-            u_n, _, u_plan = shifted
-            return Source.PREVIOUS_PLAN, u_n, u_plan
+    def _safe_command(self, x0: np.ndarray) -> tuple[Source, np.ndarray]:
+        """The fallback, ready before the MPC starts: source and command (N): the next input of
+        the stored plan (not advanced here: the caller does that when it applies it), else the
+        saturated LQR law. Its input plan is made only when it is applied."""
+        plan_u = self._plan_u
+        if plan_u is not None and self._plan_x is not None and self._plan_index + 1 < plan_u.shape[0]:
+            u1_n, u2_n = plan_u[self._plan_index + 1].tolist()
+            return Source.PREVIOUS_PLAN, self._clipped(u1_n, u2_n)
         e0 = x0 - self._target.x_ref
         with np.errstate(over="ignore", invalid="ignore"):
             u_n = np.clip(self._target.u_ref - self._terminal.k @ e0, -self._u_limit_n,
                           self._u_limit_n)
         if not np.all(np.isfinite(u_n)):  # a state near the float range overflows the law
             u_n = np.clip(self._target.u_ref, -self._u_limit_n, self._u_limit_n)
-        return Source.LQR_FALLBACK, u_n, np.tile(u_n, (self._config.horizon, 1))
+        return Source.LQR_FALLBACK, u_n
+
+    def _clipped(self, u1_n: float, u2_n: float) -> np.ndarray:
+        """The command ``(u1_n, u2_n)`` (N) saturated at the input limit, as ``np.clip`` does (NaN stays)."""
+        limit = self._u_limit_n
+        return np.array((min(max(u1_n, -limit), limit), min(max(u2_n, -limit), limit)))
 
     def _without_state(self, status: MpcStatus, t0: float) -> StepResult:
         shifted = self._shifted_plan()

@@ -17,7 +17,7 @@ That is the paper's estimator (preset ``"paper"``).
 
 :class:`ForceEstimator` (the default, ``disturbance_model = "force"``) estimates instead
 the external force on the vehicle, 2 numbers in N: the one-period prediction is the
-belief's *nonlinear* dynamics (:func:`~autopilot.core.model.predict`), and the velocity
+belief's *nonlinear* dynamics (:func:`~autopilot.core.model.predict_floats`), and the velocity
 residual is exactly ``dt / m`` times a constant force, so::
 
     f_raw = (m / dt) (v0 - v_pred),   f_est = alpha f_est + (1 - alpha) f_raw
@@ -31,9 +31,11 @@ and a force cannot ask for a moving target.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from autopilot.core.model import N_STATES, DiscreteModel, predict
+from autopilot.core.model import N_STATES, DiscreteModel, predict_floats
 from autopilot.params import VehicleParams
 
 __all__ = ["DisturbanceEstimator", "ForceEstimator"]
@@ -96,11 +98,17 @@ class ForceEstimator(_OnePeriodMemory):
         self._scale = params.total_mass_kg / self._dt_s
         self._alpha = float(alpha)
         self._force = np.zeros(2) if force_n is None else np.array(force_n, dtype=float)
+        self._fx_n, self._fy_n = float(self._force[0]), float(self._force[1])  # the same, as floats
 
     @property
     def estimate(self) -> np.ndarray:
         """Current estimate ``(fx_n, fy_n)`` (a copy), N, planar frame."""
         return self._force.copy()
+
+    @property
+    def force_n(self) -> tuple[float, float]:
+        """Current estimate ``(fx_n, fy_n)`` as floats, N, planar frame."""
+        return self._fx_n, self._fy_n
 
     def fold(self, sample_n: np.ndarray | None) -> np.ndarray:
         """Fold in a force sample taken elsewhere (N; None: none this cycle, the estimate holds)
@@ -108,15 +116,24 @@ class ForceEstimator(_OnePeriodMemory):
         states when it predicts over a loop delay
         (:meth:`~autopilot.core.delay.DelayCompensator.force_sample`)."""
         if sample_n is not None:
-            self._force = self._alpha * self._force + (1.0 - self._alpha) * sample_n
+            self._filter(float(sample_n[0]), float(sample_n[1]))
         return self._force
 
     def update(self, x0: np.ndarray) -> np.ndarray:
         """Fold in the measured state ``x0`` (finite) and return the estimate (not a copy)."""
         if self._x_prev is not None:
-            x_pred = predict(self._params, self._x_prev, self._u_prev, self._dt_s, PREDICTION_STEPS)
-            with np.errstate(over="ignore", invalid="ignore"):  # an absurd state may overflow the prediction
-                raw = self._scale * (x0[4:6] - x_pred[4:6])
-            if np.all(np.isfinite(raw)):  # else the estimate stays: nothing absurd enters the filter
-                self._force = self._alpha * self._force + (1.0 - self._alpha) * raw
+            x_pred = predict_floats(self._params, self._x_prev.tolist(), float(self._u_prev[0]),
+                                    float(self._u_prev[1]), self._dt_s, PREDICTION_STEPS)
+            # Float arithmetic: an absurd state may overflow the prediction to inf or NaN, silently.
+            raw_x = self._scale * (float(x0[4]) - x_pred[4])
+            raw_y = self._scale * (float(x0[5]) - x_pred[5])
+            if math.isfinite(raw_x) and math.isfinite(raw_y):  # else the estimate stays: nothing absurd enters
+                self._filter(raw_x, raw_y)
         return self._force
+
+    def _filter(self, raw_x_n: float, raw_y_n: float) -> None:
+        """One step of the filter towards the sample ``(raw_x_n, raw_y_n)`` (N); a new estimate array."""
+        alpha = self._alpha
+        self._fx_n = alpha * self._fx_n + (1.0 - alpha) * raw_x_n
+        self._fy_n = alpha * self._fy_n + (1.0 - alpha) * raw_y_n
+        self._force = np.array((self._fx_n, self._fy_n))

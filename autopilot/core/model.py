@@ -23,6 +23,7 @@ over a period its effect is exactly the linear :func:`force_response`.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,7 @@ __all__ = [
     "force_response",
     "linearise",
     "predict",
+    "predict_floats",
     "trim",
 ]
 
@@ -136,7 +138,18 @@ def predict(params: VehicleParams, x: np.ndarray, u_n: np.ndarray, duration_s: f
             steps: int, force_n: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """The belief's nonlinear state after ``duration_s`` (s) from ``x`` under the held thrusts
     ``u_n`` (N) and the constant external force ``force_n`` (N, on the vehicle as a whole):
-    ``steps`` classical RK4 steps.
+    ``steps`` classical RK4 steps (:func:`predict_floats`), as an array (8,).
+    """
+    return np.array(predict_floats(params, np.asarray(x, dtype=float).tolist(), float(u_n[0]), float(u_n[1]),
+                                   duration_s, steps, float(force_n[0]), float(force_n[1])))
+
+
+def predict_floats(params: VehicleParams, x: Sequence[float], u1_n: float, u2_n: float, duration_s: float,
+                   steps: int, fx_n: float = 0.0, fy_n: float = 0.0) -> tuple[float, ...]:
+    """:func:`predict` on plain floats: the state (8 floats) after ``duration_s`` (s) from ``x``
+    (8 floats) under the held thrusts ``u1_n``, ``u2_n`` and the external force ``(fx_n, fy_n)``
+    (N). The callers that run every cycle use it, as a numpy call on 8 numbers costs more than
+    the arithmetic.
 
     The tilt has a constant second derivative while the thrusts are held, so ``psi`` and
     ``psi_dot`` are exact; only the load angle is integrated, and the velocities and
@@ -144,13 +157,12 @@ def predict(params: VehicleParams, x: np.ndarray, u_n: np.ndarray, duration_s: f
     """
     md, ml = params.drone_mass_kg, params.load_mass_kg
     m, lr = md + ml, params.tether_length_m
-    f1, f2 = float(u_n[0]), float(u_n[1])
-    ft = f1 + f2
+    ft = u1_n + u2_n
     a, b, k, c = ft / m, ft * ml / (md * m), lr * ml / m, ft / (lr * md)
     g = params.gravity_m_s2
-    fx, fy = float(force_n[0]) / m, float(force_n[1]) / m
-    ap = (f2 - f1) * params.arm_length_m / params.inertia_kg_m2
-    px, py, psi, th, vx, vy, pd, td = (float(v) for v in x)
+    fx, fy = fx_n / m, fy_n / m
+    ap = (u2_n - u1_n) * params.arm_length_m / params.inertia_kg_m2
+    px, py, psi, th, vx, vy, pd, td = x
     sin, cos = math.sin, math.cos
     h = duration_s / steps
     half = 0.5 * h
@@ -180,7 +192,7 @@ def predict(params: VehicleParams, x: np.ndarray, u_n: np.ndarray, duration_s: f
         vy += h / 6.0 * (ay1 + 2.0 * (ay2 + ay3) + ay4)
         td += h / 6.0 * (tdd1 + 2.0 * (tdd2 + tdd3) + tdd4)
         psi, pd = psi_end, pd + h * ap
-    return np.array([px, py, psi, th, vx, vy, pd, td])
+    return px, py, psi, th, vx, vy, pd, td
 
 
 def force_response(params: VehicleParams, dt_s: float) -> np.ndarray:
@@ -220,4 +232,4 @@ def trim(params: VehicleParams, force_n: np.ndarray, position_m: tuple[float, fl
     x_ref = np.zeros(N_STATES)
     x_ref[0], x_ref[1] = position_m
     x_ref[2] = x_ref[3] = psi
-    return x_ref, np.full(N_INPUTS, 0.5 * ft)
+    return x_ref, np.array((0.5 * ft, 0.5 * ft))

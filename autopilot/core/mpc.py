@@ -495,7 +495,7 @@ class MpcSolver:
         n_e, n_v = self._n_e, self._n_v
         rows = lqr[n_e + n_v:].reshape(horizon, n_h + N_INPUTS)
         e_all, v_all = lqr[:n_e], lqr[n_e:n_e + n_v]
-        if (closed_form and not relaxed and np.all(np.abs(rows - centre) <= self._half_width)
+        if (closed_form and not relaxed and (np.abs(rows - centre) <= self._half_width).all()
                 and self._terminal_value(e_all[-n:]) <= terminal_bound):
             cost = 0.5 * float(e0 @ self._terminal.p @ e0)
             return self._accept_lqr(e_all, v_all, target, cost)

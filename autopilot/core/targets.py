@@ -26,6 +26,7 @@ would hold as an offset.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,7 +90,7 @@ class TargetSelector:
     def solve(self, y_ref_m: tuple[float, float], d_hat: np.ndarray) -> TargetSolution:
         """The target for output ``y_ref_m`` (m) under disturbance ``d_hat`` (state units per period)."""
         y0, y1 = float(y_ref_m[0]), float(y_ref_m[1])
-        if not (np.isfinite(y0) and np.isfinite(y1)):
+        if not (math.isfinite(y0) and math.isfinite(y1)):
             return TargetSolution(False, f"reference ({y0}, {y1}) m is not finite", None)
         rhs = self._rhs
         rhs[:N_STATES] = self._cd + d_hat
@@ -119,7 +120,7 @@ class TrimTargetSelector:
     def solve(self, y_ref_m: tuple[float, float], force_n: np.ndarray) -> TargetSolution:
         """The target for output ``y_ref_m`` (m) under the external force ``force_n`` (N)."""
         y0, y1 = float(y_ref_m[0]), float(y_ref_m[1])
-        if not (np.isfinite(y0) and np.isfinite(y1)):
+        if not (math.isfinite(y0) and math.isfinite(y1)):
             return TargetSolution(False, f"reference ({y0}, {y1}) m is not finite", None)
         x_ref, u_ref = trim(self._params, force_n, (y0, y1))
         target = Target(x_ref=x_ref, u_ref=u_ref, y_ref_m=(y0, y1))
@@ -128,20 +129,16 @@ class TrimTargetSelector:
 
 def check_limits(lim: ConstraintSet, target: Target) -> tuple[bool, str]:
     """Whether ``target`` meets every state and input limit; else the first limit it breaks."""
-    if not (np.all(np.isfinite(target.x_ref)) and np.all(np.isfinite(target.u_ref))):
+    x_ref, u_ref = target.x_ref.tolist(), target.u_ref.tolist()
+    if not all(map(math.isfinite, x_ref + u_ref)):
         return False, "the target is not finite (nor is the disturbance estimate it was solved with)"
-    rows = lim.h @ target.x_ref
-    if (np.abs(rows) <= lim.h_limit).all() and (np.abs(target.u_ref) <= lim.u_limit_n).all():
-        return True, ""
-    bad = np.flatnonzero(np.abs(rows) > lim.h_limit)
-    if bad.size:
-        i = int(bad[0])
-        name, unit = lim.names[i], lim.units[i]
-        return False, (f"{name} = {rows[i]:.4g} {unit} at the target is outside "
-                       f"|{name}| <= {lim.h_limit[i]:g} {unit}")
-    bad = np.flatnonzero(np.abs(target.u_ref) > lim.u_limit_n)
-    if bad.size:
-        j = int(bad[0])
-        return False, (f"u{j + 1} = {target.u_ref[j]:.2f} N at the target exceeds "
-                       f"|u| <= {lim.u_limit_n:g} N")
+    rows = (lim.h @ target.x_ref).tolist()
+    for i, (row, row_limit) in enumerate(zip(rows, lim.h_limit.tolist(), strict=True)):
+        if abs(row) > row_limit:
+            name, unit = lim.names[i], lim.units[i]
+            return False, (f"{name} = {row:.4g} {unit} at the target is outside "
+                           f"|{name}| <= {row_limit:g} {unit}")
+    for j, u in enumerate(u_ref):
+        if abs(u) > lim.u_limit_n:
+            return False, f"u{j + 1} = {u:.2f} N at the target exceeds |u| <= {lim.u_limit_n:g} N"
     return True, ""

@@ -55,10 +55,11 @@ class TerminalSet:
 
     def gamma(self, x_ref: np.ndarray, u_ref: np.ndarray) -> float:
         """Exact largest ``gamma`` such that the ellipsoid and ``u_ref - K e`` meet every limit."""
-        margin = self.margins(x_ref, u_ref)
-        if not (margin > 0.0).all():
+        margin: list[float] = self.margins(x_ref, u_ref).tolist()
+        if not all(m > 0.0 for m in margin):
             return 0.0
-        return float((margin * margin / self.row_weight).min())
+        weight: list[float] = self.row_weight.tolist()
+        return min(m * m / w for m, w in zip(margin, weight, strict=True))
 
 
 def terminal_set(model: DiscreteModel, limits: ConstraintSet, config: ControllerConfig) -> TerminalSet:
