@@ -17,7 +17,7 @@ command it sends. So
 and the state measured at ``t_k`` is propagated to the instant the command being computed
 will act, ``t_k + link latency + age_k + median response``, through the commands that take
 effect in between: each segment by the belief's nonlinear dynamics
-(:func:`~autopilot.core.model.predict`) under the held thrusts and the estimated external
+(:func:`~autopilot.core.model.predict_floats`) under the held thrusts and the estimated external
 force: the hover linearisation without the force drifts off within a couple of periods in
 a strong wind, and the envelope's delayed flights in strong wind were the ones lost.
 A lost state unit only makes ``age_k`` larger, which is measured. In lockstep the
@@ -32,7 +32,7 @@ from collections import deque
 
 import numpy as np
 
-from autopilot.core.model import predict
+from autopilot.core.model import predict_floats
 from autopilot.params import VehicleParams
 
 __all__ = ["DelayCompensator"]
@@ -54,6 +54,9 @@ class DelayCompensator:
         self._commands: deque[tuple[int, float, np.ndarray]] = deque(maxlen=8)
         self._initial = np.asarray(initial_thrust_n, dtype=float)
         self._measured: tuple[int, np.ndarray] | None = None  # the last state given to force_sample
+        # Medians of the windows, kept until a window changes (each cycle reads them several times).
+        self._link_latency_cache_s: float | None = None
+        self._response_median_cache_s: float | None = None
 
     def observe_unit(self, actuation_latency_s: float | None) -> None:
         """File the latency a state unit reports for the command in force (None: none of ours is).
@@ -63,6 +66,7 @@ class DelayCompensator:
         """
         if actuation_latency_s is not None:
             self._reported.append(actuation_latency_s)
+            self._link_latency_cache_s = None
 
     def record_command(self, unit_time_usec: int, thrust_n: np.ndarray, state_age_s: float,
                        response_s: float) -> None:
@@ -73,18 +77,22 @@ class DelayCompensator:
         self._commands.append((unit_time_usec, state_age_s + response_s, np.asarray(thrust_n, dtype=float)))
         self._own.append(state_age_s + response_s)
         self._response.append(response_s)
+        self._link_latency_cache_s = self._response_median_cache_s = None
 
     @property
     def link_latency_s(self) -> float:
         """Latency outside the autopilot, both ways together (s); 0 until measured."""
-        if not self._reported or not self._own:
-            return 0.0
-        return max(0.0, statistics.median(self._reported) - statistics.median(self._own))
+        if self._link_latency_cache_s is None:
+            self._link_latency_cache_s = (
+                max(0.0, statistics.median(self._reported) - statistics.median(self._own))
+                if self._reported and self._own else 0.0)
+        return self._link_latency_cache_s
 
     def measured_delay_s(self, state_age_s: float) -> float:
         """Loop delay of a cycle whose state is ``state_age_s`` old at its release (s)."""
-        response = statistics.median(self._response) if self._response else 0.0
-        return self.link_latency_s + state_age_s + response
+        if self._response_median_cache_s is None:
+            self._response_median_cache_s = statistics.median(self._response) if self._response else 0.0
+        return self.link_latency_s + state_age_s + self._response_median_cache_s
 
     def delay_s(self, state_age_s: float) -> float:
         """:meth:`measured_delay_s`, capped at ``max_delay_s``: the delay the prediction covers."""
@@ -112,19 +120,21 @@ class DelayCompensator:
                 thrust = command  # in force at the start
             elif effect_usec < to_usec:
                 switches.append((effect_usec, command))
-        x, t = state, from_usec
+        x: tuple[float, ...] = tuple(np.asarray(state, dtype=float).tolist())
+        fx_n, fy_n = float(force_n[0]), float(force_n[1])
+        t = from_usec
         try:
             for effect_usec, switch_to in [*sorted(switches, key=lambda s: s[0]), (to_usec, None)]:
                 duration_s = (effect_usec - t) / 1e6  # a division: 100000 us is exactly the period's 0.1 s
                 if duration_s > 0.0:
-                    x = predict(self._params, x, thrust, duration_s, math.ceil(duration_s / _RK4_STEP_S),
-                                force_n)
+                    x = predict_floats(self._params, x, float(thrust[0]), float(thrust[1]), duration_s,
+                                       math.ceil(duration_s / _RK4_STEP_S), fx_n, fy_n)
                 t = effect_usec
                 if switch_to is not None:
                     thrust = switch_to
         except (ValueError, OverflowError):  # an absurd state overflows the dynamics (math.sin(inf))
             return state
-        return x if np.all(np.isfinite(x)) else state
+        return np.array(x) if all(map(math.isfinite, x)) else state
 
     def force_sample(self, time_usec: int, state: np.ndarray) -> np.ndarray | None:
         """The external force (N) that explains this measured state, from the previous one given here.
@@ -147,6 +157,7 @@ class DelayCompensator:
         carried = self.propagate(previous[1], previous[0], time_usec)
         if carried is previous[1]:  # overflowed
             return None
-        with np.errstate(over="ignore", invalid="ignore"):
-            sample: np.ndarray = self._params.total_mass_kg / tau_s * (state[4:6] - carried[4:6])
-        return sample if np.all(np.isfinite(sample)) else None
+        scale = self._params.total_mass_kg / tau_s  # float arithmetic: an overflow gives inf, silently
+        sample_x = scale * (float(state[4]) - float(carried[4]))
+        sample_y = scale * (float(state[5]) - float(carried[5]))
+        return np.array((sample_x, sample_y)) if math.isfinite(sample_x) and math.isfinite(sample_y) else None

@@ -167,23 +167,25 @@ def predict_floats(params: VehicleParams, x: Sequence[float], u1_n: float, u2_n:
     h = duration_s / steps
     half = 0.5 * h
 
-    def accel(psi_s: float, th_s: float, td_s: float) -> tuple[float, float, float]:
-        """(ax, ay, theta_ddot) of the drone and the load at one stage."""
-        sp, cp, st, ct = sin(psi_s), cos(psi_s), sin(th_s), cos(th_s)
+    def accel(sp: float, cp: float, th_s: float, td_s: float) -> tuple[float, float, float]:
+        """(ax, ay, theta_ddot) of the drone and the load at one stage; ``sp``, ``cp``: sin and cos of psi."""
+        st, ct = sin(th_s), cos(th_s)
         rel, q = sp * ct - cp * st, td_s * td_s
         return (-a * sp - b * ct * rel + k * st * q + fx,
                 a * cp + b * st * (sp * ct + cp * st) - k * ct * q - g + fy, c * rel)
 
+    sp0, cp0 = sin(psi), cos(psi)  # the tilt's sine and cosine at the start of each step
     for _ in range(steps):
         psi_mid = psi + half * pd + 0.5 * half * half * ap
         psi_end = psi + h * pd + 0.5 * h * h * ap
-        ax1, ay1, tdd1 = accel(psi, th, td)
+        sp_mid, cp_mid, sp_end, cp_end = sin(psi_mid), cos(psi_mid), sin(psi_end), cos(psi_end)
+        ax1, ay1, tdd1 = accel(sp0, cp0, th, td)
         td2 = td + half * tdd1
-        ax2, ay2, tdd2 = accel(psi_mid, th + half * td, td2)
+        ax2, ay2, tdd2 = accel(sp_mid, cp_mid, th + half * td, td2)
         td3 = td + half * tdd2
-        ax3, ay3, tdd3 = accel(psi_mid, th + half * td2, td3)
+        ax3, ay3, tdd3 = accel(sp_mid, cp_mid, th + half * td2, td3)
         td4 = td + h * tdd3
-        ax4, ay4, tdd4 = accel(psi_end, th + h * td3, td4)
+        ax4, ay4, tdd4 = accel(sp_end, cp_end, th + h * td3, td4)
         # Positions integrate the velocity stages v, v + h/2 a1, v + h/2 a2, v + h a3.
         px += h * vx + h * h / 6.0 * (ax1 + ax2 + ax3)
         py += h * vy + h * h / 6.0 * (ay1 + ay2 + ay3)
@@ -191,7 +193,7 @@ def predict_floats(params: VehicleParams, x: Sequence[float], u1_n: float, u2_n:
         vx += h / 6.0 * (ax1 + 2.0 * (ax2 + ax3) + ax4)
         vy += h / 6.0 * (ay1 + 2.0 * (ay2 + ay3) + ay4)
         td += h / 6.0 * (tdd1 + 2.0 * (tdd2 + tdd3) + tdd4)
-        psi, pd = psi_end, pd + h * ap
+        psi, pd, sp0, cp0 = psi_end, pd + h * ap, sp_end, cp_end
     return px, py, psi, th, vx, vy, pd, td
 
 
