@@ -152,7 +152,7 @@ class Controller:
             raise ControllerError(f"the initial reference (0, 0) m is not admissible: {solution.reason}")
         self._target = solution.target
         self._d_hat = self._selector.equivalent_disturbance(self._target, self._estimator.estimate)
-        self._gamma = self._terminal.gamma(self._target.x_ref, self._target.u_ref)
+        self._gamma = self._terminal.gamma_at(self._target.xu_ref)
         self._plan_x: np.ndarray | None = None  # last applied plan, absolute
         self._plan_u: np.ndarray | None = None
         self._plan_index = 0  # periods since that plan was made
@@ -378,9 +378,8 @@ class Controller:
 
     def _set_target(self, target: Target) -> None:
         """Make ``target`` the active one; gamma is re-sized only when the steady state changed."""
-        if not (target is self._target or (target.x_ref.tolist() == self._target.x_ref.tolist()
-                                           and target.u_ref.tolist() == self._target.u_ref.tolist())):
-            self._gamma = self._terminal.gamma(target.x_ref, target.u_ref)
+        if not (target is self._target or target.xu_ref.tolist() == self._target.xu_ref.tolist()):
+            self._gamma = self._terminal.gamma_at(target.xu_ref)
         self._target = target
 
     def _store_plan(self, x_plan: np.ndarray, u_plan: np.ndarray) -> None:

@@ -45,6 +45,7 @@ __all__ = [
     "predict",
     "predict_floats",
     "trim",
+    "trim_point",
 ]
 
 N_STATES = 8
@@ -208,12 +209,20 @@ def force_response(params: VehicleParams, dt_s: float) -> np.ndarray:
 
 def trim(params: VehicleParams, force_n: np.ndarray, position_m: tuple[float, float]
          ) -> tuple[np.ndarray, np.ndarray]:
-    """The belief's exact steady state at ``position_m`` under the external ``force_n`` (N).
+    """The belief's exact steady state at ``position_m`` under the external ``force_n`` (N):
+    ``x_ref`` (8,) and ``u_ref`` (2,), N, the two parts of :func:`trim_point`."""
+    xu_ref = trim_point(params, force_n, position_m)
+    return xu_ref[:N_STATES], xu_ref[N_STATES:]
+
+
+def trim_point(params: VehicleParams, force_n: np.ndarray, position_m: tuple[float, float]) -> np.ndarray:
+    """The belief's exact steady state at ``position_m`` under the external ``force_n`` (N) and
+    its trim input, in one array ``[x_ref, u_ref]`` (10,), state units and N.
 
     Still, with the load in line with the body (``theta = psi``) and equal thrusts ``ft / 2``:
     ``ft sin psi = fx`` and ``ft (cos psi + (m_l / m_d) sin psi sin 2 psi) = m g - fy``,
-    solved by Newton's method in ``psi`` from ``atan2(fx, m g - fy)``. Returns ``x_ref`` (8,)
-    and ``u_ref`` (2,), N; the tilt lies in (-pi/2, pi/2).
+    solved by Newton's method in ``psi`` from ``atan2(fx, m g - fy)``; the tilt lies in
+    (-pi/2, pi/2).
     """
     fx, fy = float(force_n[0]), float(force_n[1])
     vertical = params.total_mass_kg * params.gravity_m_s2 - fy
@@ -231,7 +240,8 @@ def trim(params: VehicleParams, force_n: np.ndarray, position_m: tuple[float, fl
             break
     sp, cp = math.sin(psi), math.cos(psi)
     ft = vertical / (cp + 2.0 * r * sp * sp * cp)
-    x_ref = np.zeros(N_STATES)
-    x_ref[0], x_ref[1] = position_m
-    x_ref[2] = x_ref[3] = psi
-    return x_ref, np.array((0.5 * ft, 0.5 * ft))
+    xu_ref = np.zeros(N_STATES + N_INPUTS)
+    xu_ref[0], xu_ref[1] = position_m
+    xu_ref[2] = xu_ref[3] = psi
+    xu_ref[N_STATES:] = 0.5 * ft
+    return xu_ref

@@ -15,7 +15,7 @@ check.
 by the 8-dimensional estimate (preset ``"paper"``).
 
 :class:`TrimTargetSelector` (the default) takes the estimated external force instead and
-returns the belief's *exact* nonlinear steady state under it (:func:`~autopilot.core.model.trim`:
+returns the belief's *exact* nonlinear steady state under it (:func:`~autopilot.core.model.trim_point`:
 tilted into the wind, the load in line, the thrust that holds it), with the same limit
 check. Against the hover linearisation that trim is a steady state of
 ``x+ = Ad x + Bd u + cd + d`` for one ``d`` (:meth:`TrimTargetSelector.equivalent_disturbance`),
@@ -27,12 +27,12 @@ would hold as an offset.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
 
-from autopilot.core.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel, trim
+from autopilot.core.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel, trim_point
 from autopilot.errors import ModelStructureError
 from autopilot.params import VehicleParams
 
@@ -43,11 +43,17 @@ _MAX_CONDITION = 1e10
 
 @dataclass(frozen=True, eq=False)
 class Target:
-    """A steady state ``x_ref`` (state units) with its trim input ``u_ref`` (N) for ``y_ref_m``."""
+    """A steady state ``x_ref`` (state units) with its trim input ``u_ref`` (N) for ``y_ref_m``:
+    the two parts (views) of ``xu_ref``, which the matrices acting on both take at once."""
 
-    x_ref: np.ndarray  # (8,)
-    u_ref: np.ndarray  # (2,)
+    xu_ref: np.ndarray  # (10,): [x_ref, u_ref]
     y_ref_m: tuple[float, float]
+    x_ref: np.ndarray = field(init=False)  # (8,)
+    u_ref: np.ndarray = field(init=False)  # (2,)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "x_ref", self.xu_ref[:N_STATES])
+        object.__setattr__(self, "u_ref", self.xu_ref[N_STATES:])
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,7 +105,7 @@ class TargetSelector:
         z, info = self._getrs(self._lu, self._piv, rhs)
         if info != 0:
             raise ModelStructureError(f"LAPACK getrs failed (info {info})")
-        target = Target(x_ref=z[:N_STATES], u_ref=z[N_STATES:], y_ref_m=(y0, y1))
+        target = Target(xu_ref=z, y_ref_m=(y0, y1))
         return TargetSolution(*check_limits(self._limits, target), target)
 
 
@@ -108,13 +114,14 @@ class TrimTargetSelector:
 
     def __init__(self, params: VehicleParams, model: DiscreteModel, limits: ConstraintSet) -> None:
         self._params = params
-        self._i_minus_ad = np.eye(N_STATES) - model.ad
-        self._bd, self._cd = model.bd, model.cd
+        self._steady = np.hstack([np.eye(N_STATES) - model.ad, -model.bd])  # [I - Ad, -Bd]
+        self._cd = model.cd
         self._limits = limits
 
     def equivalent_disturbance(self, target: Target, force_n: np.ndarray) -> np.ndarray:
-        """``d`` with ``target`` a steady state of ``x+ = Ad x + Bd u + cd + d`` (state units per period)."""
-        d: np.ndarray = self._i_minus_ad @ target.x_ref - self._bd @ target.u_ref - self._cd
+        """``d = (I - Ad) x_ref - Bd u_ref - cd``, with which ``target`` is a steady state of
+        ``x+ = Ad x + Bd u + cd + d`` (state units per period)."""
+        d: np.ndarray = self._steady @ target.xu_ref - self._cd
         return d
 
     def solve(self, y_ref_m: tuple[float, float], force_n: np.ndarray) -> TargetSolution:
@@ -122,8 +129,7 @@ class TrimTargetSelector:
         y0, y1 = float(y_ref_m[0]), float(y_ref_m[1])
         if not (math.isfinite(y0) and math.isfinite(y1)):
             return TargetSolution(False, f"reference ({y0}, {y1}) m is not finite", None)
-        x_ref, u_ref = trim(self._params, force_n, (y0, y1))
-        target = Target(x_ref=x_ref, u_ref=u_ref, y_ref_m=(y0, y1))
+        target = Target(xu_ref=trim_point(self._params, force_n, (y0, y1)), y_ref_m=(y0, y1))
         return TargetSolution(*check_limits(self._limits, target), target)
 
 

@@ -48,14 +48,19 @@ class TerminalSet:
     row_weight: np.ndarray  # (22,)
     row_names: tuple[str, ...]
 
-    def margins(self, x_ref: np.ndarray, u_ref: np.ndarray) -> np.ndarray:
-        """Slack ``b_i - a_i'z_ref`` of every row at the target (unit of the row)."""
-        slack: np.ndarray = self.row_offset - self.row_target[:, :8] @ x_ref - self.row_target[:, 8:] @ u_ref
+    def margins(self, xu_ref: np.ndarray) -> np.ndarray:
+        """Slack ``b_i - a_i'z_ref`` of every row at the target ``z_ref = [x_ref, u_ref]`` (10,)
+        (unit of the row)."""
+        slack: np.ndarray = self.row_offset - self.row_target @ xu_ref
         return slack
 
     def gamma(self, x_ref: np.ndarray, u_ref: np.ndarray) -> float:
         """Exact largest ``gamma`` such that the ellipsoid and ``u_ref - K e`` meet every limit."""
-        margin: list[float] = self.margins(x_ref, u_ref).tolist()
+        return self.gamma_at(np.concatenate((x_ref, u_ref)))
+
+    def gamma_at(self, xu_ref: np.ndarray) -> float:
+        """:meth:`gamma` for the target ``[x_ref, u_ref]`` (10,) in one array."""
+        margin: list[float] = self.margins(xu_ref).tolist()
         if not all(m > 0.0 for m in margin):
             return 0.0
         weight: list[float] = self.row_weight.tolist()
