@@ -256,8 +256,8 @@ class Controller:
         x0 = np.asarray(state, dtype=float)
         if x0.shape != (N_STATES,):
             raise ControllerError(f"state has shape {x0.shape}; expected ({N_STATES},)")
-        x_m, y_m = float(x0[0]), float(x0[1])
-        if not all(map(math.isfinite, x0.tolist())):
+        x_list: list[float] = x0.tolist()
+        if not all(map(math.isfinite, x_list)):
             self._estimator.invalidate()
             return self._without_state(MpcStatus.NON_FINITE_STATE, t0)
 
@@ -268,7 +268,7 @@ class Controller:
         t1 = self._timer()
         distance_m = governor_distance(self._config.governor_distance_m, float(self._target.x_ref[2]),
                                        self._tilt_limit_rad)
-        reference = governed_reference((x_m, y_m), self._reference_m, distance_m)
+        reference = governed_reference((x_list[0], x_list[1]), self._reference_m, distance_m)
         solution = self._selector.solve(reference, estimate)
         if solution.target is not None:
             self._d_hat = self._selector.equivalent_disturbance(solution.target, estimate)

@@ -135,8 +135,8 @@ class TrimTargetSelector:
 
 def check_limits(lim: ConstraintSet, target: Target) -> tuple[bool, str]:
     """Whether ``target`` meets every state and input limit; else the first limit it breaks."""
-    x_ref, u_ref = target.x_ref.tolist(), target.u_ref.tolist()
-    if not all(map(math.isfinite, x_ref + u_ref)):
+    xu_ref: list[float] = target.xu_ref.tolist()
+    if not all(map(math.isfinite, xu_ref)):
         return False, "the target is not finite (nor is the disturbance estimate it was solved with)"
     rows = (lim.h @ target.x_ref).tolist()
     for i, (row, row_limit) in enumerate(zip(rows, lim.h_limit.tolist(), strict=True)):
@@ -144,7 +144,7 @@ def check_limits(lim: ConstraintSet, target: Target) -> tuple[bool, str]:
             name, unit = lim.names[i], lim.units[i]
             return False, (f"{name} = {row:.4g} {unit} at the target is outside "
                            f"|{name}| <= {row_limit:g} {unit}")
-    for j, u in enumerate(u_ref):
+    for j, u in enumerate(xu_ref[N_STATES:]):
         if abs(u) > lim.u_limit_n:
             return False, f"u{j + 1} = {u:.2f} N at the target exceeds |u| <= {lim.u_limit_n:g} N"
     return True, ""
