@@ -3,6 +3,8 @@ nonlinear dynamics (1 ms steps) over the same command timeline."""
 
 from __future__ import annotations
 
+import statistics
+
 import numpy as np
 
 from autopilot.core.delay import DelayCompensator
@@ -93,3 +95,24 @@ def test_the_force_sample_reads_a_steady_force_off_two_measured_states() -> None
     comp.force_sample(250_000, x0)
     np.testing.assert_allclose(comp.force_sample(350_000, x1), force, atol=1e-3)
     assert comp.force_sample(350_000, x1) is None  # the same unit again: no time passed
+
+
+def test_the_delay_follows_every_new_report_and_command_after_being_read() -> None:
+    """The window medians are kept between reads: each new report or command must still move them."""
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4)
+    reported, own, response = [0.111, 0.121], [0.010 + 0.001], [0.001]
+    comp.record_command(100_000, HOVER, state_age_s=0.010, response_s=0.001)
+    for latency in reported:
+        comp.observe_unit(latency)
+    for step in range(4):
+        want_link = max(0.0, statistics.median(reported) - statistics.median(own))
+        assert comp.link_latency_s == want_link
+        assert comp.delay_s(0.02) == want_link + 0.02 + statistics.median(response)
+        if step % 2:
+            reported.append(0.2 + 0.05 * step)
+            comp.observe_unit(reported[-1])
+        else:
+            age_s, response_s = 0.03 + 0.01 * step, 0.002 + 0.001 * step
+            own.append(age_s + response_s)
+            response.append(response_s)
+            comp.record_command(200_000 + step, HOVER, state_age_s=age_s, response_s=response_s)
