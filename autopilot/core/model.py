@@ -23,6 +23,7 @@ over a period its effect is exactly the linear :func:`force_response`.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,7 +43,9 @@ __all__ = [
     "force_response",
     "linearise",
     "predict",
+    "predict_floats",
     "trim",
+    "trim_point",
 ]
 
 N_STATES = 8
@@ -136,7 +139,18 @@ def predict(params: VehicleParams, x: np.ndarray, u_n: np.ndarray, duration_s: f
             steps: int, force_n: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """The belief's nonlinear state after ``duration_s`` (s) from ``x`` under the held thrusts
     ``u_n`` (N) and the constant external force ``force_n`` (N, on the vehicle as a whole):
-    ``steps`` classical RK4 steps.
+    ``steps`` classical RK4 steps (:func:`predict_floats`), as an array (8,).
+    """
+    return np.array(predict_floats(params, np.asarray(x, dtype=float).tolist(), float(u_n[0]), float(u_n[1]),
+                                   duration_s, steps, float(force_n[0]), float(force_n[1])))
+
+
+def predict_floats(params: VehicleParams, x: Sequence[float], u1_n: float, u2_n: float, duration_s: float,
+                   steps: int, fx_n: float = 0.0, fy_n: float = 0.0) -> tuple[float, ...]:
+    """:func:`predict` on plain floats: the state (8 floats) after ``duration_s`` (s) from ``x``
+    (8 floats) under the held thrusts ``u1_n``, ``u2_n`` and the external force ``(fx_n, fy_n)``
+    (N). The callers that run every cycle use it, as a numpy call on 8 numbers costs more than
+    the arithmetic.
 
     The tilt has a constant second derivative while the thrusts are held, so ``psi`` and
     ``psi_dot`` are exact; only the load angle is integrated, and the velocities and
@@ -144,34 +158,35 @@ def predict(params: VehicleParams, x: np.ndarray, u_n: np.ndarray, duration_s: f
     """
     md, ml = params.drone_mass_kg, params.load_mass_kg
     m, lr = md + ml, params.tether_length_m
-    f1, f2 = float(u_n[0]), float(u_n[1])
-    ft = f1 + f2
+    ft = u1_n + u2_n
     a, b, k, c = ft / m, ft * ml / (md * m), lr * ml / m, ft / (lr * md)
     g = params.gravity_m_s2
-    fx, fy = float(force_n[0]) / m, float(force_n[1]) / m
-    ap = (f2 - f1) * params.arm_length_m / params.inertia_kg_m2
-    px, py, psi, th, vx, vy, pd, td = (float(v) for v in x)
+    fx, fy = fx_n / m, fy_n / m
+    ap = (u2_n - u1_n) * params.arm_length_m / params.inertia_kg_m2
+    px, py, psi, th, vx, vy, pd, td = x
     sin, cos = math.sin, math.cos
     h = duration_s / steps
     half = 0.5 * h
 
-    def accel(psi_s: float, th_s: float, td_s: float) -> tuple[float, float, float]:
-        """(ax, ay, theta_ddot) of the drone and the load at one stage."""
-        sp, cp, st, ct = sin(psi_s), cos(psi_s), sin(th_s), cos(th_s)
+    def accel(sp: float, cp: float, th_s: float, td_s: float) -> tuple[float, float, float]:
+        """(ax, ay, theta_ddot) of the drone and the load at one stage; ``sp``, ``cp``: sin and cos of psi."""
+        st, ct = sin(th_s), cos(th_s)
         rel, q = sp * ct - cp * st, td_s * td_s
         return (-a * sp - b * ct * rel + k * st * q + fx,
                 a * cp + b * st * (sp * ct + cp * st) - k * ct * q - g + fy, c * rel)
 
+    sp0, cp0 = sin(psi), cos(psi)  # the tilt's sine and cosine at the start of each step
     for _ in range(steps):
         psi_mid = psi + half * pd + 0.5 * half * half * ap
         psi_end = psi + h * pd + 0.5 * h * h * ap
-        ax1, ay1, tdd1 = accel(psi, th, td)
+        sp_mid, cp_mid, sp_end, cp_end = sin(psi_mid), cos(psi_mid), sin(psi_end), cos(psi_end)
+        ax1, ay1, tdd1 = accel(sp0, cp0, th, td)
         td2 = td + half * tdd1
-        ax2, ay2, tdd2 = accel(psi_mid, th + half * td, td2)
+        ax2, ay2, tdd2 = accel(sp_mid, cp_mid, th + half * td, td2)
         td3 = td + half * tdd2
-        ax3, ay3, tdd3 = accel(psi_mid, th + half * td2, td3)
+        ax3, ay3, tdd3 = accel(sp_mid, cp_mid, th + half * td2, td3)
         td4 = td + h * tdd3
-        ax4, ay4, tdd4 = accel(psi_end, th + h * td3, td4)
+        ax4, ay4, tdd4 = accel(sp_end, cp_end, th + h * td3, td4)
         # Positions integrate the velocity stages v, v + h/2 a1, v + h/2 a2, v + h a3.
         px += h * vx + h * h / 6.0 * (ax1 + ax2 + ax3)
         py += h * vy + h * h / 6.0 * (ay1 + ay2 + ay3)
@@ -179,8 +194,8 @@ def predict(params: VehicleParams, x: np.ndarray, u_n: np.ndarray, duration_s: f
         vx += h / 6.0 * (ax1 + 2.0 * (ax2 + ax3) + ax4)
         vy += h / 6.0 * (ay1 + 2.0 * (ay2 + ay3) + ay4)
         td += h / 6.0 * (tdd1 + 2.0 * (tdd2 + tdd3) + tdd4)
-        psi, pd = psi_end, pd + h * ap
-    return np.array([px, py, psi, th, vx, vy, pd, td])
+        psi, pd, sp0, cp0 = psi_end, pd + h * ap, sp_end, cp_end
+    return px, py, psi, th, vx, vy, pd, td
 
 
 def force_response(params: VehicleParams, dt_s: float) -> np.ndarray:
@@ -194,12 +209,20 @@ def force_response(params: VehicleParams, dt_s: float) -> np.ndarray:
 
 def trim(params: VehicleParams, force_n: np.ndarray, position_m: tuple[float, float]
          ) -> tuple[np.ndarray, np.ndarray]:
-    """The belief's exact steady state at ``position_m`` under the external ``force_n`` (N).
+    """The belief's exact steady state at ``position_m`` under the external ``force_n`` (N):
+    ``x_ref`` (8,) and ``u_ref`` (2,), N, the two parts of :func:`trim_point`."""
+    xu_ref = trim_point(params, force_n, position_m)
+    return xu_ref[:N_STATES], xu_ref[N_STATES:]
+
+
+def trim_point(params: VehicleParams, force_n: np.ndarray, position_m: tuple[float, float]) -> np.ndarray:
+    """The belief's exact steady state at ``position_m`` under the external ``force_n`` (N) and
+    its trim input, in one array ``[x_ref, u_ref]`` (10,), state units and N.
 
     Still, with the load in line with the body (``theta = psi``) and equal thrusts ``ft / 2``:
     ``ft sin psi = fx`` and ``ft (cos psi + (m_l / m_d) sin psi sin 2 psi) = m g - fy``,
-    solved by Newton's method in ``psi`` from ``atan2(fx, m g - fy)``. Returns ``x_ref`` (8,)
-    and ``u_ref`` (2,), N; the tilt lies in (-pi/2, pi/2).
+    solved by Newton's method in ``psi`` from ``atan2(fx, m g - fy)``; the tilt lies in
+    (-pi/2, pi/2).
     """
     fx, fy = float(force_n[0]), float(force_n[1])
     vertical = params.total_mass_kg * params.gravity_m_s2 - fy
@@ -217,7 +240,8 @@ def trim(params: VehicleParams, force_n: np.ndarray, position_m: tuple[float, fl
             break
     sp, cp = math.sin(psi), math.cos(psi)
     ft = vertical / (cp + 2.0 * r * sp * sp * cp)
-    x_ref = np.zeros(N_STATES)
-    x_ref[0], x_ref[1] = position_m
-    x_ref[2] = x_ref[3] = psi
-    return x_ref, np.full(N_INPUTS, 0.5 * ft)
+    xu_ref = np.zeros(N_STATES + N_INPUTS)
+    xu_ref[0], xu_ref[1] = position_m
+    xu_ref[2] = xu_ref[3] = psi
+    xu_ref[N_STATES:] = 0.5 * ft
+    return xu_ref

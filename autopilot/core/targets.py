@@ -15,7 +15,7 @@ check.
 by the 8-dimensional estimate (preset ``"paper"``).
 
 :class:`TrimTargetSelector` (the default) takes the estimated external force instead and
-returns the belief's *exact* nonlinear steady state under it (:func:`~autopilot.core.model.trim`:
+returns the belief's *exact* nonlinear steady state under it (:func:`~autopilot.core.model.trim_point`:
 tilted into the wind, the load in line, the thrust that holds it), with the same limit
 check. Against the hover linearisation that trim is a steady state of
 ``x+ = Ad x + Bd u + cd + d`` for one ``d`` (:meth:`TrimTargetSelector.equivalent_disturbance`),
@@ -26,12 +26,13 @@ would hold as an offset.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
 
-from autopilot.core.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel, trim
+from autopilot.core.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel, trim_point
 from autopilot.errors import ModelStructureError
 from autopilot.params import VehicleParams
 
@@ -42,11 +43,17 @@ _MAX_CONDITION = 1e10
 
 @dataclass(frozen=True, eq=False)
 class Target:
-    """A steady state ``x_ref`` (state units) with its trim input ``u_ref`` (N) for ``y_ref_m``."""
+    """A steady state ``x_ref`` (state units) with its trim input ``u_ref`` (N) for ``y_ref_m``:
+    the two parts (views) of ``xu_ref``, which the matrices acting on both take at once."""
 
-    x_ref: np.ndarray  # (8,)
-    u_ref: np.ndarray  # (2,)
+    xu_ref: np.ndarray  # (10,): [x_ref, u_ref]
     y_ref_m: tuple[float, float]
+    x_ref: np.ndarray = field(init=False)  # (8,)
+    u_ref: np.ndarray = field(init=False)  # (2,)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "x_ref", self.xu_ref[:N_STATES])
+        object.__setattr__(self, "u_ref", self.xu_ref[N_STATES:])
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,7 +96,7 @@ class TargetSelector:
     def solve(self, y_ref_m: tuple[float, float], d_hat: np.ndarray) -> TargetSolution:
         """The target for output ``y_ref_m`` (m) under disturbance ``d_hat`` (state units per period)."""
         y0, y1 = float(y_ref_m[0]), float(y_ref_m[1])
-        if not (np.isfinite(y0) and np.isfinite(y1)):
+        if not (math.isfinite(y0) and math.isfinite(y1)):
             return TargetSolution(False, f"reference ({y0}, {y1}) m is not finite", None)
         rhs = self._rhs
         rhs[:N_STATES] = self._cd + d_hat
@@ -98,7 +105,7 @@ class TargetSelector:
         z, info = self._getrs(self._lu, self._piv, rhs)
         if info != 0:
             raise ModelStructureError(f"LAPACK getrs failed (info {info})")
-        target = Target(x_ref=z[:N_STATES], u_ref=z[N_STATES:], y_ref_m=(y0, y1))
+        target = Target(xu_ref=z, y_ref_m=(y0, y1))
         return TargetSolution(*check_limits(self._limits, target), target)
 
 
@@ -107,41 +114,37 @@ class TrimTargetSelector:
 
     def __init__(self, params: VehicleParams, model: DiscreteModel, limits: ConstraintSet) -> None:
         self._params = params
-        self._i_minus_ad = np.eye(N_STATES) - model.ad
-        self._bd, self._cd = model.bd, model.cd
+        self._steady = np.hstack([np.eye(N_STATES) - model.ad, -model.bd])  # [I - Ad, -Bd]
+        self._cd = model.cd
         self._limits = limits
 
     def equivalent_disturbance(self, target: Target, force_n: np.ndarray) -> np.ndarray:
-        """``d`` with ``target`` a steady state of ``x+ = Ad x + Bd u + cd + d`` (state units per period)."""
-        d: np.ndarray = self._i_minus_ad @ target.x_ref - self._bd @ target.u_ref - self._cd
+        """``d = (I - Ad) x_ref - Bd u_ref - cd``, with which ``target`` is a steady state of
+        ``x+ = Ad x + Bd u + cd + d`` (state units per period)."""
+        d: np.ndarray = self._steady @ target.xu_ref - self._cd
         return d
 
     def solve(self, y_ref_m: tuple[float, float], force_n: np.ndarray) -> TargetSolution:
         """The target for output ``y_ref_m`` (m) under the external force ``force_n`` (N)."""
         y0, y1 = float(y_ref_m[0]), float(y_ref_m[1])
-        if not (np.isfinite(y0) and np.isfinite(y1)):
+        if not (math.isfinite(y0) and math.isfinite(y1)):
             return TargetSolution(False, f"reference ({y0}, {y1}) m is not finite", None)
-        x_ref, u_ref = trim(self._params, force_n, (y0, y1))
-        target = Target(x_ref=x_ref, u_ref=u_ref, y_ref_m=(y0, y1))
+        target = Target(xu_ref=trim_point(self._params, force_n, (y0, y1)), y_ref_m=(y0, y1))
         return TargetSolution(*check_limits(self._limits, target), target)
 
 
 def check_limits(lim: ConstraintSet, target: Target) -> tuple[bool, str]:
     """Whether ``target`` meets every state and input limit; else the first limit it breaks."""
-    if not (np.all(np.isfinite(target.x_ref)) and np.all(np.isfinite(target.u_ref))):
+    xu_ref: list[float] = target.xu_ref.tolist()
+    if not all(map(math.isfinite, xu_ref)):
         return False, "the target is not finite (nor is the disturbance estimate it was solved with)"
-    rows = lim.h @ target.x_ref
-    if (np.abs(rows) <= lim.h_limit).all() and (np.abs(target.u_ref) <= lim.u_limit_n).all():
-        return True, ""
-    bad = np.flatnonzero(np.abs(rows) > lim.h_limit)
-    if bad.size:
-        i = int(bad[0])
-        name, unit = lim.names[i], lim.units[i]
-        return False, (f"{name} = {rows[i]:.4g} {unit} at the target is outside "
-                       f"|{name}| <= {lim.h_limit[i]:g} {unit}")
-    bad = np.flatnonzero(np.abs(target.u_ref) > lim.u_limit_n)
-    if bad.size:
-        j = int(bad[0])
-        return False, (f"u{j + 1} = {target.u_ref[j]:.2f} N at the target exceeds "
-                       f"|u| <= {lim.u_limit_n:g} N")
+    rows = (lim.h @ target.x_ref).tolist()
+    for i, (row, row_limit) in enumerate(zip(rows, lim.h_limit.tolist(), strict=True)):
+        if abs(row) > row_limit:
+            name, unit = lim.names[i], lim.units[i]
+            return False, (f"{name} = {row:.4g} {unit} at the target is outside "
+                           f"|{name}| <= {row_limit:g} {unit}")
+    for j, u in enumerate(xu_ref[N_STATES:]):
+        if abs(u) > lim.u_limit_n:
+            return False, f"u{j + 1} = {u:.2f} N at the target exceeds |u| <= {lim.u_limit_n:g} N"
     return True, ""
