@@ -649,13 +649,17 @@ class MpcSolver:
         ``(y, mu)``, so it is rigorous whatever the solver returns; the reach QP, warm-started
         from the working set of ``warm_lam``, makes it tight.
         """
-        sense = _warm_sense(self._reach_sense, warm_lam)
-        np.matmul(self._reach_f, e0, out=self._reach_f_e0)
-        flag, v, used, lam = self._solve_qp(self._qp_reach, sense, self._reach_f_e0, start_s,
-                                            time_limit_s)
+        flag, v, used, lam = self._solve_reach(e0, warm_lam, start_s, time_limit_s)
         if flag != _DAQP_OPTIMAL:
             return 0.0, used
         return self._bound(self._reach_r0 @ e0, v, lam, _REACH_WEIGHT), used
+
+    def _solve_reach(self, e0: np.ndarray, warm_lam: np.ndarray, start_s: float,
+                     time_limit_s: float | None) -> tuple[int, np.ndarray, int, np.ndarray]:
+        """The reach QP (weight ``_REACH_WEIGHT``, built once), warm-started from ``warm_lam``'s working set."""
+        np.matmul(self._reach_f, e0, out=self._reach_f_e0)
+        return self._solve_qp(self._qp_reach, _warm_sense(self._reach_sense, warm_lam), self._reach_f_e0,
+                              start_s, time_limit_s)
 
     def _bound(self, r0: np.ndarray, v: np.ndarray, lam: np.ndarray, weight: float) -> float:
         """The lower bound of :meth:`_reach_bound` from the solution ``v`` and multipliers
@@ -714,9 +718,7 @@ class MpcSolver:
             if weight <= mu_low:
                 break  # the largest weight leaves the set and proves nothing
             if weight == _REACH_WEIGHT:
-                flag, v, used, lam_next = self._solve_qp(
-                    self._qp_reach, _warm_sense(self._reach_sense, lam),
-                    np.matmul(self._reach_f, e0, out=self._reach_f_e0), start_s, time_limit_s)
+                flag, v, used, lam_next = self._solve_reach(e0, lam, start_s, time_limit_s)
             else:
                 flag, v, used, lam_next = self._solve_weighted(weight, r0, lam, start_s, time_limit_s)
             iterations += used
