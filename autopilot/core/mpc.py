@@ -271,6 +271,7 @@ class MpcMatrices:
     constraints_hinv: np.ndarray  # C H^-1, for the working-set KKT systems of path 3
     constraints_gram: np.ndarray  # C H^-1 C'
     hinv_reach: np.ndarray  # H^-1 M', (2N, 8), with L'e_N = reach_r0 e0 + M v
+    constraints_reach: np.ndarray  # C H^-1 M'
     qp_e0: np.ndarray  # [F; free rows] e0: linear cost and row offsets
     reach_r0: np.ndarray  # L'e_N = reach_r0 e0 + reach_m v
     reach_m: np.ndarray
@@ -360,7 +361,8 @@ def mpc_matrices(model: DiscreteModel, limits: ConstraintSet, terminal: Terminal
     return MpcMatrices(
         horizon=horizon, lqr=lqr, verify=verify, q_weights=np.tile(q_diag, horizon), r_weights=r_weights,
         hessian=hessian, rows=rows, constraints=constraints, constraints_hinv=constraints_hinv,
-        constraints_gram=constraints_hinv @ constraints.T, hinv_reach=hinv_reach, qp_e0=qp_e0,
+        constraints_gram=constraints_hinv @ constraints.T, hinv_reach=hinv_reach,
+        constraints_reach=constraints_hinv @ reach_m.T, qp_e0=qp_e0,
         reach_r0=reach_r0, reach_m=reach_m,
         reach_f=qp_e0[:n_v] + _REACH_WEIGHT * reach_m.T @ reach_r0, reach_hessian=reach_hessian,
         rows_t=np.ascontiguousarray(rows.T), rows_u=rows @ np.kron(np.ones((horizon, 1)), np.eye(m)),
@@ -444,8 +446,7 @@ class MpcSolver:
         self._reach_gram = matrices.reach_m.T @ matrices.reach_m
         self._constraints, self._constraints_hinv = matrices.constraints, matrices.constraints_hinv
         self._hinv = matrices.constraints_hinv[:n_v]  # the first rows of C are I
-        self._constraints_gram, self._hinv_reach = matrices.constraints_gram, matrices.hinv_reach
-        self._constraints_reach = matrices.constraints_hinv @ matrices.reach_m.T  # C H^-1 M'
+        self._constraints_gram, self._constraints_reach = matrices.constraints_gram, matrices.constraints_reach
         self._free = np.zeros((n_v, n + 1))  # H^-1 [-f, -M']
         self._free[:, 1:] = -matrices.hinv_reach
         self._weighted_sense = self._sense_hard.copy()
