@@ -48,7 +48,11 @@ def test_a_60_s_flight_tlog_has_each_stream_once_at_its_rate(tmp_path: Path) -> 
     msgs = dump(tlog, "ATTITUDE,HEARTBEAT", 1)
     # Streams follow the vehicle's clock: simulated time in lockstep, which ATTITUDE carries in time_boot_ms.
     att_s = np.array([m["data"]["time_boot_ms"] for m in msgs if m["meta"]["type"] == "ATTITUDE"]) * 1e-3
-    beats = sum(1 for m in msgs if m["meta"]["type"] == "HEARTBEAT")
+    # Heartbeats between the first and the last ATTITUDE: before the simulator's first state unit the
+    # autopilot beats on the wall clock, and a slow start (a loaded machine) adds beats there.
+    kinds = [m["meta"]["type"] for m in msgs]
+    first, last = kinds.index("ATTITUDE"), len(kinds) - 1 - kinds[::-1].index("ATTITUDE")
+    beats = kinds[first:last].count("HEARTBEAT")
     span_s = att_s[-1] - att_s[0]
     assert span_s > 50.0 and len(att_s) == pytest.approx(10 * span_s, abs=2)  # 10 Hz, each once (not 30)
     att_gaps = np.diff(att_s)
