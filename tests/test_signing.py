@@ -87,6 +87,11 @@ def test_signed_links_refuse_and_count_unsigned_forged_replayed_and_stale(tmp_pa
                              tick=lambda: gs.send(gs.mav.heartbeat_encode(6, 8, 0, 0, 0)), tick_s=0.5)
             assert hb is not None, ap.stderr()
             assert hb.msg.get_msgbuf()[2] & 0x01, "the vehicle's HEARTBEAT is not signed"
+            # The autopilot beats before the simulator's first state unit; the count below starts from the
+            # hold it takes on that unit, so wait for the hold's target (a slow start must not merge the two).
+            hold = gs.wait_for(lambda r: r.msg.get_type() == "POSITION_TARGET_LOCAL_NED", 10.0,
+                               tick=lambda: gs.send(gs.mav.heartbeat_encode(6, 8, 0, 0, 0)), tick_s=0.5)
+            assert hold is not None, ap.stderr()
             offboard = gs.mav.command_long_encode(SYSID, 1, M.MAV_CMD_DO_SET_MODE, 0,
                                                   M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)
             ack = gs.wait_for(lambda r: r.msg.get_type() == "COMMAND_ACK", 5.0,
@@ -109,9 +114,9 @@ def test_signed_links_refuse_and_count_unsigned_forged_replayed_and_stale(tmp_pa
                 hostile.append(replays[i])
             for i, data in enumerate(hostile):
                 gs.link.endpoint.send(data)
-                if i % 40 == 0:
+                if i % 40 == 0:  # paced so a reader stalled for 0.25 s loses none (a socket holds 256)
                     keep_alive()
-                    gs.wait_for(lambda r: False, 0.01)
+                    gs.wait_for(lambda r: False, 0.05)
             for i in range(GOOD):
                 keep_alive(1.0 + 0.01 * (i + 1), 1.0)
                 gs.wait_for(lambda r: False, 0.02)
