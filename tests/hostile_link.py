@@ -12,7 +12,8 @@ datagrams to each of three targets, at ``--rate`` per target per second:
   simulator serves as its autopilot);
 * the autopilot's ground-station port ``--gcs``, from a socket of its own.
 
-It sniffs every HIL_ACTUATOR_CONTROLS the autopilot sends and counts non-finite controls.
+It sniffs every HIL_ACTUATOR_CONTROLS the autopilot sends and counts non-finite controls,
+and counts the state units (ODOMETRY) it hands to the autopilot's socket.
 On SIGINT it writes the counts (sent by kind and target, commands seen) to ``--json``.
 Every hostile frame is drawn from a seeded ``numpy`` Generator (see :func:`hostile_frame`)
 before ``ready`` is printed (``--pool`` per target, sent in turn; all distinct by default),
@@ -160,13 +161,14 @@ class Relay:
         self.gcs_addr = ("127.0.0.1", args.gcs)
         self.ap_addr: tuple[str, int] | None = None
         self.sniffer = new_mav(0, 0)
+        self.unit_sniffer = new_mav(0, 0)
         self.flood_started_s: float | None = None
         self.rounds = 0  # flood rounds sent (one datagram to each target per round)
         self.stop = False
         pool = min(args.pool, args.count) if args.pool else args.count
         self.frames = {target: [self._draw() for _ in range(pool)] for target in _TARGETS}
         self.counts = {"sent": {t: dict.fromkeys(KINDS, 0) for t in _TARGETS},
-                       "relayed_up": 0, "relayed_down": 0, "commands": 0, "non_finite_commands": 0,
+                       "relayed_up": 0, "relayed_down": 0, "units_down": 0, "commands": 0, "non_finite_commands": 0,
                        "flood_s": 0.0, "rate_per_target_hz": args.rate}
 
     def _draw(self) -> tuple[str, bytes]:
@@ -200,6 +202,8 @@ class Relay:
                 if self.ap_addr is not None and addr == self.sim_addr:
                     self.to_ap.sendto(data, self.ap_addr)
                     self.counts["relayed_down"] += 1
+                    self.counts["units_down"] += sum(1 for msg in self.unit_sniffer.parse_buffer(data) or []
+                                                     if msg.get_type() == "ODOMETRY")
         if self.to_gcs in ready:  # the autopilot streams to us once we sent a valid frame: drain it
             while True:
                 try:

@@ -4,9 +4,10 @@ link and into the autopilot's ground-station port, against an unloaded flight of
 
 What flies must not change: no crash, no non-finite command, every hostile frame counted
 by reason, the vehicle at its target, no fallbacks or stale episodes that the clean flight
-did not have, no state units lost. What the flood costs in time (compute, misses) moves with
-the machine's load, so it is measured where there are enough cycles to resolve it, beside a
-clean flight in the same run: ``benchmarks/hostile_flood.py``; this test only prints it.
+did not have, no more than 5 % of the state units handed to the autopilot lost in it. What
+the flood costs in time (compute, misses) moves with the machine's load, so it is measured
+where there are enough cycles to resolve it, beside a clean flight in the same run:
+``benchmarks/hostile_flood.py``; this test only prints it.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ RATE_HZ = 5000.0  # per target: about 250 kB/s of MAVLink, well within a UDP lin
 FLIGHT_S = 28.0
 TARGET_M = (2.0, 3.0)
 ARRIVAL_M = 0.1
+SIM_RATE_HZ = 50.0  # vehicle-sim's real-time state rate (its default)
 
 
 def _final_error_m(rows: list[dict[str, str]]) -> float:
@@ -43,6 +45,10 @@ def test_hostile_flood_on_every_port_changes_nothing_that_flies(tmp_path: Path) 
     errors = {"clean": _final_error_m(clean["rows"]), "flood": _final_error_m(loaded["rows"])}
     print(f"\nhostile flood: {sent} datagrams in {relay['flood_s']:.1f} s ({RATE_HZ:g}/s per target), by kind "
           f"{relay['sent']}")
+    for name, run in (("clean", clean), ("flood", loaded)):
+        report = run["report"]
+        print(f"{name}: state units: simulated {round(report['sim_s'] * SIM_RATE_HZ) + 1} between the first and the "
+              f"last received, relayed {run['relay']['units_down']}, received {report['state_units']}")
     print(f"autopilot rejected {rep['rejected_frames']}, setpoint refusals {rep['setpoint_refusals']}")
     print(f"vehicle-sim rejected {loaded['sim_rejected']}, ignored commands {loaded['sim_ignored']}")
     print(f"commands sniffed {relay['commands']} (non-finite {relay['non_finite_commands']}), trajectory rows "
@@ -61,7 +67,14 @@ def test_hostile_flood_on_every_port_changes_nothing_that_flies(tmp_path: Path) 
     # What flies: the same arrival, and nothing the clean flight did not need.
     assert max(errors.values()) < ARRIVAL_M, errors
     assert rep["fallbacks"] == rep_clean["fallbacks"] == {}, (rep["fallbacks"], rep_clean["fallbacks"])
-    assert rep["state_units"] >= 0.95 * rep_clean["state_units"], (rep["state_units"], rep_clean["state_units"])
+    # State units lost in the autopilot: received against those the relay handed to its socket. Units the
+    # simulator and the relay (sharing a core with the flood) fell behind on, on a loaded machine, are the
+    # harness's, not the autopilot's: printed, not asserted. With a CPU hog on both cores the autopilot
+    # lost 14 of 1,188 (its socket's default buffer; a 1 MiB one queued 0.5 s of junk ahead of the state
+    # and lost the vehicle).
+    for run in (clean, loaded):
+        assert run["report"]["state_units"] >= 0.95 * run["relay"]["units_down"], (
+            run["report"]["state_units"], run["relay"]["units_down"])
     assert rep["stale_episodes"] == 0 and rep["sim_restarts"] == 0
     # Every kind of junk reached its parser and was counted by reason.
     rejected = rep["rejected_frames"]

@@ -714,12 +714,11 @@ class FlightLoop:
             "setpoint_refusals": self.ground.setpoint_refusals if self.ground is not None else 0,
             "targets_accepted": self.targets_accepted,
             "shed": dict(self.shedder.shed),
+            "sim_s": self.sim_elapsed_s(),  # simulated time between the first and the latest unit
         }
         if self.options.lockstep:  # simulated over wall time between the first and the latest unit
-            sim_s = self.sim_elapsed_s()
             units_wall_s = self._units_wall_s[1] - self._units_wall_s[0]
-            extra["sim_s"] = sim_s
-            extra["realtime_factor"] = sim_s / units_wall_s if units_wall_s > 0 else None
+            extra["realtime_factor"] = extra["sim_s"] / units_wall_s if units_wall_s > 0 else None
         return self.monitor.report(**extra)
 
     def sim_elapsed_s(self) -> float:
