@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
+from machine import RunConditions  # noqa: E402 - benchmarks/machine.py
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
@@ -127,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int)
     parser.add_argument("--wire-sample", type=int, default=8)
     args = parser.parse_args(argv)
+    conditions = RunConditions()
     spec = load_spec(ROOT / "campaigns" / "envelope.toml")
     console = Console(highlight=False)
     where = _where_time_goes(spec, args.wire_sample) if args.wire_sample > 0 else None
@@ -179,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{f['bytes'] / 1e3:.0f}, {f['write_s'] * 1e3:.1f} / {f['read_s'] * 1e3:.1f}")
     console.print(table)
     if args.json:
+        out["conditions"] = conditions.finish()
         args.json.write_text(json.dumps(out, indent=1) + "\n")
     return 0
 

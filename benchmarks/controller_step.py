@@ -25,6 +25,8 @@ from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from machine import RunConditions  # noqa: E402 - benchmarks/machine.py
+
 from autopilot.core.controller import Controller  # noqa: E402
 from autopilot.params import ControllerConfig, VehicleParams  # noqa: E402
 from vehicle_sim.dynamics import simulate  # noqa: E402
@@ -136,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
     ControllerConfig.preset(args.preset)  # an unknown name fails before any flight
+    conditions = RunConditions()
     report = {name: run(start, args.repeats, args.preset) for name, start in SCENARIOS.items()}
     table = Table(title=f"controller cycle, ms, preset {args.preset} ({STEPS} closed-loop steps, "
                         f"median of {args.repeats})")
@@ -153,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, r in report.items():
         Console().print(f"{name} sources: {r['sources']}")
     if args.json:
+        report["conditions"] = conditions.finish()
         args.json.write_text(json.dumps(report, indent=2))
     return 0
 

@@ -36,6 +36,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from machine import RunConditions  # benchmarks/machine.py
 
 CLASSES = ("inside", "just_outside", "far", "angles", "swinging")
 SEED = 14
@@ -148,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.tree is None:
         sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    conditions = RunConditions()
     figures = {"ours": measure(args.states)}
     if args.baseline is not None:
         figures["baseline"] = _run_tree(args.baseline.resolve(), args.states)
@@ -166,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {kind:13s} p50 {c['p50_ms']:.3f} p99 {c['p99_ms']:.3f} "
                       f"max {c['max_ms']:.3f} ms  {c['sources']}")
     if args.json is not None:
+        if args.tree is None:
+            figures["conditions"] = conditions.finish()
         args.json.write_text(json.dumps(figures, indent=2))
     return 0
 

@@ -169,6 +169,16 @@ BENCHMARKS: tuple[Benchmark, ...] = (
 )
 
 
+def conditions(c: Data) -> str:
+    """The sentence under a benchmark's table, from the ``conditions`` its JSON records (benchmarks/machine.py)."""
+    text = f"Measured {c['date']} on {c['cores']} cores of {c['cpu']}"
+    if c["steal_s"] is None:
+        return text + "; the system does not count stolen time."
+    return (text + f"; the host took {c['steal_s']:.1f} of the run's {c['wall_s'] * c['cores']:.0f} CPU-seconds "
+            f"({c['steal_share']:.1%} steal); 1-minute load average {c['loadavg_1min'][0]:.1f} before, "
+            f"{c['loadavg_1min'][1]:.1f} after.")
+
+
 def render(data_dir: Path = DATA) -> str:
     """The Markdown of every benchmark whose data file exists, and the commands of those that do not."""
     lines = ["# Benchmark figures", "",
@@ -186,6 +196,8 @@ def render(data_dir: Path = DATA) -> str:
                   "| figure | value | target |", "| --- | --- | --- |"]
         lines += [f"| {row.figure} | {row.value(data)} | {row.target} |" for row in bench.rows]
         lines.append("")
+        if "conditions" in data:
+            lines += [conditions(data["conditions"]), ""]
     if missing:
         lines += ["## Not measured in this revision", ""]
         lines += [f"- {b.name}: `{b.command}`" for b in missing]

@@ -45,6 +45,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
+from machine import RunConditions  # noqa: E402 - benchmarks/machine.py
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
@@ -270,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="autopilot --params for our flights only (e.g. preset = \"paper\", the baseline's "
                              "controller, to compare the rest of the loop like for like)")
     args = parser.parse_args(argv)
+    conditions = RunConditions()
     extra = {"ours": ("--params", str(args.ours_params.resolve())) if args.ours_params else (), "baseline": ()}
     trees = {"ours": ROOT, **({"baseline": args.baseline.resolve()} if args.baseline is not None else {})}
     flown: dict[str, dict[str, Any]] = {name: {} for name in trees}
@@ -306,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
         results["ratios"] = ratios
     _print_table(results, flown)
     if args.json is not None:
+        results["conditions"] = conditions.finish()
         args.json.write_text(json.dumps(results, indent=2) + "\n")
     return 0
 

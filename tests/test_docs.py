@@ -33,3 +33,28 @@ def test_every_figure_names_a_benchmark_that_writes_its_data_file(tmp_path: Path
         assert argv[0] == "python" and (ROOT / argv[1]).is_file(), bench.command
         assert argv[argv.index("--json") + 1] == f"docs/data/{bench.name}.json", bench.command
     assert "Not measured in this revision" in docs.render(tmp_path)  # an empty data folder says so
+
+
+def _machine():  # noqa: ANN202 - as _render_docs
+    spec = importlib.util.spec_from_file_location("machine", ROOT / "benchmarks" / "machine.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_run_conditions_read_steal_from_proc_stat_and_the_page_says_it() -> None:
+    machine = _machine()
+    stat = ("cpu  4705 356 584 3699 23 23 0 1250 0 0\n"  # user nice system idle iowait irq softirq steal ...
+            "cpu0 1393 192 290 1883 9 12 0 625 0 0\nintr 114930548 113199788 3 0\n")
+    assert machine.steal_s(stat, 100.0) == 12.5  # the summed line, not a core's
+    assert machine.steal_s("cpu  1 2 3 4 5 6 7\n", 100.0) is None  # a kernel that does not count steal
+    assert machine.cpu_model("processor\t: 0\nmodel name\t: AMD EPYC 7B13\nflags\t: fpu\n") == "AMD EPYC 7B13"
+    assert machine.cpu_model("processor\t: 0\n") == "unknown"
+    c = machine.RunConditions().finish()
+    assert c["cores"] >= 1 and c["wall_s"] >= 0.0 and len(c["loadavg_1min"]) == 2
+    assert c["steal_s"] is None or c["steal_s"] >= 0.0
+    line = _render_docs().conditions({**c, "steal_s": 3.0, "wall_s": 100.0, "cores": 2, "steal_share": 0.015,
+                                      "cpu": "AMD EPYC 7B13", "loadavg_1min": [0.5, 2.5]})
+    assert "2 cores of AMD EPYC 7B13" in line and "3.0 of the run's 200 CPU-seconds (1.5% steal)" in line
+    assert "load average 0.5 before, 2.5 after" in line
