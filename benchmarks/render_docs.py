@@ -97,8 +97,6 @@ def _wcet() -> tuple[Row, ...]:
         Row("baseline (main): p50 / p99 / max", lambda d: times(d["baseline"])),
         Row("baseline (main): over the deadline, non-finite",
             lambda d: f"{d['baseline']['over_deadline']}, {d['baseline']['nonfinite']}"),
-        Row("1-minute load average before / after (ours)",
-            lambda d: " / ".join(f"{v:.1f}" for v in d["ours"]["loadavg_1min"])),
     )
 
 
@@ -157,9 +155,7 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                Row("compute p99 / max; response p99 / max",
                    lambda d: f"{d['compute_ms']['p99']:.2f} / {d['compute_ms']['max']:.2f} ms; "
                              f"{d['response_ms']['p99']:.2f} / {d['response_ms']['max']:.2f} ms"),
-               Row("autopilot RSS growth after the first window", lambda d: f"{d['rss_growth_mb']:+.1f} MB"),
-               Row("1-minute load average before / after",
-                   lambda d: " / ".join(f"{v:.1f}" for v in d["loadavg_1min"])))),
+               Row("autopilot RSS growth after the first window", lambda d: f"{d['rss_growth_mb']:+.1f} MB"))),
     Benchmark("sitl_flight", "python benchmarks/sitl_flight.py --baseline /tmp/speed-base --json "
               "docs/data/sitl_flight.json",
               "the three programs as processes, flying (5, 5), (-5, 8), (0, 0); the baseline is the tree before "

@@ -10,7 +10,7 @@ point drawn uniformly (seeded ``numpy`` Generator) from the admissible box |x|, 
 A target is reached when LOCAL_POSITION_NED is within 0.1 m of it at the end of its 10 s.
 Prints and (with --json) writes: targets reached, deadline misses, compute p99 (ms), the
 autopilot's RSS growth (MB) between the end of the first window and the end of the run, and
-the 1-minute load average before and after (the machine is shared).
+the run's conditions (``benchmarks/machine.py``: CPU, steal and load; the machine is shared).
 Every process it starts is stopped (SIGINT, then SIGKILL by pid) at the end.
 """
 
@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import psutil
+from machine import RunConditions  # benchmarks/machine.py
 
 from autopilot.links.transport import MavlinkLink, open_endpoint
 from autopilot.wire.mavlink import mavlink2 as M
@@ -103,7 +104,6 @@ class Station:
 
 def soak(minutes: float, seed: int, workdir: Path) -> dict:
     rng = np.random.default_rng(seed)
-    load_before = os.getloadavg()[0]
     sim_port, gcs_port = _free_port(), _free_port()
     zenoh = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
     report_path = workdir / "report.json"
@@ -147,7 +147,6 @@ def soak(minutes: float, seed: int, workdir: Path) -> dict:
             "compute_ms": report["compute"], "response_ms": report["response"],
             "rss_start_mb": rss_start_mb, "rss_end_mb": rss_end_mb, "rss_growth_mb": rss_end_mb - rss_start_mb,
             "fallbacks": report["fallbacks"], "cpu_hog_core": cores - 1, "offboard_drops": station.offboard_drops,
-            "loadavg_1min": [load_before, os.getloadavg()[0]],
             "windows": [{"target_m": t, "final_error_m": e} for t, e in zip(targets, errors_m, strict=False)]}
 
 
@@ -159,8 +158,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if not args.minutes > 0:
         p.error("--minutes must be > 0")
+    conditions = RunConditions()
     with tempfile.TemporaryDirectory(prefix="soak-") as tmp:
         result = soak(args.minutes, args.seed, Path(tmp))
+    result["conditions"] = conditions.finish()
     print(f"soak {result['minutes']:g} min, seed {result['seed']}: targets reached {result['targets_reached']}/"
           f"{result['targets']} (worst final error {result['final_error_m_max']:.3f} m), misses {result['misses']} "
           f"at {result['deadline_ms']:g} ms (overruns {result['overruns']}, slips {result['slips']}), "
