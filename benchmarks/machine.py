@@ -71,4 +71,3 @@ class RunConditions:
         return {"date": self._date, "cpu": cpu, "cores": cores, "wall_s": wall_s, "steal_s": stolen,
                 "steal_share": None if stolen is None else stolen / (wall_s * cores),
                 "loadavg_1min": [self._load_start, os.getloadavg()[0]]}
-

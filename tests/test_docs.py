@@ -10,13 +10,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _render_docs():  # noqa: ANN202 - the benchmarks folder is scripts, not a package
-    spec = importlib.util.spec_from_file_location("render_docs", ROOT / "benchmarks" / "render_docs.py")
+def _benchmark_module(name: str):  # noqa: ANN202 - the benchmarks folder is scripts, not a package
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
+
+
+def _render_docs():  # noqa: ANN202 - as _benchmark_module
+    return _benchmark_module("render_docs")
 
 
 def test_the_benchmark_page_is_rendered_from_its_data() -> None:
@@ -35,16 +39,8 @@ def test_every_figure_names_a_benchmark_that_writes_its_data_file(tmp_path: Path
     assert "Not measured in this revision" in docs.render(tmp_path)  # an empty data folder says so
 
 
-def _machine():  # noqa: ANN202 - as _render_docs
-    spec = importlib.util.spec_from_file_location("machine", ROOT / "benchmarks" / "machine.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_run_conditions_read_steal_from_proc_stat_and_the_page_says_it() -> None:
-    machine = _machine()
+    machine = _benchmark_module("machine")
     stat = ("cpu  4705 356 584 3699 23 23 0 1250 0 0\n"  # user nice system idle iowait irq softirq steal ...
             "cpu0 1393 192 290 1883 9 12 0 625 0 0\nintr 114930548 113199788 3 0\n")
     assert machine.steal_s(stat, 100.0) == 12.5  # the summed line, not a core's
