@@ -35,6 +35,7 @@ from autopilot.wire.zenoh_keys import default_endpoint, key
 __all__ = ["DEFAULT_RT_PRIORITY", "main"]
 
 DEFAULT_RT_PRIORITY = 20  # SCHED_FIFO priority asked for by default, as PX4 asks on Linux
+DEFAULT_WARM_LEAD_MS = 1.0  # under SCHED_FIFO: the rehearsal and busy wait before each release
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -87,6 +88,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="run the loop under SCHED_FIFO at this priority (1..99) when permitted (root or "
                         "CAP_SYS_NICE), so other processes cannot delay a release; 0 for the normal scheduler. "
                         "Refused by the system: one warning line and the normal scheduler")
+    p.add_argument("--warm-lead-ms", type=float, default=DEFAULT_WARM_LEAD_MS, metavar="MS",
+                   help="under SCHED_FIFO: wake this long before each release, rehearse the command path "
+                        "(nothing sent or kept) and wait the rest busily, so the cycle starts on time with "
+                        "warm caches; 0 to sleep until the release. Off under the normal scheduler, where a "
+                        "busy wait competes with other processes for the CPU")
     p.add_argument("--inject-solver-faults", default=None, metavar="SPEC",
                    help=f"test hook, refused unless {TEST_HOOKS_ENV}=1: fail the MPC solve in planned cycles, "
                         "e.g. seed=3,count=100,max_streak=10 (see autopilot.core.fault_injection)")
@@ -152,19 +158,27 @@ def _open_links(links: _Links, options: FlightOptions,
     return opened[0], opened[1:]
 
 
-def _realtime_priority(priority: int) -> str:
-    """Ask for SCHED_FIFO at ``priority`` (0: do not); returns what the banner says of the scheduler."""
+def _realtime_priority(priority: int) -> tuple[str, bool]:
+    """Ask for SCHED_FIFO at ``priority`` (0: do not); what the banner says of the scheduler, and whether granted."""
     if not 0 <= priority <= 99:
         raise ParameterError(f"--rt-priority {priority} is outside 0..99 (0: the normal scheduler)")
     if priority == 0:
-        return "normal scheduler"
+        return "normal scheduler", False
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError) as exc:
         print(f"autopilot: warning: SCHED_FIFO {priority} refused ({exc}); running under the normal scheduler "
               "(run as root or grant CAP_SYS_NICE for real-time scheduling)", file=sys.stderr, flush=True)
-        return "normal scheduler (SCHED_FIFO refused)"
-    return f"SCHED_FIFO {priority}"
+        return "normal scheduler (SCHED_FIFO refused)", False
+    return f"SCHED_FIFO {priority}", True
+
+
+def _warm_lead_s(lead_ms: float, period_s: float) -> float:
+    """``--warm-lead-ms`` in seconds, checked against its limit (a tenth of the control period)."""
+    if not 0.0 <= lead_ms <= period_s * 1e3 / 10:
+        raise ParameterError(f"--warm-lead-ms {lead_ms:g} is outside 0..{period_s * 1e3 / 10:g} ms "
+                             "(a tenth of the control period)")
+    return lead_ms * 1e-3
 
 
 def _telemetry(args: argparse.Namespace, system_id: int) -> Telemetry | None:
@@ -200,7 +214,11 @@ def _main(argv: list[str] | None) -> int:
     telemetry = flight_log = tlog = tlog_sim = mcap = None
     try:
         options, links, model, config = _options(args)
-        scheduler = _realtime_priority(args.rt_priority)
+        warm_lead_s = _warm_lead_s(args.warm_lead_ms, config.dt_s)
+        scheduler, granted = _realtime_priority(args.rt_priority)
+        if granted and not options.lockstep and warm_lead_s > 0.0:
+            options = dataclasses.replace(options, warm_lead_s=warm_lead_s)
+            scheduler += f", warm lead {warm_lead_s * 1e3:g} ms"
         fault_plan = None
         if args.inject_solver_faults is not None:
             require_test_hooks(os.environ)

@@ -79,6 +79,10 @@ _SITL_ROWS = (
         _both(lambda d: _p(d["realtime"]["response_ms"])), "p99 <= 1 ms, max <= 5 ms"),
     Row("real time: misses (slips)", _both(lambda d: f"{d['realtime']['misses']} ({d['realtime']['slips']})"), "0"),
     Row("real time: release jitter p50 / p99 / max", _both(lambda d: _p(d["realtime"]["release_jitter_ms"]))),
+    Row("real time, no warm lead (--warm-lead-ms 0): response p50 / p99 / max",
+        lambda d: _p(d["realtime_no_warm_lead"]["response_ms"])),
+    Row("real time, no warm lead: release jitter p50 / p99 / max",
+        lambda d: _p(d["realtime_no_warm_lead"]["release_jitter_ms"])),
     *(Row(f"real time: {stage} p50 / p99 / max", lambda d, s=stage: _p(d["realtime"]["stages_ms"][s]))
       for stage in ("receive", "compute", "send", "after_command")),
     Row("real time: after-command work shed, by task",

@@ -16,7 +16,9 @@ Usage: ``python benchmarks/sitl_flight.py [--baseline TREE] [--json PATH] [--dur
     ``gcs`` uses, ``udpout`` to QGroundControl's and to the offboard API's port, each with
     a socket bound there). Figures: ``response_ms`` p50/p99/max (target p99 <= 1 ms, max
     <= 5 ms), ``misses`` (target 0), and the stages outside the controller (``receive``,
-    ``send``, ``after_command``; ``compute`` is the controller).
+    ``send``, ``after_command``; ``compute`` is the controller). Ours is flown once more with
+    ``--warm-lead-ms 0`` (no rehearsal and busy wait before the releases; sleep until each):
+    ``realtime_no_warm_lead``.
 
 ``--baseline TREE`` flies the same flights with the programs of another checkout (for
 example ``git worktree add /tmp/base 870ef0d``), interleaved with ours, and adds the
@@ -290,6 +292,8 @@ def main(argv: list[str] | None = None) -> int:
             for name, tree in trees.items():
                 flown[name]["realtime"] = realtime_flight(workdir, tree, args.duration_s, args.rt_priority,
                                                        extra[name])
+            flown["ours"]["realtime_no_warm_lead"] = realtime_flight(
+                workdir, ROOT, args.duration_s, args.rt_priority, (*extra["ours"], "--warm-lead-ms", "0"))
     results: dict[str, Any] = dict(flown["ours"])
     if args.ours_params is not None:
         results["ours_params"] = args.ours_params.read_text()
@@ -342,6 +346,12 @@ def _print_table(results: dict[str, Any], flown: dict[str, dict[str, Any]]) -> N
     row("realtime", "after-command work shed", lambda f: json.dumps(f["shed"]) if f["shed"] is not None else "-")
     row("realtime", "gotos (exit code, s)", lambda f: ", ".join(f"{g['exit_code']}/{g['seconds']}" for g in f["gotos"]),
         "0 each")
+    if "realtime_no_warm_lead" in results:
+        cold = results["realtime_no_warm_lead"]
+        table.add_row("realtime_no_warm_lead", "response p50 / p99 / max (ms)", _fmt(cold["response_ms"]),
+                      *("" for _ in range(len(flown) - 1)))
+        table.add_row("realtime_no_warm_lead", "release jitter p50 / p99 / max (ms)", _fmt(cold["release_jitter_ms"]),
+                      *("" for _ in range(len(flown) - 1)))
     Console().print(table)
     for name, value in results.get("ratios", {}).items():
         print(f"ratio {name}: {value}")

@@ -14,6 +14,7 @@ from tests.procs import ROOT
 
 @pytest.mark.parametrize("args,words", [
     (["--rt-priority", "100"], "--rt-priority 100 is outside 0..99"),
+    (["--warm-lead-ms", "20"], "--warm-lead-ms 20 is outside 0..10 ms"),
     (["--bogus"], "unrecognized arguments: --bogus"),
     (["--instance", "-1"], "--instance -1 is outside 0..100"),
     (["--deadline-ms", "150"], "must be below the period"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -86,6 +87,25 @@ def test_the_same_flight_flown_twice_is_bit_identical() -> None:
     other = Flight(spec.flight(8))
     other.run()
     assert other.sim.trace != first.sim.trace
+
+
+def test_the_warm_lead_rehearsal_before_each_release_changes_no_command() -> None:
+    """The program rehearses the command path before each release under SCHED_FIFO; the
+    same flight flown with the rehearsal and without is bit for bit the same."""
+    spec = _spec(4.0, wind={"force_n": [2.5, -1.0], "gust_std_n": 0.3},
+                 link={"delay_up_ms": 30.0, "delay_down_ms": 40.0, "drop_up": 0.2, "drop_down": 0.2},
+                 noise={"position_m": 0.01, "velocity_m_s": 0.02}, targets=[{"x_m": 6.0, "y_m": -4.0}]).flight(5)
+    plain, warm = Flight(spec), Flight(spec)
+    warm.loop.options = dataclasses.replace(warm.loop.options, warm_lead_s=1e-3)
+    rehearsals = []
+    rehearse = warm.loop.controller.rehearse
+    warm.loop.controller.rehearse = lambda *args, **kw: (rehearsals.append(args[0]), rehearse(*args, **kw))[1]
+    row_plain, row_warm = plain.run(), warm.run()
+    assert warm.sim.trace == plain.sim.trace
+    assert _comparable(row_warm) == _comparable(row_plain)
+    assert [r.u_n.tolist() for r in warm.recorder.results] == [r.u_n.tolist() for r in plain.recorder.results]
+    assert len(rehearsals) >= row_warm["cycles"] - 2  # every release but the first ones was rehearsed
+    assert row_plain["fallbacks"] + row_plain["max_input_n"] > 0  # a real manoeuvre, not a hover
 
 
 def test_a_calm_step_arrives_and_settles_like_the_controller_benchmark() -> None:

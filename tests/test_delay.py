@@ -97,6 +97,57 @@ def test_the_force_sample_reads_a_steady_force_off_two_measured_states() -> None
     assert comp.force_sample(350_000, x1) is None  # the same unit again: no time passed
 
 
+def _primed_pair() -> tuple[DelayCompensator, DelayCompensator, np.ndarray, np.ndarray]:
+    """Two compensators with one history (commands, a reported latency, a first measured state)."""
+    pair = []
+    for _ in range(2):
+        comp = DelayCompensator(P, HOVER, max_delay_s=0.4)
+        for unit_usec, u in ((0, [6.0, 5.0]), (100_000, [4.0, 7.0]), (200_000, [5.5, 5.2])):
+            comp.record_command(unit_usec, np.array(u), state_age_s=0.010, response_s=0.001)
+        comp.observe_unit(0.111)
+        comp.force_sample(250_000, np.array([0.0, 0.0, 0.05, 0.02, 1.0, 0.0, 0.3, 0.0]))
+        pair.append(comp)
+    x1 = np.array([0.11, 0.0, 0.04, 0.03, 1.1, 0.05, 0.2, 0.1])
+    x2 = x1 + 0.01
+    return pair[0], pair[1], x1, x2
+
+
+def test_a_force_sample_prepared_on_arrival_is_the_one_the_release_would_compute() -> None:
+    prepared, plain, x1, _ = _primed_pair()
+    prepared.prepare_force_sample(350_000, x1)
+    computed = []
+    prepared._sample = lambda *args: computed.append(args)  # type: ignore[method-assign]
+    np.testing.assert_array_equal(prepared.force_sample(350_000, x1), plain.force_sample(350_000, x1))
+    assert computed == []  # nothing integrated at the release
+
+
+def test_a_prepared_force_sample_is_not_used_once_what_it_depends_on_has_changed() -> None:
+    changes = {
+        "a newer report": lambda c: c.observe_unit(0.130),
+        "a command": lambda c: c.record_command(300_000, np.array([5.0, 5.0]), 0.010, 0.001),
+        "the delay cap": lambda c: setattr(c, "max_delay_s", 0.3),
+    }
+    for why, change in changes.items():
+        prepared, plain, x1, _ = _primed_pair()
+        prepared.prepare_force_sample(350_000, x1)
+        change(prepared)
+        change(plain)
+        expected = plain.force_sample(350_000, x1)
+        assert expected is not None, why
+        np.testing.assert_array_equal(prepared.force_sample(350_000, x1), expected, err_msg=why)
+    for why, unit_usec in {"another unit": 360_000, "another state": 350_000}.items():
+        prepared, plain, x1, x2 = _primed_pair()
+        prepared.prepare_force_sample(350_000, x1)
+        state = x2 if why == "another state" else x1
+        np.testing.assert_array_equal(prepared.force_sample(unit_usec, state), plain.force_sample(unit_usec, state),
+                                      err_msg=why)
+    prepared, plain, x1, _ = _primed_pair()  # a prepared sample is used once: the state is then the previous
+    prepared.prepare_force_sample(350_000, x1)
+    prepared.force_sample(350_000, x1)
+    plain.force_sample(350_000, x1)
+    assert prepared.force_sample(350_000, x1) is None and plain.force_sample(350_000, x1) is None
+
+
 def test_the_delay_follows_every_new_report_and_command_after_being_read() -> None:
     """The window medians are kept between reads: each new report or command must still move them."""
     comp = DelayCompensator(P, HOVER, max_delay_s=0.4)

@@ -9,13 +9,14 @@ the simulator link is scripted here, or is the real simulator loop
 from __future__ import annotations
 
 import math
+import socket
 from collections.abc import Callable
 
 import numpy as np
 import pytest
 
 from autopilot.links.memory import MemoryEndpoint, memory_pair
-from autopilot.links.transport import MavlinkLink
+from autopilot.links.transport import MavlinkLink, open_endpoint
 from autopilot.loop.flight import FlightLoop, FlightOptions
 from autopilot.loop.mode_machine import ModeMachine
 from autopilot.loop.schedule import LockstepSchedule, ReleaseSchedule
@@ -25,6 +26,7 @@ from autopilot.params import ControllerConfig, VehicleParams
 from autopilot.wire.mavlink import mavlink2 as M
 from autopilot.wire.modes import FlightMode, custom_mode
 from autopilot.wire.sim_link import encode_state
+from tests.procs import free_port
 from vehicle_sim.link_faults import FaultyChannel, LinkFaults
 from vehicle_sim.runner import Runner, RunnerConfig
 from vehicle_sim.sim import Simulator
@@ -431,3 +433,40 @@ def test_lockstep_streams_follow_simulated_time() -> None:
     assert 99 <= len(attitude) <= 101 and 10 <= len(beats) <= 11  # 10 Hz and 1 Hz of the 10 simulated seconds
     steps_ms = np.diff(attitude)[1:]  # (the first waits for the first state)
     assert np.median(steps_ms) == 100 and np.abs(steps_ms - 100).max() <= 1  # stamped in simulated ms
+
+
+def test_the_warm_lead_is_rehearsed_then_waited_busily_until_the_release_or_a_state_datagram() -> None:
+    class TickingClock:  # every reading is 10 us after the one before: a busy wait ends by itself
+        now_s = 100.0
+
+        def __call__(self) -> float:
+            self.now_s += 1e-5
+            return self.now_s
+
+    clock = TickingClock()
+    endpoint = open_endpoint(f"udpin:127.0.0.1:{free_port()}")
+    loop = FlightLoop(FlightOptions(warm_lead_s=1e-3), P, C, sim_link=MavlinkLink(endpoint, 1, 1), clock=clock,
+                      log=lambda _line: None)
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        loop.start()
+        loop.wake()  # release 0, at the start
+        release_s = loop._realtime.next_release_s  # noqa: SLF001 - the schedule under test
+        assert loop.next_wake_s() == pytest.approx(release_s - 1e-3)  # the rehearsal's wake comes first
+        clock.now_s = release_s - 1e-3
+        loop.wake()
+        assert loop.next_wake_s() == release_s  # rehearsed: the release itself is next
+        loop._wait(10.0)  # noqa: SLF001 - the process's wait: busy, and over at the release, not in 10 s
+        assert release_s <= clock.now_s < release_s + 1e-4
+        loop.wake()  # the release
+        next_release_s = loop._realtime.next_release_s  # noqa: SLF001
+        assert next_release_s == pytest.approx(release_s + C.dt_s)
+        clock.now_s = next_release_s - 1e-3
+        loop.wake()
+        sender.sendto(b"\xfd\x00", endpoint.sock.getsockname())  # anything on the simulator link ends the wait
+        started_s = clock.now_s
+        loop._wait(10.0)  # noqa: SLF001
+        assert clock.now_s - started_s < 5e-4 < next_release_s - clock.now_s
+    finally:
+        sender.close()
+        loop.close()

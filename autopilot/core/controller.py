@@ -314,6 +314,27 @@ class Controller:
             mpc_s=t3 - t2, total_s=t4 - t0,
         )
 
+    def rehearse(self, state: np.ndarray, time_limit_s: float) -> None:
+        """The work of :meth:`step` on ``state`` (finite, (8,)), keeping nothing: target selection
+        under the current estimate, the safe command and the MPC within ``time_limit_s``.
+
+        The loop calls it just before a release, so that the cycle finds its code and data in
+        the caches. Nothing of the controller changes: the estimate is not updated, the target
+        and plan stay, and the MPC's solve is a function of its arguments (it writes scratch
+        buffers only). A non-finite state is ignored.
+        """
+        x0 = np.asarray(state, dtype=float)
+        x_list: list[float] = x0.tolist()
+        if x0.shape != (N_STATES,) or not all(map(math.isfinite, x_list)):
+            return
+        start_s = self._timer()
+        distance_m = governor_distance(self._config.governor_distance_m, float(self._target.x_ref[2]),
+                                       self._tilt_limit_rad)
+        reference = governed_reference((x_list[0], x_list[1]), self._reference_m, distance_m)
+        self._selector.solve(reference, self._estimator.estimate)
+        self._safe_command(x0)
+        self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=start_s)
+
     def forget_last_state(self) -> None:
         """The next state does not follow the last one (the simulator restarted): the
         estimator will not compare them. The reference, d_hat and plan stay."""

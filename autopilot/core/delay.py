@@ -54,6 +54,10 @@ class DelayCompensator:
         self._commands: deque[tuple[int, float, np.ndarray]] = deque(maxlen=8)
         self._initial = np.asarray(initial_thrust_n, dtype=float)
         self._measured: tuple[int, np.ndarray] | None = None  # the last state given to force_sample
+        # Bumped by every change to what a force sample depends on (the windows, the commands,
+        # the previous measured state), so a sample prepared ahead is used only if still exact.
+        self._version = 0
+        self._prepared: tuple[int, float, int, np.ndarray, np.ndarray | None] | None = None
         # Medians of the windows, kept until a window changes (each cycle reads them several times).
         self._link_latency_cache_s: float | None = None
         self._response_median_cache_s: float | None = None
@@ -67,6 +71,7 @@ class DelayCompensator:
         if actuation_latency_s is not None:
             self._reported.append(actuation_latency_s)
             self._link_latency_cache_s = None
+            self._version += 1
 
     def record_command(self, unit_time_usec: int, thrust_n: np.ndarray, state_age_s: float,
                        response_s: float) -> None:
@@ -78,6 +83,7 @@ class DelayCompensator:
         self._own.append(state_age_s + response_s)
         self._response.append(response_s)
         self._link_latency_cache_s = self._response_median_cache_s = None
+        self._version += 1
 
     @property
     def link_latency_s(self) -> float:
@@ -148,7 +154,29 @@ class DelayCompensator:
         previous state, the gap is not 1 ms to ``max_delay_s`` long, the link latency is
         not yet measured (the commands' timeline is then unknown), or the sample is not finite.
         """
-        previous, self._measured = self._measured, (time_usec, np.array(state, dtype=float))
+        measured = np.array(state, dtype=float)
+        prepared, self._prepared = self._prepared, None
+        if (prepared is not None and prepared[:3] == (self._version, self.max_delay_s, time_usec)
+                and np.array_equal(prepared[3], measured)):
+            sample = prepared[4]
+        else:
+            sample = self._sample(time_usec, measured)
+        self._measured = (time_usec, measured)
+        self._version += 1
+        return sample
+
+    def prepare_force_sample(self, time_usec: int, state: np.ndarray) -> None:
+        """Work out now what :meth:`force_sample` will return for this state, so that the
+        command path does not integrate a period of dynamics: the loop calls it when a unit
+        arrives between releases. Nothing is committed; the next :meth:`force_sample` uses
+        the prepared sample only for the same unit and if nothing it depends on has changed
+        since (otherwise it computes the sample itself), so its result is the same either way."""
+        measured = np.array(state, dtype=float)
+        self._prepared = (self._version, self.max_delay_s, time_usec, measured, self._sample(time_usec, measured))
+
+    def _sample(self, time_usec: int, state: np.ndarray) -> np.ndarray | None:
+        """The force sample of ``state`` against the last committed measured state (pure)."""
+        previous = self._measured
         if previous is None or not self._reported:
             return None
         tau_s = (time_usec - previous[0]) / 1e6

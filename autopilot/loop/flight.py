@@ -30,7 +30,20 @@ learned cost would take it past the next release less that guard (:mod:`autopilo
 sheds are counted by task in the report (``shed``), never silent. In lockstep nothing is
 shed: simulated time waits for the loop. The report times each stage outside the controller:
 ``receive`` (reading and decoding the simulator link before the cycle), ``send`` (encoding
-and sending the command) and ``after_command``.
+and sending the command) and ``after_command``. A unit that arrives between releases has its
+force sample (:meth:`~autopilot.core.delay.DelayCompensator.prepare_force_sample`) worked out
+on arrival, so the release does not integrate a period of dynamics; it is used only if nothing
+it depends on has changed, so the command is the same either way.
+
+Warm release. In real time with ``options.warm_lead_s > 0`` (the program sets it when it runs
+under SCHED_FIFO), the loop wakes that long before each release and rehearses the command
+path on the latest unit: the delay prediction, target selection, the safe command and the MPC
+(:meth:`~autopilot.core.controller.Controller.rehearse`, which keeps nothing) and the
+command's encoding, nothing sent. The rest of the lead it waits busily, watching only the
+simulator link, instead of sleeping. A process that sleeps most of its period comes back to
+cold caches and a vCPU that must be woken; the sitl_flight benchmark
+(``docs/benchmarks.md``) measures the response with and without. The rehearsal changes no
+command: the campaign and tests fly without it, and a test flies both ways.
 
 Ground-station streams run on the loop's clock in real time and, in lockstep, on simulated
 time (:mod:`autopilot.loop.stream_clock`), as PX4 lockstep does.
@@ -98,7 +111,7 @@ from autopilot.loop.stale import StaleDetector
 from autopilot.loop.stream_clock import StreamClock
 from autopilot.params import ControllerConfig, VehicleParams
 from autopilot.wire import frames, param_table
-from autopilot.wire.mavlink import mavlink2
+from autopilot.wire.mavlink import frame, mavlink2, payload_of
 from autopilot.wire.modes import FlightMode
 from autopilot.wire.sim_link import StateAssembler, StateUnit, encode_actuator
 from autopilot.wire.statustext import TARGET_REFUSED
@@ -157,6 +170,7 @@ class FlightOptions:
     duration_s: float | None = None  # real time: on the loop's clock; lockstep: simulated
     home: frames.Home = field(default_factory=frames.Home)
     publish_plan: bool = True
+    warm_lead_s: float = 0.0  # real time: rehearse and wait busily this long before each release (0: off)
 
 
 class _CommandRepeat:
@@ -231,6 +245,7 @@ class FlightLoop:
         self._command = _CommandRepeat()
         self._pending_config: ControllerConfig | None = None
         self._realtime: ReleaseSchedule | None = None
+        self._rehearsed_for = -math.inf  # the release the command path was last rehearsed for
         self._lockstep = LockstepSchedule(self.period_s)
         self._new_units: list[StateUnit] = []
         self._next_sim_heartbeat_s = -math.inf
@@ -452,7 +467,15 @@ class FlightLoop:
                     self.ground.handle(link, rec)
 
     def _select_wait(self, timeout_s: float) -> None:
-        """The process's wait: until a link has input or ``timeout_s`` passes."""
+        """The process's wait: until a link has input or ``timeout_s`` passes; the rest of a warm
+        lead (after the rehearsal) is waited busily, watching the simulator link alone."""
+        if self._realtime is not None and self._rehearsed_for == self._realtime.next_release_s:
+            until_s = min(self._realtime.next_release_s, self.clock() + timeout_s)
+            sim = [self.sim.fileno()]
+            while self.clock() < until_s:
+                if select.select(sim, [], [], 0.0)[0]:
+                    return
+            return
         fds = [self.sim.fileno(), *(link.fileno() for link in self.gcs_links)]
         try:
             select.select(fds, [], [], max(0.0, timeout_s))
@@ -473,6 +496,8 @@ class FlightLoop:
         if self._realtime is None:  # lockstep: released by input; housekeeping between units
             return min(chore, self.clock() + _LOCKSTEP_IDLE_S)
         release = self._realtime.next_release_s
+        if self.options.warm_lead_s > 0.0 and self._rehearsed_for != release:
+            release -= self.options.warm_lead_s  # the rehearsal comes first
         return chore if chore < release - _CHORE_GUARD_S else release
 
     def wake(self) -> None:
@@ -497,12 +522,31 @@ class FlightLoop:
             self.monitor.record_slip(schedule.after_cycle(self.clock()))
             return
         self._read_sim(now)
-        self._new_units.clear()
-        if schedule.next_release_s - now > _CHORE_GUARD_S:  # the rest waits until after the command
-            limit_s = schedule.next_release_s - _CHORE_GUARD_S
+        arrived, self._new_units = bool(self._new_units), []
+        if arrived and self.latest is not None:  # the next cycle's force sample, off its command path
+            self.delay.prepare_force_sample(self.latest.time_usec, self.latest.state)
+        release_s = schedule.next_release_s
+        lead_s = self.options.warm_lead_s
+        if lead_s > 0.0 and now >= release_s - lead_s and self._rehearsed_for != release_s:  # as next_wake_s
+            self._rehearsed_for = release_s
+            self._rehearse(release_s)
+            return
+        if release_s - now > _CHORE_GUARD_S:  # the rest waits until after the command
+            limit_s = release_s - _CHORE_GUARD_S
             if self.ground is not None:
                 self._shed_or_run("ground_input", limit_s, self._read_ground)
             self._chores(self.clock(), limit_s)
+
+    def _rehearse(self, release_s: float) -> None:
+        """The command path on the latest unit as the release at ``release_s`` will run it; nothing kept or sent."""
+        unit, last = self.latest, self._last_result
+        if unit is None or last is None or not self._has_reference or self.stale.stale:
+            return
+        delay_s = self.delay.delay_s(release_s - self.stale.latest_arrival_s)
+        state = self.delay.predict(unit.state, unit.time_usec, delay_s, self.controller.external_force_n)
+        self.controller.rehearse(state, time_limit_s=self.options.warm_lead_s / 2.0)
+        command = encode_actuator(self.sim.mav, unit.time_usec, last.u_n, self.model.thrust_limit_n)
+        frame(command, payload_of(command), 0, self.system_id, self.component_id)
 
     def _wake_lockstep(self, now_s: float) -> None:
         self._read_sim(now_s)
