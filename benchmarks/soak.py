@@ -1,6 +1,6 @@
 """Soak: a real-time flight with a new random target every 10 s while a CPU hog spins on one core.
 
-    python benchmarks/soak.py [--minutes M] [--seed S] [--json PATH]
+    python benchmarks/soak.py [--minutes M] [--seed S] [--json PATH] [--autopilot-arg ARG ...]
 
 Starts vehicle-sim and autopilot on fresh loopback ports, and a busy-loop subprocess pinned
 to the last core. It streams OFFBOARD setpoints at 10 Hz; once the autopilot has acknowledged
@@ -102,7 +102,7 @@ class Station:
                         self.mode = mode
 
 
-def soak(minutes: float, seed: int, workdir: Path) -> dict:
+def soak(minutes: float, seed: int, workdir: Path, autopilot_args: tuple[str, ...] = ()) -> dict:
     rng = np.random.default_rng(seed)
     sim_port, gcs_port = _free_port(), _free_port()
     zenoh = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
@@ -113,7 +113,8 @@ def soak(minutes: float, seed: int, workdir: Path) -> dict:
     sim = _start(["-m", "vehicle_sim", "--link", f"udpin:127.0.0.1:{sim_port}", "--zenoh-connect", zenoh],
                  workdir, "vehicle-sim")
     ap = _start(["-m", "autopilot", "--sim", f"udpout:127.0.0.1:{sim_port}", "--gcs", f"udpin:127.0.0.1:{gcs_port}",
-                 "--zenoh-listen", zenoh, "--report", str(report_path), "--quiet"], workdir, "autopilot")
+                 "--zenoh-listen", zenoh, "--report", str(report_path), "--quiet", *autopilot_args], workdir,
+                "autopilot")
     station = Station(gcs_port)
     windows = max(1, int(round(minutes * 60.0 / TARGET_PERIOD_S)))
     reached, errors_m, targets = 0, [], []
@@ -155,12 +156,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--minutes", type=float, default=10.0, help="flight length (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seed of the target sequence (default 0)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    p.add_argument("--autopilot-arg", action="append", default=[], metavar="ARG",
+                   help="pass ARG to the autopilot (repeatable), e.g. --autopilot-arg=--warm-lead-ms=0")
     args = p.parse_args(argv)
     if not args.minutes > 0:
         p.error("--minutes must be > 0")
     conditions = RunConditions()
     with tempfile.TemporaryDirectory(prefix="soak-") as tmp:
-        result = soak(args.minutes, args.seed, Path(tmp))
+        result = soak(args.minutes, args.seed, Path(tmp), tuple(args.autopilot_arg))
+    result["autopilot_args"] = args.autopilot_arg
     result["conditions"] = conditions.finish()
     print(f"soak {result['minutes']:g} min, seed {result['seed']}: targets reached {result['targets_reached']}/"
           f"{result['targets']} (worst final error {result['final_error_m_max']:.3f} m), misses {result['misses']} "
