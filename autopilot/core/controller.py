@@ -266,10 +266,7 @@ class Controller:
         else:
             estimate = self._estimator.update(x0)
         t1 = self._timer()
-        distance_m = governor_distance(self._config.governor_distance_m, float(self._target.x_ref[2]),
-                                       self._tilt_limit_rad)
-        reference = governed_reference((x_list[0], x_list[1]), self._reference_m, distance_m)
-        solution = self._selector.solve(reference, estimate)
+        solution = self._selector.solve(self._governed_reference(x_list), estimate)
         if solution.target is not None:
             self._d_hat = self._selector.equivalent_disturbance(solution.target, estimate)
         if solution.admissible and solution.target is not None:
@@ -328,12 +325,15 @@ class Controller:
         if x0.shape != (N_STATES,) or not all(map(math.isfinite, x_list)):
             return
         start_s = self._timer()
-        distance_m = governor_distance(self._config.governor_distance_m, float(self._target.x_ref[2]),
-                                       self._tilt_limit_rad)
-        reference = governed_reference((x_list[0], x_list[1]), self._reference_m, distance_m)
-        self._selector.solve(reference, self._estimator.estimate)
+        self._selector.solve(self._governed_reference(x_list), self._estimator.estimate)
         self._safe_command(x0)
         self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=start_s)
+
+    def _governed_reference(self, x_list: list[float]) -> tuple[float, float]:
+        """The reference target selection solves for from the state ``x_list``: the accepted one, governed."""
+        distance_m = governor_distance(self._config.governor_distance_m, float(self._target.x_ref[2]),
+                                       self._tilt_limit_rad)
+        return governed_reference((x_list[0], x_list[1]), self._reference_m, distance_m)
 
     def forget_last_state(self) -> None:
         """The next state does not follow the last one (the simulator restarted): the
