@@ -105,7 +105,9 @@ def test_the_warm_lead_rehearsal_before_each_release_changes_no_command() -> Non
     assert _comparable(row_warm) == _comparable(row_plain)
     assert [r.u_n.tolist() for r in warm.recorder.results] == [r.u_n.tolist() for r in plain.recorder.results]
     assert len(rehearsals) >= row_warm["cycles"] - 2  # every release but the first ones was rehearsed
-    assert row_plain["fallbacks"] + row_plain["max_input_n"] > 0  # a real manoeuvre, not a hover
+    # A real manoeuvre on a delayed, lossy link, not a hover: the rehearsals had something to change.
+    assert row_plain["max_psi_deg"] > 10.0 and warm.loop.delay.link_latency_s > 0.0
+    assert warm.runner._down.dropped > 0  # noqa: SLF001 - loss was in play
 
 
 def test_a_calm_step_arrives_and_settles_like_the_controller_benchmark() -> None:

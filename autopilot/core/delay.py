@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import statistics
 from collections import deque
+from typing import NamedTuple
 
 import numpy as np
 
@@ -36,6 +37,16 @@ from autopilot.core.model import predict_floats
 from autopilot.params import VehicleParams
 
 __all__ = ["DelayCompensator"]
+
+class _Prepared(NamedTuple):
+    """A force sample worked out ahead, and what it was worked out from."""
+
+    version: int  # DelayCompensator._version then
+    max_delay_s: float
+    time_usec: int
+    state: np.ndarray
+    sample: np.ndarray | None
+
 
 _RK4_STEP_S = 0.05  # longest RK4 step of a segment (the force estimator takes two per 100 ms period)
 
@@ -57,7 +68,7 @@ class DelayCompensator:
         # Bumped by every change to what a force sample depends on (the windows, the commands,
         # the previous measured state), so a sample prepared ahead is used only if still exact.
         self._version = 0
-        self._prepared: tuple[int, float, int, np.ndarray, np.ndarray | None] | None = None
+        self._prepared: _Prepared | None = None
         # Medians of the windows, kept until a window changes (each cycle reads them several times).
         self._link_latency_cache_s: float | None = None
         self._response_median_cache_s: float | None = None
@@ -156,9 +167,9 @@ class DelayCompensator:
         """
         measured = np.array(state, dtype=float)
         prepared, self._prepared = self._prepared, None
-        if (prepared is not None and prepared[:3] == (self._version, self.max_delay_s, time_usec)
-                and np.array_equal(prepared[3], measured)):
-            sample = prepared[4]
+        if (prepared is not None and prepared.version == self._version and prepared.max_delay_s == self.max_delay_s
+                and prepared.time_usec == time_usec and np.array_equal(prepared.state, measured)):
+            sample = prepared.sample
         else:
             sample = self._sample(time_usec, measured)
         self._measured = (time_usec, measured)
@@ -172,7 +183,8 @@ class DelayCompensator:
         the prepared sample only for the same unit and if nothing it depends on has changed
         since (otherwise it computes the sample itself), so its result is the same either way."""
         measured = np.array(state, dtype=float)
-        self._prepared = (self._version, self.max_delay_s, time_usec, measured, self._sample(time_usec, measured))
+        self._prepared = _Prepared(self._version, self.max_delay_s, time_usec, measured,
+                                   self._sample(time_usec, measured))
 
     def _sample(self, time_usec: int, state: np.ndarray) -> np.ndarray | None:
         """The force sample of ``state`` against the last committed measured state (pure)."""
