@@ -103,7 +103,12 @@ class ControllerConfig:
     psi_limit_rad: float = math.pi / 6.0  # |psi| <= psi_limit_rad
     relative_angle_limit_rad: float = math.pi / 6.0  # |psi - theta| <= this
     input_limit_n: float = 20.0  # |u_i| <= input_limit_n
-    filter_coefficient: float = 0.4  # disturbance filter alpha_d in [0, 1)
+    filter_coefficient: float = 0.4  # the "state" estimate's filter alpha_d in [0, 1)
+    # The "force" estimate's Kalman filter: velocity noise of the state units (the realistic
+    # level, README) and the force's random-walk intensity, 2 sigma^2 / tau of the envelope's
+    # strongest gust (0.5 N std, 2 s).
+    velocity_noise_m_s: float = 0.02
+    force_drift_n2_s: float = 0.25
     deadline_s: float = 0.020  # release-to-command bound of the 10 Hz loop
     # "force": the external force (N) from the nonlinear prediction, exact trim target;
     # "state": the paper's 8-dimensional residual of the linear model, linear target.
@@ -115,7 +120,7 @@ class ControllerConfig:
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 500):
             raise ParameterError(f"horizon = {self.horizon!r} must be an integer in [1, 500]")
         for name in ("dt_s", "state_limit", "psi_limit_rad", "relative_angle_limit_rad",
-                     "input_limit_n", "deadline_s"):
+                     "input_limit_n", "deadline_s", "velocity_noise_m_s"):
             _check_positive(name, getattr(self, name))
         if self.psi_limit_rad >= math.pi / 2 or self.relative_angle_limit_rad >= math.pi / 2:
             raise ParameterError("angle limits must be below pi/2 rad")
@@ -134,6 +139,9 @@ class ControllerConfig:
         if self.disturbance_model not in DISTURBANCE_MODELS:
             raise ParameterError(f"disturbance_model = {self.disturbance_model!r} must be one of "
                                  f"{', '.join(DISTURBANCE_MODELS)}")
+        if not (isinstance(self.force_drift_n2_s, (int, float)) and math.isfinite(self.force_drift_n2_s)
+                and self.force_drift_n2_s >= 0.0):
+            raise ParameterError(f"force_drift_n2_s = {self.force_drift_n2_s!r} must be a finite number >= 0")
         if not (0.0 <= self.filter_coefficient < 1.0):
             raise ParameterError(
                 f"filter_coefficient = {self.filter_coefficient!r} must lie in [0, 1)"

@@ -3,11 +3,14 @@ nonlinear dynamics (1 ms steps) over the same command timeline."""
 
 from __future__ import annotations
 
+import math
 import statistics
 
 import numpy as np
+import pytest
 
 from autopilot.core.delay import DelayCompensator
+from autopilot.core.estimator import VelocityForceFilter
 from autopilot.params import VehicleParams
 from vehicle_sim.dynamics import simulate
 
@@ -21,14 +24,14 @@ def _truth(x: np.ndarray, u: np.ndarray, duration_s: float, force_n: tuple[float
 
 
 def test_no_latency_reported_means_no_prediction_beyond_the_own_share() -> None:
-    comp = DelayCompensator(P, HOVER, max_delay_s=0.2)
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.2, force_filter=_filter())
     x = np.array([1.0, 2.0, 0.1, -0.1, 0.5, -0.5, 0.2, 0.0])
     assert comp.delay_s(0.0) == 0.0
     np.testing.assert_array_equal(comp.predict(x, 1_000_000, comp.delay_s(0.0)), x)
 
 
 def test_units_with_no_command_in_force_do_not_pull_the_latency_estimate_down() -> None:
-    comp = DelayCompensator(P, HOVER, max_delay_s=0.2)
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.2, force_filter=_filter())
     comp.record_command(100_000, HOVER, state_age_s=0.010, response_s=0.001)
     for _ in range(15):  # start-up: the simulator has no command of ours in force yet
         comp.observe_unit(None)
@@ -39,7 +42,7 @@ def test_units_with_no_command_in_force_do_not_pull_the_latency_estimate_down() 
 
 
 def test_prediction_follows_the_command_timeline() -> None:
-    comp = DelayCompensator(P, HOVER, max_delay_s=0.2)
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.2, force_filter=_filter())
     u_old, u_new = np.array([6.0, 5.0]), np.array([4.0, 7.0])
     # Commands answered units at 0.8 s and 0.9 s, each 10 ms after its unit's arrival plus 1 ms.
     comp.record_command(800_000, u_old, state_age_s=0.010, response_s=0.001)
@@ -63,7 +66,7 @@ def test_prediction_follows_the_command_timeline() -> None:
 
 
 def test_an_absurd_state_is_handed_on_unpredicted_not_overflowed() -> None:
-    comp = DelayCompensator(P, HOVER, max_delay_s=0.4)
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
     comp.record_command(0, HOVER, 0.01, 0.001)
     comp.observe_unit(0.211)
     x0 = np.array([0.0, 0.0, 1.79e308, 0.0, 1.0, 0.0, 1.79e308, 0.0])  # psi overflows: sin(inf)
@@ -71,7 +74,7 @@ def test_an_absurd_state_is_handed_on_unpredicted_not_overflowed() -> None:
 
 
 def test_a_simulator_restart_forgets_the_old_timeline() -> None:
-    comp = DelayCompensator(P, HOVER, max_delay_s=0.2)
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.2, force_filter=_filter())
     comp.record_command(5_000_000, np.array([20.0, -20.0]), 0.01, 0.001)
     comp.record_command(100_000, HOVER, 0.01, 0.001)  # the clock went back
     for _ in range(3):
@@ -80,77 +83,105 @@ def test_a_simulator_restart_forgets_the_old_timeline() -> None:
     np.testing.assert_allclose(comp.predict(x0, 200_000, comp.delay_s(0.01)), _truth(x0, HOVER, 0.021), atol=1e-6)
 
 
-def test_the_force_sample_reads_a_steady_force_off_two_measured_states() -> None:
-    comp = DelayCompensator(P, HOVER, max_delay_s=0.4)
-    commands = {0: np.array([6.0, 5.0]), 100_000: np.array([4.0, 7.0]), 200_000: np.array([5.5, 5.2])}
+def _flown(x0: np.ndarray, from_usec: int, to_usec: int, acting: dict[int, np.ndarray],
+           force_n: tuple[float, float]) -> np.ndarray:
+    """The truth from ``x0`` at ``from_usec`` to ``to_usec`` under commands acting from their keys (us)."""
+    times = sorted(t for t in acting if from_usec < t < to_usec)
+    u = acting[max(t for t in acting if t <= from_usec)]
+    x, t = x0, from_usec
+    for switch in [*times, to_usec]:
+        if switch > t:
+            x = _truth(x, u, (switch - t) / 1e6, force_n)
+        t = switch
+        u = acting.get(switch, u)
+    return x
+
+
+def _filter(noise_m_s: float = 0.02, drift_n2_s: float = 0.25) -> VelocityForceFilter:
+    return VelocityForceFilter(P.total_mass_kg, noise_m_s, drift_n2_s, initial_force_std_n=6.0)
+
+
+def test_the_filter_reads_a_steady_force_off_the_measured_units_through_the_command_timeline() -> None:
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
+    commands = {k * 100_000: np.array([5.4 + 0.4 * (-1) ** k, 5.4 - 0.3 * (-1) ** k]) for k in range(12)}
     for unit_usec, u in commands.items():  # each acts 111 ms after its unit: link 100 ms + own 11 ms
         comp.record_command(unit_usec, u, state_age_s=0.010, response_s=0.001)
+    acting = {0: HOVER, **{t + 111_000: u for t, u in commands.items()}}
     force = (2.0, -1.0)
     x0 = np.array([0.0, 0.0, 0.05, 0.02, 1.0, 0.0, 0.3, 0.0])
-    # From 0.25 s to 0.35 s: the 100 ms unit's command until 0.311 s, then the 200 ms one's.
-    x1 = _truth(_truth(x0, commands[100_000], 0.061, force), commands[200_000], 0.039, force)
-    assert comp.force_sample(250_000, x0) is None  # no previous measurement
-    assert comp.force_sample(350_000, x1) is None  # the link latency is not known yet: no timeline
+    units = {250_000 + 20_000 * k: None for k in range(45)}
+    x, t = x0, 250_000
+    for unit_usec in units:
+        x = _flown(x, t, unit_usec, acting, force)
+        units[unit_usec], t = x, unit_usec
+    first, second, *rest = units.items()
+    comp.filter_state(*first)
+    comp.filter_state(*second)
+    assert comp.force_estimate(second[0]) is None  # the link latency is not known yet: no timeline
     comp.observe_unit(0.111)
-    comp.force_sample(250_000, x0)
-    np.testing.assert_allclose(comp.force_sample(350_000, x1), force, atol=1e-3)
-    assert comp.force_sample(350_000, x1) is None  # the same unit again: no time passed
+    for unit_usec, state in rest:
+        comp.filter_state(unit_usec, state)
+        assert comp.force_estimate(unit_usec) is not None
+        assert comp.force_estimate(unit_usec - 20_000) is None  # only for the unit it stepped to
+    np.testing.assert_allclose(comp.force_estimate(rest[-1][0]), force, atol=1e-3)
+    comp.filter_state(*rest[-1])  # the same unit again changes nothing
+    np.testing.assert_allclose(comp.force_estimate(rest[-1][0]), force, atol=1e-3)
 
 
-def _primed_pair() -> tuple[DelayCompensator, DelayCompensator, np.ndarray, np.ndarray]:
-    """Two compensators with one history (commands, a reported latency, a first measured state)."""
-    pair = []
-    for _ in range(2):
-        comp = DelayCompensator(P, HOVER, max_delay_s=0.4)
-        for unit_usec, u in ((0, [6.0, 5.0]), (100_000, [4.0, 7.0]), (200_000, [5.5, 5.2])):
-            comp.record_command(unit_usec, np.array(u), state_age_s=0.010, response_s=0.001)
-        comp.observe_unit(0.111)
-        comp.force_sample(250_000, np.array([0.0, 0.0, 0.05, 0.02, 1.0, 0.0, 0.3, 0.0]))
-        pair.append(comp)
-    x1 = np.array([0.11, 0.0, 0.04, 0.03, 1.1, 0.05, 0.2, 0.1])
-    x2 = x1 + 0.01
-    return pair[0], pair[1], x1, x2
+def test_a_gap_or_a_non_finite_unit_restarts_the_velocity_and_keeps_the_force() -> None:
+    f = _filter()
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.2, force_filter=f)
+    comp.record_command(0, HOVER, 0.0, 0.0)
+    comp.observe_unit(0.0)
+    still = np.zeros(8)
+    comp.filter_state(100_000, still)
+    comp.filter_state(120_000, still)
+    assert comp.force_estimate(120_000) == f.force_n
+    f._fx_n = 1.5  # as if estimated
+    std = f.force_std_n
+    moving = np.array([0.0, 0.0, 0.0, 0.0, 0.7, -0.2, 0.0, 0.0])
+    comp.filter_state(500_000, moving)  # 380 ms: over the cap, no carry bridges it
+    assert comp.force_estimate(500_000) is None
+    assert f.velocity == (0.7, -0.2) and f.force_n[0] == 1.5 and f.force_std_n > std
+    comp.filter_state(520_000, np.full(8, np.nan))
+    comp.filter_state(540_000, moving)  # the unit before was not finite: restart again
+    assert comp.force_estimate(540_000) is None and f.force_n[0] == 1.5
 
 
-def test_a_force_sample_prepared_on_arrival_is_the_one_the_release_would_compute() -> None:
-    prepared, plain, x1, _ = _primed_pair()
-    prepared.prepare_force_sample(350_000, x1)
-    computed = []
-    prepared._sample = lambda *args: computed.append(args)  # type: ignore[method-assign]
-    np.testing.assert_array_equal(prepared.force_sample(350_000, x1), plain.force_sample(350_000, x1))
-    assert computed == []  # nothing integrated at the release
+def test_the_filter_is_as_uncertain_as_it_says() -> None:
+    """Consistency against the process the filter assumes: a force that random-walks with the
+    filter's intensity, a velocity it drives, measured with the filter's noise. The error of
+    the estimate must have the variance the filter reports (20000 steps: within 5 %)."""
+    noise, drift, tau = 0.02, 0.25, 0.02
+    f = _filter(noise, drift)
+    rng = np.random.default_rng(7)
+    b = tau / P.total_mass_kg
+    v, force = 0.3, 1.0
+    f.restart(v + noise * rng.standard_normal(), 0.0)
+    errors, variances = [], []
+    for k in range(22000):
+        v += b * force
+        force += math.sqrt(drift * tau) * rng.standard_normal()
+        measured = v + noise * rng.standard_normal()
+        assert f.step(tau, f.velocity[0], f.velocity[1], measured, 0.0)
+        if k >= 2000:
+            errors.append(f.force_n[0] - force)
+            variances.append(f.force_std_n ** 2)
+    assert statistics.fmean(np.square(errors)) == pytest.approx(statistics.fmean(variances), rel=0.05)
+    assert abs(statistics.fmean(errors)) < 0.2 * f.force_std_n  # unbiased
 
 
-def test_a_prepared_force_sample_is_not_used_once_what_it_depends_on_has_changed() -> None:
-    changes = {
-        "a newer report": lambda c: c.observe_unit(0.130),
-        "a command": lambda c: c.record_command(300_000, np.array([5.0, 5.0]), 0.010, 0.001),
-        "the delay cap": lambda c: setattr(c, "max_delay_s", 0.3),
-    }
-    for why, change in changes.items():
-        prepared, plain, x1, _ = _primed_pair()
-        prepared.prepare_force_sample(350_000, x1)
-        change(prepared)
-        change(plain)
-        expected = plain.force_sample(350_000, x1)
-        assert expected is not None, why
-        np.testing.assert_array_equal(prepared.force_sample(350_000, x1), expected, err_msg=why)
-    for why, unit_usec in {"another unit": 360_000, "another state": 350_000}.items():
-        prepared, plain, x1, x2 = _primed_pair()
-        prepared.prepare_force_sample(350_000, x1)
-        state = x2 if why == "another state" else x1
-        np.testing.assert_array_equal(prepared.force_sample(unit_usec, state), plain.force_sample(unit_usec, state),
-                                      err_msg=why)
-    prepared, plain, x1, _ = _primed_pair()  # a prepared sample is used once: the state is then the previous
-    prepared.prepare_force_sample(350_000, x1)
-    prepared.force_sample(350_000, x1)
-    plain.force_sample(350_000, x1)
-    assert prepared.force_sample(350_000, x1) is None and plain.force_sample(350_000, x1) is None
+def test_the_filter_refuses_a_step_that_is_not_finite() -> None:
+    f = _filter()
+    f.restart(0.1, 0.2)
+    before = (f.velocity, f.force_n, f.force_std_n)
+    assert not f.step(0.02, math.inf, 0.2, 0.1, 0.2)
+    assert (f.velocity, f.force_n, f.force_std_n) == before
 
 
 def test_the_delay_follows_every_new_report_and_command_after_being_read() -> None:
     """The window medians are kept between reads: each new report or command must still move them."""
-    comp = DelayCompensator(P, HOVER, max_delay_s=0.4)
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
     reported, own, response = [0.111, 0.121], [0.010 + 0.001], [0.001]
     comp.record_command(100_000, HOVER, state_age_s=0.010, response_s=0.001)
     for latency in reported:

@@ -232,6 +232,11 @@ def test_a_parameter_change_applies_between_cycles() -> None:
     _fly_scripted(clock, loop, sim, 0.45)
     assert loop.config.deadline_s == pytest.approx(0.030) and loop.monitor.deadline_s == pytest.approx(0.030)
     assert loop.set_param("MPC_DEADLINE_MS", math.nan) is not None and loop.params().deadline_s == pytest.approx(0.03)
+    # The force filter runs in the loop, not the controller: its tuning must reach it too.
+    assert loop.set_param("MPC_KF_VEL_NOISE", 0.05) is None
+    _fly_scripted(clock, loop, sim, 0.55)
+    assert loop.config.velocity_noise_m_s == pytest.approx(0.05)
+    assert loop.delay.force_filter._noise_var == pytest.approx(0.05 ** 2)
 
 
 def test_delay_compensation_predicts_over_the_reported_latency() -> None:

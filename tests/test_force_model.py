@@ -79,7 +79,7 @@ def _manoeuvre(force: tuple[float, float]) -> list[tuple[np.ndarray, np.ndarray]
 
 
 def test_force_estimate_is_the_force_through_a_large_manoeuvre() -> None:
-    est = ForceEstimator(BELIEF, 0.1, 0.4)
+    est = ForceEstimator(BELIEF, CFG)
     for k, (x, u) in enumerate(_manoeuvre((3.0, -1.0))):
         f = est.update(x)
         est.remember(x, u)
@@ -89,7 +89,7 @@ def test_force_estimate_is_the_force_through_a_large_manoeuvre() -> None:
 
 def test_paper_estimate_takes_the_manoeuvre_for_a_disturbance_the_force_estimate_does_not() -> None:
     model = discretise(linearise(BELIEF), 0.1)
-    paper, force = DisturbanceEstimator(model, 0.4), ForceEstimator(BELIEF, 0.1, 0.4)
+    paper, force = DisturbanceEstimator(model, 0.4), ForceEstimator(BELIEF, CFG)
     worst_paper = worst_force = 0.0
     for x, u in _manoeuvre((0.0, 0.0)):
         worst_paper = max(worst_paper, float(np.abs(paper.update(x)[4:6]).max()))
@@ -167,14 +167,13 @@ def test_long_step_in_wind_arrives_within_the_limits_and_the_paper_preset_does_n
     assert not arrived and (left or excess_deg > 1.0)
 
 
-def test_a_delayed_cycle_folds_the_loops_force_sample_instead_of_comparing_states() -> None:
+def test_a_delayed_cycle_takes_the_loops_force_estimate_instead_of_comparing_states() -> None:
     ctl = Controller(BELIEF, CFG)
     hover = np.zeros(8)
-    for _ in range(30):
-        ctl.step(hover, delayed=True, force_sample_n=np.array([3.0, -0.5]))
-    np.testing.assert_allclose(ctl.external_force_n, (3.0, -0.5), atol=1e-6)  # the state never moved
-    for _ in range(5):  # no sample: the estimate holds, whatever the predicted states do
-        ctl.step(hover + 0.3, delayed=True, force_sample_n=None)
+    ctl.step(hover, delayed=True, force_estimate_n=(3.0, -0.5))
+    assert ctl.external_force_n == (3.0, -0.5)  # taken as it is: the loop's filter has filtered it
+    for _ in range(5):  # none: the estimate holds, whatever the predicted states do
+        ctl.step(hover + 0.3, delayed=True, force_estimate_n=None)
     np.testing.assert_allclose(ctl.external_force_n, (3.0, -0.5), atol=1e-6)
     paper = Controller(BELIEF, ControllerConfig.preset("paper"))
     assert paper.external_force_n == (0.0, 0.0)

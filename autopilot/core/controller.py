@@ -240,15 +240,15 @@ class Controller:
         return ref, solution.target
 
     def step(self, state: np.ndarray, time_limit_s: float | None = None, *, delayed: bool = False,
-             force_sample_n: np.ndarray | None = None) -> StepResult:
+             force_estimate_n: tuple[float, float] | None = None) -> StepResult:
         """One control cycle from the measured ``state`` (8,).
 
         ``time_limit_s`` is the budget of the whole cycle from this call (s); ``None`` (or
         ``math.inf``) for none, so offline runs do not depend on the machine's load.
         ``delayed``: ``state`` is a prediction over the loop delay; the force estimator then
-        folds in ``force_sample_n``, the loop's sample taken on the measured states (None:
-        none this cycle), instead of comparing predicted states, whose horizon moves with the
-        measured delay. The paper's ``"state"`` estimator compares states either way.
+        takes ``force_estimate_n``, the loop's filter of the measured states (None: none this
+        cycle, the estimate holds), instead of comparing predicted states, whose horizon moves
+        with the measured delay. The paper's ``"state"`` estimator compares states either way.
         """
         t0 = self._timer()
         cycle = self._cycle
@@ -262,7 +262,7 @@ class Controller:
             return self._without_state(MpcStatus.NON_FINITE_STATE, t0)
 
         if delayed and isinstance(self._estimator, ForceEstimator):
-            estimate = self._estimator.fold(force_sample_n)
+            estimate = self._estimator.fold(force_estimate_n)
         else:
             estimate = self._estimator.update(x0)
         t1 = self._timer()
@@ -386,7 +386,7 @@ class Controller:
         """The estimator ``disturbance_model`` names, starting from ``estimate`` (None: zero)."""
         cfg = self._config
         if cfg.disturbance_model == "force":
-            return ForceEstimator(self._params, cfg.dt_s, cfg.filter_coefficient, estimate)
+            return ForceEstimator(self._params, cfg, estimate)
         return DisturbanceEstimator(self._model, cfg.filter_coefficient, estimate)
 
     def _injected_fault(self, x0: np.ndarray) -> MpcSolution:

@@ -29,24 +29,14 @@ from __future__ import annotations
 import math
 import statistics
 from collections import deque
-from typing import NamedTuple
 
 import numpy as np
 
+from autopilot.core.estimator import VelocityForceFilter
 from autopilot.core.model import predict_floats
 from autopilot.params import VehicleParams
 
 __all__ = ["DelayCompensator"]
-
-class _Prepared(NamedTuple):
-    """A force sample worked out ahead, and what it was worked out from."""
-
-    version: int  # DelayCompensator._version then
-    max_delay_s: float
-    time_usec: int
-    state: np.ndarray
-    sample: np.ndarray | None
-
 
 _RK4_STEP_S = 0.05  # longest RK4 step of a segment (the force estimator takes two per 100 ms period)
 
@@ -55,7 +45,7 @@ class DelayCompensator:
     """Estimates the loop delay and predicts the state over it (pure; no clock of its own)."""
 
     def __init__(self, params: VehicleParams, initial_thrust_n: np.ndarray, max_delay_s: float,
-                 window: int = 21) -> None:
+                 force_filter: VelocityForceFilter, window: int = 21) -> None:
         self._params = params
         self.max_delay_s = max_delay_s
         self._reported: deque[float] = deque(maxlen=window)
@@ -64,11 +54,9 @@ class DelayCompensator:
         # (unit time_usec, own share s, thrust_n) of the latest commands sent
         self._commands: deque[tuple[int, float, np.ndarray]] = deque(maxlen=8)
         self._initial = np.asarray(initial_thrust_n, dtype=float)
-        self._measured: tuple[int, np.ndarray] | None = None  # the last state given to force_sample
-        # Bumped by every change to what a force sample depends on (the windows, the commands,
-        # the previous measured state), so a sample prepared ahead is used only if still exact.
-        self._version = 0
-        self._prepared: _Prepared | None = None
+        self.force_filter = force_filter
+        self._filtered: tuple[int, np.ndarray] | None = None  # the last unit filtered: time, state
+        self._stepped_usec: int | None = None  # the last unit the filter stepped to
         # Medians of the windows, kept until a window changes (each cycle reads them several times).
         self._link_latency_cache_s: float | None = None
         self._response_median_cache_s: float | None = None
@@ -82,19 +70,17 @@ class DelayCompensator:
         if actuation_latency_s is not None:
             self._reported.append(actuation_latency_s)
             self._link_latency_cache_s = None
-            self._version += 1
 
     def record_command(self, unit_time_usec: int, thrust_n: np.ndarray, state_age_s: float,
                        response_s: float) -> None:
         """File a command sent in answer to the unit stamped ``unit_time_usec``, and its timing."""
         if self._commands and unit_time_usec < self._commands[-1][0]:
             self._commands.clear()  # the simulator restarted: its clock went back
-            self._measured = None
+            self._filtered = None
         self._commands.append((unit_time_usec, state_age_s + response_s, np.asarray(thrust_n, dtype=float)))
         self._own.append(state_age_s + response_s)
         self._response.append(response_s)
         self._link_latency_cache_s = self._response_median_cache_s = None
-        self._version += 1
 
     @property
     def link_latency_s(self) -> float:
@@ -153,51 +139,43 @@ class DelayCompensator:
             return state
         return np.array(x) if all(map(math.isfinite, x)) else state
 
-    def force_sample(self, time_usec: int, state: np.ndarray) -> np.ndarray | None:
-        """The external force (N) that explains this measured state, from the previous one given here.
+    def filter_state(self, time_usec: int, state: np.ndarray) -> None:
+        """Filter a measured state unit into the force estimate; every new unit, as it arrives.
 
-        The previous measured state is carried to ``time_usec`` through the commands that
-        were in force meanwhile (:meth:`propagate`, no force); a constant force adds
-        ``tau / m`` times itself to the velocity over ``tau``, so the velocity residual is a
-        direct sample of it. This is the residual of the force estimator taken on the
-        measurements, where the commands' timeline is known, rather than on predicted
-        states whose horizon changes with the measured delay. None when there is no
-        previous state, the gap is not 1 ms to ``max_delay_s`` long, the link latency is
-        not yet measured (the commands' timeline is then unknown), or the sample is not finite.
+        The previous unit, its velocity replaced by the filtered one, is carried to
+        ``time_usec`` through the commands that were in force meanwhile (:meth:`propagate`,
+        no force), and the filter (:class:`~autopilot.core.estimator.VelocityForceFilter`)
+        reads the force off the measured velocity's departure from it. This is the force
+        estimator run on the measurements, where the commands' timeline is known, rather than
+        on predicted states whose horizon changes with the measured delay. The filter restarts
+        from the measured velocity (its force estimate kept) when there is no previous unit,
+        the gap is not 1 ms to ``max_delay_s`` long, the link latency is not yet measured (the
+        commands' timeline is then unknown) or the carry overflows.
         """
         measured = np.array(state, dtype=float)
-        prepared, self._prepared = self._prepared, None
-        if (prepared is not None and prepared.version == self._version and prepared.max_delay_s == self.max_delay_s
-                and prepared.time_usec == time_usec and np.array_equal(prepared.state, measured)):
-            sample = prepared.sample
-        else:
-            sample = self._sample(time_usec, measured)
-        self._measured = (time_usec, measured)
-        self._version += 1
-        return sample
+        previous = self._filtered
+        if previous is not None and time_usec == previous[0]:
+            return  # the same unit again: nothing new
+        if not np.isfinite(measured).all():
+            self._filtered = None
+            return
+        self._filtered = (time_usec, measured)
+        f = self.force_filter
+        vx, vy = float(measured[4]), float(measured[5])
+        tau_s = (time_usec - previous[0]) / 1e6 if previous is not None else 0.0
+        if previous is None or not self._reported or not 1e-3 <= tau_s <= self.max_delay_s:
+            f.restart(vx, vy, max(tau_s, 0.0))
+            self._stepped_usec = None
+            return
+        start = previous[1].copy()
+        start[4], start[5] = f.velocity
+        carried = self.propagate(start, previous[0], time_usec)
+        if carried is start or not f.step(tau_s, float(carried[4]), float(carried[5]), vx, vy):
+            f.restart(vx, vy, tau_s)
+            self._stepped_usec = None
+            return
+        self._stepped_usec = time_usec
 
-    def prepare_force_sample(self, time_usec: int, state: np.ndarray) -> None:
-        """Work out now what :meth:`force_sample` will return for this state, so that the
-        command path does not integrate a period of dynamics: the loop calls it when a unit
-        arrives between releases. Nothing is committed; the next :meth:`force_sample` uses
-        the prepared sample only for the same unit and if nothing it depends on has changed
-        since (otherwise it computes the sample itself), so its result is the same either way."""
-        measured = np.array(state, dtype=float)
-        self._prepared = _Prepared(self._version, self.max_delay_s, time_usec, measured,
-                                   self._sample(time_usec, measured))
-
-    def _sample(self, time_usec: int, state: np.ndarray) -> np.ndarray | None:
-        """The force sample of ``state`` against the last committed measured state (pure)."""
-        previous = self._measured
-        if previous is None or not self._reported:
-            return None
-        tau_s = (time_usec - previous[0]) / 1e6
-        if not 1e-3 <= tau_s <= self.max_delay_s:
-            return None
-        carried = self.propagate(previous[1], previous[0], time_usec)
-        if carried is previous[1]:  # overflowed
-            return None
-        scale = self._params.total_mass_kg / tau_s  # float arithmetic: an overflow gives inf, silently
-        sample_x = scale * (float(state[4]) - float(carried[4]))
-        sample_y = scale * (float(state[5]) - float(carried[5]))
-        return np.array((sample_x, sample_y)) if math.isfinite(sample_x) and math.isfinite(sample_y) else None
+    def force_estimate(self, time_usec: int) -> tuple[float, float] | None:
+        """The filter's force estimate (N) if it stepped to the unit stamped ``time_usec``, else None."""
+        return self.force_filter.force_n if self._stepped_usec == time_usec else None

@@ -16,17 +16,25 @@ passes without a state, so the estimate is never updated from a multi-period pre
 That is the paper's estimator (preset ``"paper"``).
 
 :class:`ForceEstimator` (the default, ``disturbance_model = "force"``) estimates instead
-the external force on the vehicle, 2 numbers in N: the one-period prediction is the
-belief's *nonlinear* dynamics (:func:`~autopilot.core.model.predict_floats`), and the velocity
-residual is exactly ``dt / m`` times a constant force, so::
-
-    f_raw = (m / dt) (v0 - v_pred),   f_est = alpha f_est + (1 - alpha) f_raw
+the external force on the vehicle, 2 numbers in N. The belief's *nonlinear* dynamics
+(:func:`~autopilot.core.model.predict_floats`) carry the previous state over the interval
+under the thrusts in force; its accelerations do not depend on the velocity, so a constant
+force adds exactly ``tau / m`` times itself to the carried velocity, and the measured
+velocity is a direct, noisy reading of it. :class:`VelocityForceFilter` is the Kalman
+filter of that reading: per axis, the velocity and the force, the force a random walk
+(intensity ``force_drift_n2_s``, N^2/s) and the velocity measured with noise
+``velocity_noise_m_s``. The carry starts from the filtered velocity, not the measured one,
+so no measurement is differenced twice.
 
 During a large manoeuvre the hover linearisation is metres per second wrong per period
 (thrust changes on a tilted body accelerate it sideways); the 8-dimensional residual of
 the linear model took that for a disturbance and moved the target with it. The nonlinear
 residual holds only what the model does not know (wind, gusts, a heavier load, noise),
-and a force cannot ask for a moving target.
+and a force cannot ask for a moving target. The first-order filter of one-period samples
+it replaced passed the velocity noise as about 0.2 N of force noise (a velocity difference
+over 0.1 s); the Kalman filter, run on every state unit by the loop
+(:meth:`~autopilot.core.delay.DelayCompensator.filter_state`), about halves it (README,
+"Robust in wind").
 """
 
 from __future__ import annotations
@@ -36,9 +44,9 @@ import math
 import numpy as np
 
 from autopilot.core.model import N_STATES, DiscreteModel, predict_floats
-from autopilot.params import VehicleParams
+from autopilot.params import ControllerConfig, VehicleParams
 
-__all__ = ["DisturbanceEstimator", "ForceEstimator"]
+__all__ = ["DisturbanceEstimator", "ForceEstimator", "VelocityForceFilter", "velocity_force_filter"]
 
 PREDICTION_STEPS = 2  # RK4 steps per period of the nonlinear prediction (6e-7 off 1 ms RK4)
 
@@ -87,18 +95,99 @@ class DisturbanceEstimator(_OnePeriodMemory):
         return self._d_hat
 
 
-class ForceEstimator(_OnePeriodMemory):
-    """First-order filter of the external force (N) that the nonlinear prediction misses."""
+class VelocityForceFilter:
+    """Kalman filter of the velocity (m/s) and the external force (N) on the vehicle, per axis.
 
-    def __init__(self, params: VehicleParams, dt_s: float, alpha: float,
+    Over an interval ``tau`` the velocity moves by what the thrusts do (the carry, supplied
+    by the caller from :meth:`velocity`) plus ``tau / m`` times the force; the force is a
+    random walk of intensity ``drift_n2_s``; each measured velocity has noise of standard
+    deviation ``noise_m_s``. Both axes share the model and the noise, so one 2 x 2
+    covariance serves both. Plain floats: it runs on every state unit.
+    """
+
+    def __init__(self, mass_kg: float, noise_m_s: float, drift_n2_s: float, initial_force_std_n: float,
                  force_n: np.ndarray | None = None) -> None:
+        self._mass_kg = float(mass_kg)
+        self.configure(noise_m_s, drift_n2_s)
+        self._initial_force_var = float(initial_force_std_n) ** 2
+        self._fx_n, self._fy_n = (0.0, 0.0) if force_n is None else (float(force_n[0]), float(force_n[1]))
+        self._vx, self._vy = 0.0, 0.0
+        self._p_vv, self._p_vf, self._p_ff = self._noise_var, 0.0, self._initial_force_var
+
+    def configure(self, noise_m_s: float, drift_n2_s: float) -> None:
+        """Set the velocity noise (m/s, > 0) and the force drift (N^2/s, >= 0)."""
+        self._noise_var = float(noise_m_s) ** 2
+        self._drift = float(drift_n2_s)
+
+    @property
+    def velocity(self) -> tuple[float, float]:
+        """Filtered velocity ``(vx, vy)``, m/s (the last measured one before the first step)."""
+        return self._vx, self._vy
+
+    @property
+    def force_n(self) -> tuple[float, float]:
+        """Estimated external force ``(fx_n, fy_n)``, N."""
+        return self._fx_n, self._fy_n
+
+    @property
+    def force_std_n(self) -> float:
+        """The filter's standard deviation of each force component's error, N."""
+        return math.sqrt(self._p_ff)
+
+    def restart(self, vx_m_s: float, vy_m_s: float, gap_s: float = 0.0) -> None:
+        """Take the measured velocity as it is (no carry bridges the gap to it); the force
+        estimate stays, its variance grown by ``gap_s`` of drift."""
+        self._vx, self._vy = vx_m_s, vy_m_s
+        self._p_vv, self._p_vf = self._noise_var, 0.0
+        self._p_ff += self._drift * gap_s
+
+    def step(self, tau_s: float, carried_vx: float, carried_vy: float, measured_vx: float,
+             measured_vy: float) -> bool:
+        """One interval of ``tau_s`` (s): ``carried_v*`` is :meth:`velocity` carried by the
+        thrusts alone, ``measured_v*`` the velocity measured at its end. False (and no
+        change) when a number is not finite."""
+        b = tau_s / self._mass_kg
+        vx = carried_vx + b * self._fx_n
+        vy = carried_vy + b * self._fy_n
+        # P- = F P F' + diag(0, drift tau), F = [[1, b], [0, 1]]
+        p_vv = self._p_vv + 2.0 * b * self._p_vf + b * b * self._p_ff
+        p_vf = self._p_vf + b * self._p_ff
+        p_ff = self._p_ff + self._drift * tau_s
+        s = p_vv + self._noise_var
+        k_v, k_f = p_vv / s, p_vf / s
+        ix, iy = measured_vx - vx, measured_vy - vy
+        out = (vx + k_v * ix, vy + k_v * iy, self._fx_n + k_f * ix, self._fy_n + k_f * iy)
+        if not all(map(math.isfinite, out)):
+            return False
+        self._vx, self._vy, self._fx_n, self._fy_n = out
+        self._p_vv, self._p_vf, self._p_ff = (1.0 - k_v) * p_vv, (1.0 - k_v) * p_vf, p_ff - k_f * p_vf
+        return True
+
+
+def velocity_force_filter(params: VehicleParams, config: ControllerConfig,
+                          force_n: np.ndarray | tuple[float, float] | None = None) -> VelocityForceFilter:
+    """The filter ``config`` tunes for ``params``, starting from ``force_n`` (None: zero) with
+    the force that the tilt limit holds, ``m g tan(psi_limit)``, as its standard deviation."""
+    holdable_n = params.total_mass_kg * params.gravity_m_s2 * math.tan(config.psi_limit_rad)
+    return VelocityForceFilter(params.total_mass_kg, config.velocity_noise_m_s, config.force_drift_n2_s,
+                               holdable_n, None if force_n is None else np.asarray(force_n, dtype=float))
+
+
+class ForceEstimator(_OnePeriodMemory):
+    """The external force (N) that the nonlinear prediction misses, by a :class:`VelocityForceFilter`.
+
+    :meth:`update` filters one period per cycle (lockstep: one state per period, no loop
+    delay); with a loop delay the loop filters every state unit through the commands'
+    timeline and the controller takes that estimate (:meth:`fold`).
+    """
+
+    def __init__(self, params: VehicleParams, config: ControllerConfig, force_n: np.ndarray | None = None) -> None:
         super().__init__()
         self._params = params
-        self._dt_s = float(dt_s)
-        self._scale = params.total_mass_kg / self._dt_s
-        self._alpha = float(alpha)
-        self._force = np.zeros(2) if force_n is None else np.array(force_n, dtype=float)
-        self._fx_n, self._fy_n = float(self._force[0]), float(self._force[1])  # the same, as floats
+        self._dt_s = float(config.dt_s)
+        self._filter = velocity_force_filter(params, config, force_n)
+        self._fx_n, self._fy_n = self._filter.force_n
+        self._force = np.array((self._fx_n, self._fy_n))
 
     @property
     def estimate(self) -> np.ndarray:
@@ -110,30 +199,30 @@ class ForceEstimator(_OnePeriodMemory):
         """Current estimate ``(fx_n, fy_n)`` as floats, N, planar frame."""
         return self._fx_n, self._fy_n
 
-    def fold(self, sample_n: np.ndarray | None) -> np.ndarray:
-        """Fold in a force sample taken elsewhere (N; None: none this cycle, the estimate holds)
-        and return the estimate (not a copy). The loop takes its samples on the measured
-        states when it predicts over a loop delay
-        (:meth:`~autopilot.core.delay.DelayCompensator.force_sample`)."""
-        if sample_n is not None:
-            self._filter(float(sample_n[0]), float(sample_n[1]))
+    def fold(self, estimate_n: tuple[float, float] | None) -> np.ndarray:
+        """Take the loop's estimate (N; None: none this cycle, the estimate holds) and return
+        the estimate (not a copy). The loop filters the measured states itself when it
+        predicts over a loop delay (:meth:`~autopilot.core.delay.DelayCompensator.force_estimate`)."""
+        if estimate_n is not None:
+            self._fx_n, self._fy_n = float(estimate_n[0]), float(estimate_n[1])
+            self._force = np.array((self._fx_n, self._fy_n))
         return self._force
 
     def update(self, x0: np.ndarray) -> np.ndarray:
-        """Fold in the measured state ``x0`` (finite) and return the estimate (not a copy)."""
-        if self._x_prev is not None:
-            x_pred = predict_floats(self._params, self._x_prev.tolist(), float(self._u_prev[0]),
-                                    float(self._u_prev[1]), self._dt_s, PREDICTION_STEPS)
-            # Float arithmetic: an absurd state may overflow the prediction to inf or NaN, silently.
-            raw_x = self._scale * (float(x0[4]) - x_pred[4])
-            raw_y = self._scale * (float(x0[5]) - x_pred[5])
-            if math.isfinite(raw_x) and math.isfinite(raw_y):  # else the estimate stays: nothing absurd enters
-                self._filter(raw_x, raw_y)
+        """Filter the measured state ``x0`` (finite) and return the estimate (not a copy)."""
+        f = self._filter
+        if self._x_prev is None:
+            f.restart(float(x0[4]), float(x0[5]))
+            return self._force
+        start = self._x_prev.tolist()
+        start[4], start[5] = f.velocity
+        carried = predict_floats(self._params, start, float(self._u_prev[0]), float(self._u_prev[1]),
+                                 self._dt_s, PREDICTION_STEPS)
+        # Float arithmetic: an absurd state may overflow the prediction to inf or NaN, silently;
+        # the filter then refuses the step, nothing absurd enters and the velocity restarts.
+        if f.step(self._dt_s, carried[4], carried[5], float(x0[4]), float(x0[5])):
+            self._fx_n, self._fy_n = f.force_n
+            self._force = np.array((self._fx_n, self._fy_n))
+        else:
+            f.restart(float(x0[4]), float(x0[5]), self._dt_s)
         return self._force
-
-    def _filter(self, raw_x_n: float, raw_y_n: float) -> None:
-        """One step of the filter towards the sample ``(raw_x_n, raw_y_n)`` (N); a new estimate array."""
-        alpha = self._alpha
-        self._fx_n = alpha * self._fx_n + (1.0 - alpha) * raw_x_n
-        self._fy_n = alpha * self._fy_n + (1.0 - alpha) * raw_y_n
-        self._force = np.array((self._fx_n, self._fy_n))

@@ -30,10 +30,9 @@ learned cost would take it past the next release less that guard (:mod:`autopilo
 sheds are counted by task in the report (``shed``), never silent. In lockstep nothing is
 shed: simulated time waits for the loop. The report times each stage outside the controller:
 ``receive`` (reading and decoding the simulator link before the cycle), ``send`` (encoding
-and sending the command) and ``after_command``. A unit that arrives between releases has its
-force sample (:meth:`~autopilot.core.delay.DelayCompensator.prepare_force_sample`) worked out
-on arrival, so the release does not integrate a period of dynamics; it is used only if nothing
-it depends on has changed, so the command is the same either way.
+and sending the command) and ``after_command``. Every new unit is filtered into the force
+estimate as it arrives (:meth:`~autopilot.core.delay.DelayCompensator.filter_state`), so a
+release filters only the units it reads itself (usually one, 20 ms of dynamics).
 
 Warm release. In real time with ``options.warm_lead_s > 0`` (the program sets it when it runs
 under SCHED_FIFO), the loop wakes that long before each release and rehearses the command
@@ -97,6 +96,7 @@ import numpy as np
 
 from autopilot.core.controller import Controller, ControllerDesign, StepResult
 from autopilot.core.delay import DelayCompensator
+from autopilot.core.estimator import velocity_force_filter
 from autopilot.core.fault_injection import FaultPlan
 from autopilot.links.transport import Address, Received
 from autopilot.loop import payloads
@@ -223,7 +223,8 @@ class FlightLoop:
         self.component_id = options.component_id
         self.controller = Controller(model, config, timer=timer, fault_plan=fault_plan, design=controller_design)
         self.delay = DelayCompensator(model, np.full(2, model.hover_thrust_n),
-                                      max_delay_s=_COMPENSATED_PERIODS * self.period_s)
+                                      max_delay_s=_COMPENSATED_PERIODS * self.period_s,
+                                      force_filter=velocity_force_filter(model, config))
         self.monitor = TimingMonitor(self.period_s, config.deadline_s)
         self.assembler = StateAssembler()
         self.stale = StaleDetector(options.lockstep_stall_s if options.lockstep
@@ -439,6 +440,8 @@ class FlightLoop:
         self.latest = unit
         self.state_units += 1
         self.delay.observe_unit(unit.actuation_latency_s)
+        if not self.options.lockstep:  # lockstep has no loop delay: the controller filters its states
+            self.delay.filter_state(unit.time_usec, unit.state)
         if not self._has_reference:  # start in HOLD where the vehicle is
             self._apply_reference((round(float(unit.state[0]), 2), round(float(unit.state[1]), 2)))
         if self.stale.on_state(now_s, self.sim.peer_gone):
@@ -522,9 +525,7 @@ class FlightLoop:
             self.monitor.record_slip(schedule.after_cycle(self.clock()))
             return
         self._read_sim(now)
-        arrived, self._new_units = bool(self._new_units), []
-        if arrived and self.latest is not None:  # the next cycle's force sample, off its command path
-            self.delay.prepare_force_sample(self.latest.time_usec, self.latest.state)
+        self._new_units.clear()
         release_s = schedule.next_release_s
         lead_s = self.options.warm_lead_s
         if lead_s > 0.0 and now >= release_s - lead_s and self._rehearsed_for != release_s:  # as next_wake_s
@@ -621,14 +622,14 @@ class FlightLoop:
         if self.stale.stale:
             result = self.controller.coast()
         else:
-            state, sample = unit.state, None
+            state, force = unit.state, None
             if not self.options.lockstep:  # lockstep has no loop delay: the simulator waits
-                sample = self.delay.force_sample(unit.time_usec, state)
+                force = self.delay.force_estimate(unit.time_usec)
                 loop_delay = self.delay.delay_s(state_age_s)
                 state = self.delay.predict(state, unit.time_usec, loop_delay, self.controller.external_force_n)
             time_left = self.config.deadline_s - (self.clock() - release_s) - _SEND_MARGIN_S
             result = self.controller.step(state, time_limit_s=max(time_left, 0.0),
-                                          delayed=not self.options.lockstep, force_sample_n=sample)
+                                          delayed=not self.options.lockstep, force_estimate_n=force)
         encode_s = self.clock()
         command = encode_actuator(self.sim.mav, unit.time_usec, result.u_n, self.model.thrust_limit_n,
                                   lockstep=self.options.lockstep)
@@ -660,6 +661,7 @@ class FlightLoop:
         if new is None:
             return
         self.controller = self.controller.reconfigure(new)
+        self.delay.force_filter.configure(new.velocity_noise_m_s, new.force_drift_n2_s)
         self.config = new
         self.monitor.deadline_s = new.deadline_s
 
