@@ -114,18 +114,32 @@ def test_the_filter_reads_a_steady_force_off_the_measured_units_through_the_comm
     for unit_usec in units:
         x = _flown(x, t, unit_usec, acting, force)
         units[unit_usec], t = x, unit_usec
-    first, second, *rest = units.items()
-    comp.filter_state(*first)
-    comp.filter_state(*second)
-    assert comp.force_estimate(second[0]) is None  # the link latency is not known yet: no timeline
-    comp.observe_unit(0.111)
+    (first_usec, first), *rest = units.items()
+    comp.observe_unit(0.111)  # each unit reports the command in force: the link latency is known
+    comp.filter_state(first_usec, first)
+    assert comp.force_estimate(first_usec) is None  # nothing to carry from yet
     for unit_usec, state in rest:
+        comp.observe_unit(0.111)
         comp.filter_state(unit_usec, state)
         assert comp.force_estimate(unit_usec) is not None
         assert comp.force_estimate(unit_usec - 20_000) is None  # only for the unit it stepped to
     np.testing.assert_allclose(comp.force_estimate(rest[-1][0]), force, atol=1e-3)
     comp.filter_state(*rest[-1])  # the same unit again changes nothing
     np.testing.assert_allclose(comp.force_estimate(rest[-1][0]), force, atol=1e-3)
+
+
+def test_before_any_command_of_ours_acts_the_filter_carries_the_initial_thrusts() -> None:
+    """The vehicle hovers on its own until the first command acts (units report no latency):
+    the wind can be read off those units, so the first command already knows it."""
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
+    comp.record_command(0, np.array([9.0, 2.0]), 0.010, 0.001)  # sent, not yet in force
+    force = (-3.0, 0.4)
+    x = np.zeros(8)
+    for k in range(1, 26):
+        x = _truth(x, HOVER, 0.02, force)
+        comp.observe_unit(None)
+        comp.filter_state(20_000 * k, x)
+    np.testing.assert_allclose(comp.force_estimate(500_000), force, atol=1e-3)
 
 
 def test_a_gap_or_a_non_finite_unit_restarts_the_velocity_and_keeps_the_force() -> None:

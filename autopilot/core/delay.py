@@ -147,10 +147,14 @@ class DelayCompensator:
         no force), and the filter (:class:`~autopilot.core.estimator.VelocityForceFilter`)
         reads the force off the measured velocity's departure from it. This is the force
         estimator run on the measurements, where the commands' timeline is known, rather than
-        on predicted states whose horizon changes with the measured delay. The filter restarts
-        from the measured velocity (its force estimate kept) when there is no previous unit,
-        the gap is not 1 ms to ``max_delay_s`` long, the link latency is not yet measured (the
-        commands' timeline is then unknown) or the carry overflows.
+        on predicted states whose horizon changes with the measured delay. Until a unit has
+        reported a command of ours in force (:meth:`observe_unit`), none has acted and the
+        carry is under the initial thrusts: the vehicle hovers on its own (vehicle-sim's
+        failsafe holds it level), so the estimate is ready when the first command is computed;
+        a wind blowing from the first instant was the envelope's commonest way to lose the
+        vehicle. The filter restarts from the measured velocity (its force estimate kept) when
+        there is no previous unit, the gap is not 1 ms to ``max_delay_s`` long or the carry
+        overflows.
         """
         measured = np.array(state, dtype=float)
         previous = self._filtered
@@ -163,18 +167,30 @@ class DelayCompensator:
         f = self.force_filter
         vx, vy = float(measured[4]), float(measured[5])
         tau_s = (time_usec - previous[0]) / 1e6 if previous is not None else 0.0
-        if previous is None or not self._reported or not 1e-3 <= tau_s <= self.max_delay_s:
+        if previous is None or not 1e-3 <= tau_s <= self.max_delay_s:
             f.restart(vx, vy, max(tau_s, 0.0))
             self._stepped_usec = None
             return
         start = previous[1].copy()
         start[4], start[5] = f.velocity
-        carried = self.propagate(start, previous[0], time_usec)
+        if self._reported:
+            carried = self.propagate(start, previous[0], time_usec)
+        else:  # none of ours has acted yet: the vehicle flies on its own (vehicle-sim: level hover)
+            carried = self._carry_initial(start, tau_s)
         if carried is start or not f.step(tau_s, float(carried[4]), float(carried[5]), vx, vy):
             f.restart(vx, vy, tau_s)
             self._stepped_usec = None
             return
         self._stepped_usec = time_usec
+
+    def _carry_initial(self, start: np.ndarray, tau_s: float) -> np.ndarray:
+        """``start`` carried ``tau_s`` under the initial thrusts (none of our commands acted yet)."""
+        try:
+            x = predict_floats(self._params, start.tolist(), float(self._initial[0]), float(self._initial[1]),
+                               tau_s, math.ceil(tau_s / _RK4_STEP_S))
+        except (ValueError, OverflowError):
+            return start
+        return np.array(x) if all(map(math.isfinite, x)) else start
 
     def force_estimate(self, time_usec: int) -> tuple[float, float] | None:
         """The filter's force estimate (N) if it stepped to the unit stamped ``time_usec``, else None."""
