@@ -108,16 +108,17 @@ class DelayCompensator:
         return self.propagate(state, time_usec, time_usec + int(round(delay_s * 1e6)), force_n)
 
     def propagate(self, state: np.ndarray, from_usec: int, to_usec: int,
-                  force_n: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+                  force_n: tuple[float, float] = (0.0, 0.0), *, ours_acted: bool = True) -> np.ndarray:
         """``state`` at simulated ``from_usec`` carried to ``to_usec`` through the commands in force
-        between (each from the instant it acts), under the external force ``force_n`` (N).
-        A state the dynamics overflow from is returned as it is."""
+        between (each from the instant it acts), under the external force ``force_n`` (N); under
+        the initial thrusts throughout when ``ours_acted`` is False. A state the dynamics
+        overflow from is returned as it is."""
         if to_usec <= from_usec:
             return state
         link_usec = self.link_latency_s * 1e6
         thrust = self._initial
         switches: list[tuple[int, np.ndarray]] = []
-        for unit_usec, own_s, command in self._commands:
+        for unit_usec, own_s, command in self._commands if ours_acted else ():
             effect_usec = unit_usec + int(round(link_usec + own_s * 1e6))
             if effect_usec <= from_usec:
                 thrust = command  # in force at the start
@@ -173,24 +174,13 @@ class DelayCompensator:
             return
         start = previous[1].copy()
         start[4], start[5] = f.velocity
-        if self._reported:
-            carried = self.propagate(start, previous[0], time_usec)
-        else:  # none of ours has acted yet: the vehicle flies on its own (vehicle-sim: level hover)
-            carried = self._carry_initial(start, tau_s)
+        # Until a unit reports one of ours in force, none has acted: the vehicle flies on its own.
+        carried = self.propagate(start, previous[0], time_usec, ours_acted=bool(self._reported))
         if carried is start or not f.step(tau_s, float(carried[4]), float(carried[5]), vx, vy):
             f.restart(vx, vy, tau_s)
             self._stepped_usec = None
             return
         self._stepped_usec = time_usec
-
-    def _carry_initial(self, start: np.ndarray, tau_s: float) -> np.ndarray:
-        """``start`` carried ``tau_s`` under the initial thrusts (none of our commands acted yet)."""
-        try:
-            x = predict_floats(self._params, start.tolist(), float(self._initial[0]), float(self._initial[1]),
-                               tau_s, math.ceil(tau_s / _RK4_STEP_S))
-        except (ValueError, OverflowError):
-            return start
-        return np.array(x) if all(map(math.isfinite, x)) else start
 
     def force_estimate(self, time_usec: int) -> tuple[float, float] | None:
         """The filter's force estimate (N) if it stepped to the unit stamped ``time_usec``, else None."""
