@@ -103,6 +103,9 @@ class ControllerConfig:
     psi_limit_rad: float = math.pi / 6.0  # |psi| <= psi_limit_rad
     relative_angle_limit_rad: float = math.pi / 6.0  # |psi - theta| <= this
     input_limit_n: float = 20.0  # |u_i| <= input_limit_n
+    # |psi_dot| <= min(this, state_limit); the paper bounds every rate by state_limit. 1 rad/s
+    # took the envelope's lost flights to 0 (README, "Robust in wind"); not yet the default.
+    tilt_rate_limit_rad_s: float = 10.0
     filter_coefficient: float = 0.4  # the "state" estimate's filter alpha_d in [0, 1)
     # The "force" estimate's Kalman filter: velocity noise of the state units (the realistic
     # level, README) and the force's random-walk intensity, 2 sigma^2 / tau of the envelope's
@@ -120,7 +123,7 @@ class ControllerConfig:
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 500):
             raise ParameterError(f"horizon = {self.horizon!r} must be an integer in [1, 500]")
         for name in ("dt_s", "state_limit", "psi_limit_rad", "relative_angle_limit_rad",
-                     "input_limit_n", "deadline_s", "velocity_noise_m_s"):
+                     "input_limit_n", "deadline_s", "velocity_noise_m_s", "tilt_rate_limit_rad_s"):
             _check_positive(name, getattr(self, name))
         if self.psi_limit_rad >= math.pi / 2 or self.relative_angle_limit_rad >= math.pi / 2:
             raise ParameterError("angle limits must be below pi/2 rad")

@@ -57,6 +57,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               description="body tilt limit |psi|"),
     ParamSpec("MPC_LIM_REL_DEG", "relative_angle_limit_rad", None, "deg", 1.0, 45.0, scale=180.0 / math.pi,
               description="body-to-load angle limit |psi - theta|"),
+    ParamSpec("MPC_LIM_PSID_DEG", "tilt_rate_limit_rad_s", None, "deg/s", 5.0, 573.0, scale=180.0 / math.pi,
+              description="body tilt rate limit |psi_dot| (MPC_LIM_STATE bounds it too)"),
     ParamSpec("MPC_LIM_U_N", "input_limit_n", None, "N", 6.0, 20.0,
               description="thruster limit used by the MPC (at most the vehicle's)"),
 )
