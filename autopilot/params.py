@@ -103,8 +103,8 @@ class ControllerConfig:
     psi_limit_rad: float = math.pi / 6.0  # |psi| <= psi_limit_rad
     relative_angle_limit_rad: float = math.pi / 6.0  # |psi - theta| <= this
     input_limit_n: float = 20.0  # |u_i| <= input_limit_n
-    # |psi_dot| <= min(this, state_limit); the paper bounds every rate by state_limit. 1 rad/s
-    # took the envelope's lost flights to 0 (README, "Robust in wind"); not yet the default.
+    # |psi_dot| <= min(this, state_limit); the paper bounds every rate by state_limit. README,
+    # "Robust in wind", measures 1 rad/s on the envelope; not yet the default.
     tilt_rate_limit_rad_s: float = 10.0
     filter_coefficient: float = 0.4  # the "state" estimate's filter alpha_d in [0, 1)
     # The "force" estimate's Kalman filter: velocity noise of the state units (the realistic

@@ -31,10 +31,10 @@ During a large manoeuvre the hover linearisation is metres per second wrong per 
 the linear model took that for a disturbance and moved the target with it. The nonlinear
 residual holds only what the model does not know (wind, gusts, a heavier load, noise),
 and a force cannot ask for a moving target. The first-order filter of one-period samples
-it replaced passed the velocity noise as about 0.2 N of force noise (a velocity difference
-over 0.1 s); the Kalman filter, run on every state unit by the loop
-(:meth:`~autopilot.core.delay.DelayCompensator.filter_state`), about halves it (README,
-"Robust in wind").
+it replaced passed the velocity noise through as force (a velocity difference over 0.1 s
+scales it by ``m / dt``); the Kalman filter runs on every state unit in the loop
+(:meth:`~autopilot.core.delay.DelayCompensator.filter_state`). README, "Robust in wind",
+measures both.
 """
 
 from __future__ import annotations
