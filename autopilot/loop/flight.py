@@ -248,7 +248,6 @@ class FlightLoop:
         self._realtime: ReleaseSchedule | None = None
         self._rehearsed_for = -math.inf  # the release the command path was last rehearsed for
         self._lockstep = LockstepSchedule(self.period_s)
-        self._new_units: list[StateUnit] = []
         self._next_sim_heartbeat_s = -math.inf
         self._next_report_s = -math.inf
         self._plan_published_s = -math.inf
@@ -449,18 +448,21 @@ class FlightLoop:
         self._fly_mission(unit)
         return True
 
-    def _read_sim(self, now_s: float) -> None:
-        """Handle what the simulator link holds (at most ``_POLL_LIMIT`` datagrams); new units go to ``_new_units``."""
+    def _read_sim(self, now_s: float) -> StateUnit | None:
+        """Handle what the simulator link holds (at most ``_POLL_LIMIT`` datagrams); the newest
+        new unit read, if any."""
+        newest = None
         for rec in self.sim.poll(_POLL_LIMIT):
             unit = self.assembler.add(rec.msg)
             if unit is None:
                 continue
             if self.on_state(unit, now_s):
-                self._new_units.append(unit)
+                newest = unit
                 if self._streams is not None:
                     self._streams.on_unit(unit.time_usec, now_s)
             elif self._command.msg is not None and self._command.unit_usec == unit.time_usec:
                 self.sim.send(self._command.msg)  # the answer was lost: send it again
+        return newest
 
     def _read_ground(self) -> None:
         """Handle what the ground-station links hold (at most ``_POLL_LIMIT`` datagrams each)."""
@@ -515,7 +517,6 @@ class FlightLoop:
                 self.done = True
                 return
             self._read_sim(now)  # the freshest unit; ground-station input waits until after the command
-            self._new_units.clear()
             receive_s = self.clock() - now
             stale_why = self.stale.check(now, self.sim.peer_gone)
             state_age_s = now - self.stale.latest_arrival_s if self.latest is not None else 0.0
@@ -525,7 +526,6 @@ class FlightLoop:
             self.monitor.record_slip(schedule.after_cycle(self.clock()))
             return
         self._read_sim(now)
-        self._new_units.clear()
         release_s = schedule.next_release_s
         lead_s = self.options.warm_lead_s
         if lead_s > 0.0 and now >= release_s - lead_s and self._rehearsed_for != release_s:  # as next_wake_s
@@ -550,11 +550,9 @@ class FlightLoop:
         frame(command, payload_of(command), 0, self.system_id, self.component_id)
 
     def _wake_lockstep(self, now_s: float) -> None:
-        self._read_sim(now_s)
+        unit = self._read_sim(now_s)
         receive_s = self.clock() - now_s
-        units, self._new_units = self._new_units, []
-        if units:
-            unit = units[-1]
+        if unit is not None:
             if self._lockstep.release(unit.time_usec):
                 if self.options.duration_s is not None and self.sim_elapsed_s() >= self.options.duration_s:
                     self.done = True
