@@ -103,9 +103,9 @@ class ControllerConfig:
     psi_limit_rad: float = math.pi / 6.0  # |psi| <= psi_limit_rad
     relative_angle_limit_rad: float = math.pi / 6.0  # |psi - theta| <= this
     input_limit_n: float = 20.0  # |u_i| <= input_limit_n
-    # |psi_dot| <= min(this, state_limit); the paper bounds every rate by state_limit. README,
-    # "Robust in wind", measures 1 rad/s on the envelope; not yet the default.
-    tilt_rate_limit_rad_s: float = 10.0
+    # |psi_dot| <= min(this, state_limit); the paper bounds every rate by state_limit (its
+    # preset keeps that). README, "Robust in wind", measures this limit on the envelope.
+    tilt_rate_limit_rad_s: float = 1.0
     filter_coefficient: float = 0.4  # the "state" estimate's filter alpha_d in [0, 1)
     # The "force" estimate's Kalman filter: velocity noise of the state units (the realistic
     # level, README) and the force's random-walk intensity, 2 sigma^2 / tau of the envelope's
@@ -173,7 +173,7 @@ DISTURBANCE_MODELS = ("force", "state")
 # Named tunings: "robust" is the default (ControllerConfig()), "paper" the paper's own.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"disturbance_model": "state", "filter_coefficient": 0.4, "governor_distance_m": 0.0,
-              "angle_margin_rad": 0.0, "r_diag": (0.1, 0.1)},
+              "angle_margin_rad": 0.0, "r_diag": (0.1, 0.1), "tilt_rate_limit_rad_s": 10.0},
     "robust": {},
 }
 

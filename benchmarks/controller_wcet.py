@@ -40,7 +40,7 @@ from machine import RunConditions  # benchmarks/machine.py
 
 CLASSES = ("inside", "just_outside", "far", "angles", "swinging")
 SEED = 14
-_LIMITS = np.array([10.0, 10.0, math.pi / 6, 10.0, 10.0, 10.0, 10.0, 10.0])
+_LIMITS = np.array([10.0, 10.0, math.pi / 6, 10.0, 10.0, 10.0, 1.0, 10.0])  # |psi_dot|: the default tilt-rate limit
 _FALLBACKS = ("lqr_fallback", "previous_plan")
 
 

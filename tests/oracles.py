@@ -14,12 +14,15 @@ import numpy as np
 import scipy.sparse as sp
 
 
-def state_rows(x: cp.Expression, psi_lim: float, rel_lim: float, box: float) -> list:
-    """The paper's state constraints on state vectors (rows of ``x``, absolute coordinates)."""
+def state_rows(x: cp.Expression, psi_lim: float, rel_lim: float, box: float, rate_lim: float) -> list:
+    """The paper's state constraints on state vectors (rows of ``x``, absolute coordinates),
+    and the tilt rate's own bound ``rate_lim`` (the box bounds it too)."""
     others = [0, 1, 3, 4, 5, 6, 7]
     if x.ndim == 1:
-        return [cp.abs(x[2]) <= psi_lim, cp.abs(x[2] - x[3]) <= rel_lim, cp.abs(x[others]) <= box]
-    return [cp.abs(x[:, 2]) <= psi_lim, cp.abs(x[:, 2] - x[:, 3]) <= rel_lim, cp.abs(x[:, others]) <= box]
+        return [cp.abs(x[2]) <= psi_lim, cp.abs(x[2] - x[3]) <= rel_lim, cp.abs(x[others]) <= box,
+                cp.abs(x[6]) <= rate_lim]
+    return [cp.abs(x[:, 2]) <= psi_lim, cp.abs(x[:, 2] - x[:, 3]) <= rel_lim, cp.abs(x[:, others]) <= box,
+            cp.abs(x[:, 6]) <= rate_lim]
 
 
 @functools.cache
@@ -33,13 +36,13 @@ def _horizon_problem(ad_bytes: bytes, bd_bytes: bytes, weights_bytes: bytes, n: 
     weights = np.frombuffer(weights_bytes)
     q_half, r_half = weights[:n * n].reshape(n, n), weights[n * n:n * n + m * m].reshape(m, m)
     p_half = weights[n * n + m * m:].reshape(n, n)
-    psi_lim, rel_lim, box, u_lim = limits
+    psi_lim, rel_lim, box, rate_lim, u_lim = limits
     par = {"x0": cp.Parameter(n), "affine": cp.Parameter(n), "x_ref": cp.Parameter(n), "u_ref": cp.Parameter(m),
            "gamma": cp.Parameter(nonneg=True)}
     x = cp.Variable((horizon + 1, n))
     u = cp.Variable((horizon, m))
     cons = [x[0] == par["x0"], x[1:] == x[:-1] @ ad.T + u @ bd.T + np.ones((horizon, 1)) @ cp.reshape(
-        par["affine"], (1, n), order="C"), cp.abs(u) <= u_lim, *state_rows(x[1:], psi_lim, rel_lim, box)]
+        par["affine"], (1, n), order="C"), cp.abs(u) <= u_lim, *state_rows(x[1:], psi_lim, rel_lim, box, rate_lim)]
     ones = np.ones((horizon, 1))
     e_x = x[:-1] - ones @ cp.reshape(par["x_ref"], (1, n), order="C")
     e_u = u - ones @ cp.reshape(par["u_ref"], (1, m), order="C")
@@ -77,14 +80,14 @@ def _sqrt_psd(a: np.ndarray) -> np.ndarray:
 
 
 def mpc_oracle(ad, bd, cd, d_hat, x0, x_ref, u_ref, q, r, p, gamma, horizon, *,
-               psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, u_lim=20.0,
+               psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, rate_lim=1.0, u_lim=20.0,
                terminal_constraint=True):
     """First input (N), cost and terminal value of the MPC, solved by Clarabel via cvxpy.
 
     Returns ``None`` when the problem is infeasible.
     """
     solved = _solve_horizon(ad, bd, cd, d_hat, x0, x_ref, u_ref, q, r, p, gamma, horizon,
-                            (psi_lim, rel_lim, box, u_lim), "mpc", terminal_constraint, 1e-10)
+                            (psi_lim, rel_lim, box, rate_lim, u_lim), "mpc", terminal_constraint, 1e-10)
     if solved is None:
         return None
     prob, x_val, u_val = solved
@@ -93,13 +96,13 @@ def mpc_oracle(ad, bd, cd, d_hat, x0, x_ref, u_ref, q, r, p, gamma, horizon, *,
 
 
 def ots_oracle(ad, bd, cd, c_out, d_hat, y_ref, *, psi_lim=np.pi / 6, rel_lim=np.pi / 6,
-               box=10.0, u_lim=20.0):
+               box=10.0, rate_lim=1.0, u_lim=20.0):
     """The paper's OTS QP (II-E) with the disturbance estimate; ``None`` if infeasible."""
     n, m = ad.shape[0], bd.shape[1]
     x = cp.Variable(n)
     u = cp.Variable(m)
     cons = [(np.eye(n) - ad) @ x - bd @ u == cd + d_hat, c_out @ x == y_ref,
-            *state_rows(x, psi_lim, rel_lim, box), cp.abs(u) <= u_lim]
+            *state_rows(x, psi_lim, rel_lim, box, rate_lim), cp.abs(u) <= u_lim]
     prob = cp.Problem(cp.Minimize(cp.sum_squares(x) + cp.sum_squares(u)), cons)
     prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
     if prob.status not in ("optimal", "optimal_inaccurate"):
@@ -108,12 +111,12 @@ def ots_oracle(ad, bd, cd, c_out, d_hat, y_ref, *, psi_lim=np.pi / 6, rel_lim=np
 
 
 def terminal_reach_oracle(ad, bd, cd, d_hat, x0, x_ref, p, horizon, *, psi_lim=np.pi / 6,
-                          rel_lim=np.pi / 6, box=10.0, u_lim=20.0):
+                          rel_lim=np.pi / 6, box=10.0, rate_lim=1.0, u_lim=20.0):
     """``min (x_N - x_ref)'P (x_N - x_ref)`` over input sequences meeting every limit from
     ``x0``, solved by Clarabel via cvxpy; ``None`` when no sequence meets the limits."""
     n, m = ad.shape[0], bd.shape[1]
     solved = _solve_horizon(ad, bd, cd, d_hat, x0, x_ref, np.zeros(m), np.eye(n), np.eye(m), p, 0.0, horizon,
-                            (psi_lim, rel_lim, box, u_lim), "reach", False, 1e-9)
+                            (psi_lim, rel_lim, box, rate_lim, u_lim), "reach", False, 1e-9)
     return None if solved is None else float(solved[0].value)
 
 
@@ -124,13 +127,14 @@ class SoftMpcOracle:
     are assembled once, each solve sets the start, the target and the disturbance)."""
 
     def __init__(self, ad, bd, cd, q, r, p, horizon, row_weight, row_quadratic, *,
-                 psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, u_lim=20.0):
+                 psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, rate_lim=1.0, u_lim=20.0):
         n, m = ad.shape[0], bd.shape[1]
         rows = np.zeros((9, n))
         rows[0, 2], rows[1, 2], rows[1, 3] = 1.0, 1.0, -1.0  # psi, psi - theta
         for j, state in enumerate([0, 1, 3, 4, 5, 6, 7]):
             rows[2 + j, state] = 1.0
         limits = np.array([psi_lim, rel_lim] + [box] * 7)
+        limits[2 + 5] = min(box, rate_lim)  # psi_dot (state 6): its own bound and the box, one row
         n_x, n_u, n_t = (horizon + 1) * n, horizon * m, horizon * 9
         self._horizon, self._n_x, self._n_u = horizon, n_x, n_u
         self._q, self._r, self._p, self._w = q, r, p, row_weight

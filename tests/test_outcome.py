@@ -45,13 +45,13 @@ def _unconstrained() -> StepResult:
 def _qp() -> StepResult:
     ctl = Controller(TRUTH, UNGOVERNED)
     ctl.set_reference((5.0, 5.0))
-    return ctl.step(_state(x=-9.0, y=-9.0))
+    return ctl.step(_state(x=-5.0, y=-5.0))
 
 
 def _socp() -> StepResult:
     ctl = Controller(TRUTH, UNGOVERNED)
-    ctl.set_reference((9.0, -9.0))
-    return ctl.step(_state(x=-6.0, y=-1.0, vx=-1.0, vy=-1.0))
+    ctl.set_reference((5.0, 5.0))
+    return ctl.step(_state(x=-9.0, y=-9.0))  # the QP's plan ends outside the ellipsoid
 
 
 def _state_limits_relaxed() -> StepResult:
@@ -60,8 +60,8 @@ def _state_limits_relaxed() -> StepResult:
 
 def _terminal_set_relaxed() -> StepResult:
     ctl = Controller(TRUTH, UNGOVERNED)
-    ctl.set_reference((3.3, 2.7))
-    return ctl.step(np.array([-8.96, -7.14, 0.17, 0.15, 1.38, -1.4, 1.99, 1.92]))
+    ctl.set_reference((9.0, -9.0))
+    return ctl.step(_state(x=-6.0, y=-1.0, vx=-1.0, vy=-1.0))
 
 
 def _both_relaxed() -> StepResult:

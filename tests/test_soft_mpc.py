@@ -31,7 +31,7 @@ TERMINAL = terminal_set(MODEL, LIMITS, CFG)
 MPC = MpcSolver(MODEL, LIMITS, TERMINAL, CFG)
 SELECTOR = TargetSelector(MODEL, LIMITS)
 Q, R = np.diag(CFG.q_diag), np.diag(CFG.r_diag)
-_BOX = np.array([10.0, 10.0, math.pi / 6, 10.0, 10.0, 10.0, 10.0, 10.0])
+_BOX = np.array([10.0, 10.0, math.pi / 6, 10.0, 10.0, 10.0, CFG.tilt_rate_limit_rad_s, 10.0])
 
 
 def _outside_box(rng: np.random.Generator) -> np.ndarray:
