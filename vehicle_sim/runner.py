@@ -357,7 +357,7 @@ class Runner:
         elif t_usec < self._last_command_unit_usec:
             self._ignore("stale")
         elif t_usec == self._last_command_unit_usec:
-            self._ignore("repeat")  # the autopilot sends each command twice; the first copy is in force
+            self._ignore("repeat")  # the autopilot sends each command more than once; the first copy is in force
         else:
             self._advance_realtime(self._elapsed_usec(now_s), self._unit_usec + self._period_usec)
             self._last_command_unit_usec = t_usec
