@@ -33,11 +33,11 @@ def test_no_latency_reported_means_no_prediction_beyond_the_own_share() -> None:
 def test_units_with_no_command_in_force_do_not_pull_the_latency_estimate_down() -> None:
     comp = DelayCompensator(P, HOVER, max_delay_s=0.2, force_filter=_filter())
     comp.record_command(100_000, HOVER, state_age_s=0.010, response_s=0.001)
-    for _ in range(15):  # start-up: the simulator has no command of ours in force yet
-        comp.observe_unit(None)
+    for k in range(15):  # start-up: the simulator has no command of ours in force yet
+        comp.observe_unit(120_000 + 20_000 * k, None)
     assert comp.link_latency_s == 0.0
-    for _ in range(3):
-        comp.observe_unit(0.111)
+    for k in range(3):
+        comp.observe_unit(420_000 + 20_000 * k, 0.111)
     assert abs(comp.link_latency_s - 0.100) < 1e-12  # not the median of 15 zeros and 3 reports
 
 
@@ -47,8 +47,8 @@ def test_prediction_follows_the_command_timeline() -> None:
     # Commands answered units at 0.8 s and 0.9 s, each 10 ms after its unit's arrival plus 1 ms.
     comp.record_command(800_000, u_old, state_age_s=0.010, response_s=0.001)
     comp.record_command(900_000, u_new, state_age_s=0.010, response_s=0.001)
-    for _ in range(5):
-        comp.observe_unit(0.111)  # link 100 ms + own 11 ms
+    for k in range(5):
+        comp.observe_unit(1_020_000 + 20_000 * k, 0.111)  # link 100 ms + own 11 ms
     assert abs(comp.link_latency_s - 0.100) < 1e-12
     # A unit measured at 0.95 s, 20 ms old at the release: its command acts at 0.95 + 0.1 + 0.021 s.
     x0 = np.array([0.0, 0.0, 0.05, 0.0, 1.0, 0.0, 0.3, 0.0])
@@ -68,7 +68,7 @@ def test_prediction_follows_the_command_timeline() -> None:
 def test_an_absurd_state_is_handed_on_unpredicted_not_overflowed() -> None:
     comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
     comp.record_command(0, HOVER, 0.01, 0.001)
-    comp.observe_unit(0.211)
+    comp.observe_unit(220_000, 0.211)
     x0 = np.array([0.0, 0.0, 1.79e308, 0.0, 1.0, 0.0, 1.79e308, 0.0])  # psi overflows: sin(inf)
     np.testing.assert_array_equal(comp.predict(x0, 100_000, comp.delay_s(0.01), (1.0, 0.0)), x0)
 
@@ -77,8 +77,8 @@ def test_a_simulator_restart_forgets_the_old_timeline() -> None:
     comp = DelayCompensator(P, HOVER, max_delay_s=0.2, force_filter=_filter())
     comp.record_command(5_000_000, np.array([20.0, -20.0]), 0.01, 0.001)
     comp.record_command(100_000, HOVER, 0.01, 0.001)  # the clock went back
-    for _ in range(3):
-        comp.observe_unit(0.011)
+    for k in range(3):
+        comp.observe_unit(120_000 + 20_000 * k, 0.011)
     x0 = np.zeros(8)
     np.testing.assert_allclose(comp.predict(x0, 200_000, comp.delay_s(0.01)), _truth(x0, HOVER, 0.021), atol=1e-6)
 
@@ -115,11 +115,11 @@ def test_the_filter_reads_a_steady_force_off_the_measured_units_through_the_comm
         x = _flown(x, t, unit_usec, acting, force)
         units[unit_usec], t = x, unit_usec
     (first_usec, first), *rest = units.items()
-    comp.observe_unit(0.111)  # each unit reports the command in force: the link latency is known
+    comp.observe_unit(first_usec, 0.111)  # each unit reports the command in force: the link latency is known
     comp.filter_state(first_usec, first)
     assert comp.force_estimate(first_usec) is None  # nothing to carry from yet
     for unit_usec, state in rest:
-        comp.observe_unit(0.111)
+        comp.observe_unit(unit_usec, 0.111)
         comp.filter_state(unit_usec, state)
         assert comp.force_estimate(unit_usec) is not None
         assert comp.force_estimate(unit_usec - 20_000) is None  # only for the unit it stepped to
@@ -137,7 +137,7 @@ def test_before_any_command_of_ours_acts_the_filter_carries_the_initial_thrusts(
     x = np.zeros(8)
     for k in range(1, 26):
         x = _truth(x, HOVER, 0.02, force)
-        comp.observe_unit(None)
+        comp.observe_unit(20_000 * k, None)
         comp.filter_state(20_000 * k, x)
     np.testing.assert_allclose(comp.force_estimate(500_000), force, atol=1e-3)
 
@@ -146,7 +146,7 @@ def test_a_gap_or_a_non_finite_unit_restarts_the_velocity_and_keeps_the_force() 
     f = _filter()
     comp = DelayCompensator(P, HOVER, max_delay_s=0.2, force_filter=f)
     comp.record_command(0, HOVER, 0.0, 0.0)
-    comp.observe_unit(0.0)
+    comp.observe_unit(100_000, 0.0)
     still = np.zeros(8)
     comp.filter_state(100_000, still)
     comp.filter_state(120_000, still)
@@ -196,19 +196,36 @@ def test_the_filter_refuses_a_step_that_is_not_finite() -> None:
 def test_the_delay_follows_every_new_report_and_command_after_being_read() -> None:
     """The window medians are kept between reads: each new report or command must still move them."""
     comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
-    reported, own, response = [0.111, 0.121], [0.010 + 0.001], [0.001]
-    comp.record_command(100_000, HOVER, state_age_s=0.010, response_s=0.001)
-    for latency in reported:
-        comp.observe_unit(latency)
-    for step in range(4):
-        want_link = max(0.0, statistics.median(reported) - statistics.median(own))
+    links, response = [], [0.001]
+    comp.record_command(100_000, HOVER, state_age_s=0.010, response_s=0.001)  # own share 11 ms
+    unit_usec = 600_000
+    for step in range(6):
+        want_link = max(0.0, statistics.median(links)) if links else 0.0
         assert comp.link_latency_s == want_link
-        assert comp.delay_s(0.02) == want_link + 0.02 + statistics.median(response)
+        assert comp.delay_s(0.02) == pytest.approx(comp.link_latency_s + 0.02 + statistics.median(response))
         if step % 2:
-            reported.append(0.2 + 0.05 * step)
-            comp.observe_unit(reported[-1])
+            links.append(0.1 + 0.05 * step)
+            comp.observe_unit(unit_usec, links[-1] + 0.011)  # reports the command answering 100 ms
+            unit_usec += 20_000
         else:
-            age_s, response_s = 0.03 + 0.01 * step, 0.002 + 0.001 * step
-            own.append(age_s + response_s)
-            response.append(response_s)
-            comp.record_command(200_000 + step, HOVER, state_age_s=age_s, response_s=response_s)
+            response.append(0.002 + 0.001 * step)
+            comp.record_command(2_000_000 + step, HOVER, state_age_s=0.0, response_s=response[-1])
+
+
+@pytest.mark.parametrize("link_ms", [0, 50])
+def test_state_ages_that_mix_do_not_bias_the_link_latency(link_ms: int) -> None:
+    """Releases every 100 ms answer the newest 50 Hz unit: 0 ms old, or 20 ms old when the one
+    at the release was lost. Each command is reported by the units while it is in force, so
+    the reports and the own shares are different populations; paired, each report gives the
+    link exactly. (Taken apart, the medians read 20 ms here for a link without delay.)"""
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
+    link_usec = link_ms * 1000
+    ages = [0] * 16 + [20_000] * 5  # the latest commands answered older units
+    for k, age_usec in enumerate(ages):
+        release_usec = 1_000_000 + 100_000 * k
+        comp.record_command(release_usec - age_usec, HOVER, state_age_s=age_usec / 1e6, response_s=0.0)
+        acts_usec = release_usec + link_usec
+        for unit_usec in range(acts_usec + 20_000, acts_usec + 100_000, 20_000):
+            comp.observe_unit(unit_usec, (acts_usec - (release_usec - age_usec)) / 1e6)
+    assert comp.link_latency_s == pytest.approx(link_ms / 1000, abs=1e-9)
+    assert comp.delay_s(0.0) == pytest.approx(link_ms / 1000, abs=1e-9)

@@ -9,9 +9,10 @@ The simulator reports, with every state unit, the *actuation latency* of the com
 force: simulated time from the measurement that command answered to the instant it took
 effect. That latency is the link latency (both ways) plus the autopilot's own share, the
 state's age at the release and the response time, which the autopilot measures for every
-command it sends. So
+command it sends. A report names no command, but the one in force at a unit measured at
+``t_u`` reporting ``L`` is the latest sent whose answered unit ``t_m <= t_u - L``; so
 
-    link latency   = median(reported latency) - median(own share),
+    link latency   = median over reports of (L - own share of that command),
     command m acts at  t_m + link latency + own share of m   (t_m: the unit it answered),
 
 and the state measured at ``t_k`` is propagated to the instant the command being computed
@@ -48,8 +49,8 @@ class DelayCompensator:
                  force_filter: VelocityForceFilter, window: int = 21) -> None:
         self._params = params
         self.max_delay_s = max_delay_s
-        self._reported: deque[float] = deque(maxlen=window)
-        self._own: deque[float] = deque(maxlen=window)
+        self._link: deque[float] = deque(maxlen=window)  # one sample per report: L - own share
+        self._ours_acted = False  # a unit has reported a command of ours in force
         self._response: deque[float] = deque(maxlen=window)
         # (unit time_usec, own share s, thrust_n) of the latest commands sent
         self._commands: deque[tuple[int, float, np.ndarray]] = deque(maxlen=8)
@@ -61,15 +62,26 @@ class DelayCompensator:
         self._link_latency_cache_s: float | None = None
         self._response_median_cache_s: float | None = None
 
-    def observe_unit(self, actuation_latency_s: float | None) -> None:
-        """File the latency a state unit reports for the command in force (None: none of ours is).
+    def observe_unit(self, time_usec: int, actuation_latency_s: float | None) -> None:
+        """File the latency the state unit measured at ``time_usec`` reports for the command in
+        force (None: none of ours is), less that command's own share.
 
         Units with no command of ours in force say nothing about the link: counted as zero
         latency, the first ones after start-up hid the real delay and the take-off diverged.
+        Each report is paired with its own command: the medians of the reports and of the own
+        shares taken apart mix two populations (at 20 % loss of the 50 Hz units the state
+        ages are 0 or 20 ms, and each command is reported by several units), which read a
+        link without delay as 20 ms and predicted every state that much too far.
         """
-        if actuation_latency_s is not None:
-            self._reported.append(actuation_latency_s)
-            self._link_latency_cache_s = None
+        if actuation_latency_s is None:
+            return
+        self._ours_acted = True
+        acted_by_usec = time_usec - int(round(actuation_latency_s * 1e6))
+        for unit_usec, own_s, _ in reversed(self._commands):
+            if unit_usec <= acted_by_usec:
+                self._link.append(actuation_latency_s - own_s)
+                self._link_latency_cache_s = None
+                return
 
     def record_command(self, unit_time_usec: int, thrust_n: np.ndarray, state_age_s: float,
                        response_s: float) -> None:
@@ -78,17 +90,14 @@ class DelayCompensator:
             self._commands.clear()  # the simulator restarted: its clock went back
             self._filtered = None
         self._commands.append((unit_time_usec, state_age_s + response_s, np.asarray(thrust_n, dtype=float)))
-        self._own.append(state_age_s + response_s)
         self._response.append(response_s)
-        self._link_latency_cache_s = self._response_median_cache_s = None
+        self._response_median_cache_s = None
 
     @property
     def link_latency_s(self) -> float:
         """Latency outside the autopilot, both ways together (s); 0 until measured."""
         if self._link_latency_cache_s is None:
-            self._link_latency_cache_s = (
-                max(0.0, statistics.median(self._reported) - statistics.median(self._own))
-                if self._reported and self._own else 0.0)
+            self._link_latency_cache_s = max(0.0, statistics.median(self._link)) if self._link else 0.0
         return self._link_latency_cache_s
 
     def measured_delay_s(self, state_age_s: float) -> float:
@@ -175,7 +184,7 @@ class DelayCompensator:
         start = previous[1].copy()
         start[4], start[5] = f.velocity
         # Until a unit reports one of ours in force, none has acted: the vehicle flies on its own.
-        carried = self.propagate(start, previous[0], time_usec, ours_acted=bool(self._reported))
+        carried = self.propagate(start, previous[0], time_usec, ours_acted=self._ours_acted)
         if carried is start or not f.step(tau_s, float(carried[4]), float(carried[5]), vx, vy):
             f.restart(vx, vy, tau_s)
             self._stepped_usec = None

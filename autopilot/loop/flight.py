@@ -438,7 +438,7 @@ class FlightLoop:
         self._units_wall_s = (self._units_wall_s[0], now_s)
         self.latest = unit
         self.state_units += 1
-        self.delay.observe_unit(unit.actuation_latency_s)
+        self.delay.observe_unit(unit.time_usec, unit.actuation_latency_s)
         if not self.options.lockstep:  # lockstep has no loop delay: the controller filters its states
             self.delay.filter_state(unit.time_usec, unit.state)
         if not self._has_reference:  # start in HOLD where the vehicle is
