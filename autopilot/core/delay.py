@@ -70,8 +70,8 @@ class DelayCompensator:
         latency, the first ones after start-up hid the real delay and the take-off diverged.
         Each report is paired with its own command: the medians of the reports and of the own
         shares taken apart mix two populations (at 20 % loss of the 50 Hz units the state
-        ages are 0 or 20 ms, and each command is reported by several units), which read a
-        link without delay as 20 ms and predicted every state that much too far.
+        ages are 0 or one unit interval, and each command is reported by several units), which
+        read a link without delay as one unit interval and predicted every state that much too far.
         """
         if actuation_latency_s is None:
             return
