@@ -5,14 +5,21 @@ small beside a flight) that shrink towards the end of the campaign, so that the 
 finish together, and come back in any order; each row depends only on the
 campaign seed and the flight's index, so the results are the same whatever the engine and
 the number of workers. The rows gathered so far are written every ``checkpoint_s`` and on
-the way out, so Ctrl-C (``KeyboardInterrupt``) keeps every finished flight; with
-``resume`` the flights already in the results file are not flown again.
+the way out, so Ctrl-C keeps every finished flight; with ``resume`` the flights already in
+the results file are not flown again.
+
+Ctrl-C only sets a flag (:class:`_Interrupt`) that the collecting loop reads between
+batches: a ``KeyboardInterrupt`` raised wherever the main thread happened to be could land
+inside a lock's release in Dask's or the progress bar's code and escape as ``RuntimeError:
+cannot release un-acquired lock``, a traceback and exit status 1 instead of 130.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import signal
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -28,6 +35,7 @@ __all__ = ["RunOutcome", "fly_batch", "run_campaign"]
 
 _SHARE = 4  # each batch is at most 1 / (_SHARE x workers) of the flights not yet batched ...
 _MAX_BATCH = 16  # ... and at most this many flights: the progress bar still moves
+_POLL_S = 0.05  # the collecting loop's wait between looks for finished batches and Ctrl-C
 
 
 def fly_batch(spec: CampaignSpec, indices: list[int]) -> list[dict[str, Any]]:
@@ -58,6 +66,29 @@ def _batches(indices: list[int], workers: int) -> list[list[int]]:
     return out
 
 
+class _Interrupt:
+    """SIGINT as a flag for the duration of a ``with`` (main thread only; an ignored SIGINT stays ignored)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: Any = None
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        del signum, frame
+        self.requested = True  # nothing else: the handler may run while this thread holds any lock
+
+    def __enter__(self) -> _Interrupt:
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.getsignal(signal.SIGINT)
+            if previous is not signal.SIG_IGN:
+                self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
 def _client(scheduler: str | None, workers: int) -> tuple[Any, Any]:
     from dask.distributed import Client, LocalCluster
 
@@ -85,60 +116,69 @@ def run_campaign(spec: CampaignSpec, flights: int, out_dir: Path, *, workers: in
     write_meta(out_dir, spec)
     todo = [i for i in range(flights) if i not in rows]
     engine = scheduler or ("client" if client is not None else "local")
-    own = client is None and bool(todo)
-    cluster = None
-    if own:
-        client, cluster = _client(scheduler, workers or os.cpu_count() or 1)
-    n_workers = len(client.scheduler_info()["workers"]) if client is not None else 0
-    counts = Counter(r["verdict"] for r in rows.values())
-    interrupted = False
-    started = time.perf_counter()
-    flown = 0
-    futures: list[Any] = []
-
-    def save() -> dict[str, Any]:
-        wall_s = time.perf_counter() - started
-        if rows:
-            write_rows(rows.values(), out_dir)
-        summary = summarise(list(rows.values()), spec, flights_per_s=flown / wall_s if flown and wall_s > 0 else 0.0,
-                            wall_s=wall_s, workers=n_workers, engine=engine, partial=len(rows) < flights,
-                            requested=flights)
-        write_summary(summary, out_dir, json_path)
-        return summary
-
-    try:
-        if todo:
-            from dask.distributed import as_completed
-
-            futures = [client.submit(fly_batch, spec, batch, pure=False) for batch in _batches(todo, n_workers)]
-            with _progress(progress, len(todo), counts) as advance:
-                last_write = time.perf_counter()
-                for future in as_completed(futures):
-                    batch_rows = future.result()
-                    for row in batch_rows:
-                        rows[int(row["flight"])] = row
-                        counts[row["verdict"]] += 1
-                        if on_row is not None:
-                            on_row(row)
-                    flown += len(batch_rows)
-                    advance(len(batch_rows), counts)
-                    if time.perf_counter() - last_write >= checkpoint_s:
-                        write_rows(rows.values(), out_dir)
-                        last_write = time.perf_counter()
-    except KeyboardInterrupt:
-        interrupted = True
-        for future in futures:
-            future.cancel()
-    except BaseException:
-        save()  # a failing flight stops the campaign, but the finished ones are kept
-        raise
-    finally:
+    with _Interrupt() as interrupt:  # from here a Ctrl-C, even during the cluster's start, is the flag
+        own = client is None and bool(todo)
+        cluster = None
         if own:
-            client.close()
-        if cluster is not None:
-            cluster.close()
-    summary = save()
-    return RunOutcome(summary, interrupted)
+            client, cluster = _client(scheduler, workers or os.cpu_count() or 1)
+        n_workers = len(client.scheduler_info()["workers"]) if client is not None else 0
+        counts = Counter(r["verdict"] for r in rows.values())
+        interrupted = False
+        started = time.perf_counter()
+        flown = 0
+        futures: list[Any] = []
+
+        def save() -> dict[str, Any]:
+            wall_s = time.perf_counter() - started
+            if rows:
+                write_rows(rows.values(), out_dir)
+            rate = flown / wall_s if flown and wall_s > 0 else 0.0
+            summary = summarise(list(rows.values()), spec, flights_per_s=rate, wall_s=wall_s, workers=n_workers,
+                                engine=engine, partial=len(rows) < flights,
+                                requested=flights)
+            write_summary(summary, out_dir, json_path)
+            return summary
+
+        try:
+            if todo:
+                from dask.distributed import as_completed
+
+                futures = [client.submit(fly_batch, spec, batch, pure=False) for batch in _batches(todo, n_workers)]
+                finished = as_completed(futures)
+                with _progress(progress, len(todo), counts) as advance:
+                    last_write = time.perf_counter()
+                    while not finished.is_empty() and not interrupt.requested:
+                        batch = finished.next_batch(block=False)
+                        if not batch:
+                            time.sleep(_POLL_S)
+                        for future in batch:
+                            batch_rows = future.result()
+                            for row in batch_rows:
+                                rows[int(row["flight"])] = row
+                                counts[row["verdict"]] += 1
+                                if on_row is not None:
+                                    on_row(row)
+                            flown += len(batch_rows)
+                            advance(len(batch_rows), counts)
+                        if batch and time.perf_counter() - last_write >= checkpoint_s:
+                            write_rows(rows.values(), out_dir)
+                            last_write = time.perf_counter()
+            if interrupt.requested:
+                raise KeyboardInterrupt
+        except KeyboardInterrupt:  # Ctrl-C (the flag), or raised by on_row
+            interrupted = True
+            for future in futures:
+                future.cancel()
+        except BaseException:
+            save()  # a failing flight stops the campaign, but the finished ones are kept
+            raise
+        finally:
+            if own:
+                client.close()
+            if cluster is not None:
+                cluster.close()
+        summary = save()
+        return RunOutcome(summary, interrupted)
 
 
 class _progress:
