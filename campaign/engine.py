@@ -71,6 +71,7 @@ class _Interrupt:
 
     def __init__(self) -> None:
         self.requested = False
+        self._installed = False
         self._previous: Any = None
 
     def _handle(self, signum: int, frame: Any) -> None:
@@ -82,11 +83,12 @@ class _Interrupt:
             previous = signal.getsignal(signal.SIGINT)
             if previous is not signal.SIG_IGN:
                 self._previous = signal.signal(signal.SIGINT, self._handle)
+                self._installed = True
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        if self._installed:  # None: a handler not set from Python, which signal() cannot put back
+            signal.signal(signal.SIGINT, signal.SIG_DFL if self._previous is None else self._previous)
 
 
 def _client(scheduler: str | None, workers: int) -> tuple[Any, Any]:

@@ -19,7 +19,7 @@ import pytest
 
 from autopilot.links.flight_log import read_flight_log
 from campaign import cli
-from campaign.engine import run_campaign
+from campaign.engine import _Interrupt, run_campaign
 from campaign.results import read_rows
 from campaign.spec import load_spec
 
@@ -223,6 +223,26 @@ def test_a_real_dask_scheduler_with_two_workers_gives_the_same_rows(spec_file: P
             if proc.poll() is None:
                 os.kill(proc.pid, signal.SIGKILL)
                 proc.wait(timeout=10)
+
+
+def test_ctrl_c_inside_the_engine_only_sets_its_flag_and_the_handler_is_put_back() -> None:
+    """A SIGINT while the engine collects raises nothing where the main thread happens to be
+    (inside a lock's release it escaped as RuntimeError); an ignored SIGINT stays ignored."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with _Interrupt() as interrupt:
+            os.kill(os.getpid(), signal.SIGINT)  # handled before the next bytecode: no KeyboardInterrupt
+            time.sleep(0)
+            assert interrupt.requested
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        with _Interrupt() as interrupt:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0)
+            assert not interrupt.requested
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def _default_sigint() -> None:
