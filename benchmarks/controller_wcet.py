@@ -40,7 +40,9 @@ from machine import RunConditions  # benchmarks/machine.py
 
 CLASSES = ("inside", "just_outside", "far", "angles", "swinging")
 SEED = 14
-_LIMITS = np.array([10.0, 10.0, math.pi / 6, 10.0, 10.0, 10.0, 1.0, 10.0])  # |psi_dot|: the default tilt-rate limit
+# The default's limits, fixed here rather than read from the tree measured, so that the
+# baseline checkout flies the same states (|psi_dot|: the tilt-rate limit, 1 rad/s).
+_LIMITS = np.array([10.0, 10.0, math.pi / 6, 10.0, 10.0, 10.0, 1.0, 10.0])
 _FALLBACKS = ("lqr_fallback", "previous_plan")
 
 

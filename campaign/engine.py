@@ -136,8 +136,7 @@ def run_campaign(spec: CampaignSpec, flights: int, out_dir: Path, *, workers: in
                 write_rows(rows.values(), out_dir)
             rate = flown / wall_s if flown and wall_s > 0 else 0.0
             summary = summarise(list(rows.values()), spec, flights_per_s=rate, wall_s=wall_s, workers=n_workers,
-                                engine=engine, partial=len(rows) < flights,
-                                requested=flights)
+                                engine=engine, partial=len(rows) < flights, requested=flights)
             write_summary(summary, out_dir, json_path)
             return summary
 
