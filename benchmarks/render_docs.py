@@ -104,6 +104,48 @@ def _wcet() -> tuple[Row, ...]:
     )
 
 
+def _counts(run: Data | None) -> str:
+    if run is None:
+        return "-"
+    return " / ".join(str(run[k]) for k in ("arrived", "refused", "timed_out", "limit_violations", "left_box", "lost"))
+
+
+def _changes(c: Data) -> str:
+    def flights(key: str) -> str:
+        listed = c[f"{key}_flights"][:10]
+        return f" ({', '.join(map(str, listed))}{', ...' if c[key] > len(listed) else ''})" if listed else ""
+    return (f"{c['bad_only_in_baseline']}{flights('bad_only_in_baseline')} / {c['bad_only_here']}"
+            f"{flights('bad_only_here')} / {c['bad_in_both']}")
+
+
+def _envelope() -> tuple[Row, ...]:
+    def seed_rows(seed: str) -> tuple[Row, ...]:
+        def run(d: Data, name: str) -> Data | None:
+            return d["seeds"].get(seed, {}).get(name)  # type: ignore[no-any-return]
+
+        def timing(r: Data | None) -> str:
+            return "-" if r is None else (f"{r['deadline_overruns']} ({r['flights_with_overruns']}), "
+                                          f"{r['compute_max_ms']:.1f} ms")
+
+        def settle(r: Data | None) -> str:
+            s = None if r is None else r["settle_s"]
+            return "-" if s is None or s["p50"] is None else f"{s['p50']:.1f} / {s['p95']:.1f} s"
+        return (
+            Row(f"seed {seed}: arrived / refused / timed out / over a limit / left box / lost",
+                lambda d: f"{_counts(run(d, 'ours'))} (baseline {_counts(run(d, 'baseline'))})",
+                "lost, left box, over a limit: 0; arrived: 99 % of the admissible"),
+            Row(f"seed {seed}: flights bad only in the baseline / only here / in both",
+                lambda d: _changes(d["seeds"][seed]["changes"]) if "changes" in d["seeds"].get(seed, {}) else "-"),
+            Row(f"seed {seed}: cycles over the deadline (flights), slowest cycle's CPU",
+                lambda d: f"{timing(run(d, 'ours'))} (baseline {timing(run(d, 'baseline'))})", "0"),
+            Row(f"seed {seed}: settle p50 / p95 of the arrived",
+                lambda d: f"{settle(run(d, 'ours'))} (baseline {settle(run(d, 'baseline'))})"),
+        )
+    return (Row("trees: this one, the baseline", lambda d: f"{d['commit']}, {d.get('baseline_commit', '-')}"),
+            Row("flights per seed", lambda d: str(d["flights"])),
+            *seed_rows("0"), *seed_rows("1"))
+
+
 BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark("controller_step",
               "python benchmarks/controller_step.py --repeats 3 --json docs/data/controller_step.json",
@@ -117,6 +159,13 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               "angles past their limits, swinging load), each with the 20 ms deadline as its budget; the baseline "
               "is the same script run on a checkout of main",
               _wcet()),
+    Benchmark("envelope",
+              "python benchmarks/envelope.py --baseline MAIN_CHECKOUT --json docs/data/envelope.json",
+              "the declared envelope (`campaigns/envelope.toml`, the README's Campaigns section) flown in-process "
+              "by `campaign run` for seeds 0 and 1, by the baseline checkout and then by this tree, the same "
+              "flights in both; a flight is bad when it is over an angle limit by more than 1 degree, out of the "
+              "box or lost, judged on the truth at every 1 ms step; compute is the controller thread's CPU time",
+              _envelope()),
     Benchmark("sim_speed", "python benchmarks/sim_speed.py --json docs/data/sim_speed.json",
               "the simulator alone",
               (Row("dynamics alone (1 ms RK4): simulated s per wall s", lambda d: f"{d['dynamics_rtf']:.0f}", ">= 500"),

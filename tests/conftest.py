@@ -35,6 +35,7 @@ PROCESS_TESTS = frozenset({
     "test_gcs_goto.py::test_sigint_stops_streaming_and_the_vehicle_holds_the_target",
     "test_sim_cli.py::test_the_module_entry_point_exits_2_on_a_missing_file",
     "test_mcap.py::test_a_lockstep_flight_records_every_topic_with_one_state_per_cycle",
+    "test_docs.py::test_the_envelope_benchmark_flies_a_tree_against_itself_and_finds_no_change",
 })
 REALTIME_MODULES = frozenset({"test_autopilot_sitl.py", "test_peer_death.py", "test_hostile_mavlink.py",
                               "test_lossy_link.py"})

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import importlib.util
+import json
+import os
 import shlex
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -54,3 +58,41 @@ def test_run_conditions_read_steal_from_proc_stat_and_the_page_says_it() -> None
                                       "cpu": "AMD EPYC 7B13", "loadavg_1min": [0.5, 2.5]})
     assert "2 cores of AMD EPYC 7B13" in line and "3.0 of the run's 200 CPU-seconds (1.5% steal)" in line
     assert "load average 0.5 before, 2.5 after" in line
+
+
+def test_the_envelope_benchmark_names_the_flights_that_turned_bad_or_good() -> None:
+    _benchmark_module("machine")  # the scripts import it from their own folder
+    envelope = _benchmark_module("envelope")
+    ours = [{"flight": i, "verdict": v} for i, v in
+            enumerate(["arrived", "lost", "timed_out", "left_box", "limit_violated", "refused"])]
+    base = [{"flight": i, "verdict": v} for i, v in
+            enumerate(["limit_violated", "lost", "left_box", "arrived", "timed_out", "refused", "lost"])]
+    changes = envelope.verdict_changes(ours, base)
+    assert changes["shared"] == 6 and changes["changed"] == 4  # flight 6 flew in the baseline only
+    assert changes["bad_only_in_baseline_flights"] == [0, 2]  # limit and box breaks that became good
+    assert changes["bad_only_here_flights"] == [3, 4]
+    assert changes["bad_in_both"] == 1  # flight 1: lost in both
+    line = _render_docs()._changes(changes)
+    assert line == "2 (0, 2) / 2 (3, 4) / 1"
+
+
+def test_the_envelope_benchmark_flies_a_tree_against_itself_and_finds_no_change(tmp_path: Path) -> None:
+    out = tmp_path / "envelope.json"
+    proc = subprocess.Popen([sys.executable, "benchmarks/envelope.py", "--flights", "3", "--seeds", "4",
+                             "--baseline", str(ROOT), "--json", str(out)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:  # the benchmark, its campaign and the campaign's workers: one session
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+    assert proc.returncode == 0, stderr.decode()
+    figures = json.loads(out.read_text())
+    seed = figures["seeds"]["4"]
+    counts = ("arrived", "refused", "timed_out", "limit_violations", "left_box", "lost")
+    assert sum(seed["ours"][k] for k in counts) == 3 == seed["ours"]["flights"]
+    assert [seed["ours"][k] for k in counts] == [seed["baseline"][k] for k in counts]
+    assert seed["changes"]["shared"] == 3 and seed["changes"]["changed"] == 0, seed["changes"]
+    assert figures["commit"] == figures["baseline_commit"] and figures["conditions"]["cores"] >= 1
+    assert b"seed 4 ours: flights 3" in stdout

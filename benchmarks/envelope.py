@@ -1,0 +1,113 @@
+"""The declared envelope, flown by this tree and a baseline checkout in the same run.
+
+Usage: ``python benchmarks/envelope.py [--flights N] [--seeds 0 1] [--baseline TREE] [--json PATH]``.
+For each seed, ``campaign run campaigns/envelope.toml`` (this tree's scenario file, so both
+trees fly the same flights) runs as a subprocess with ``TREE`` first on ``sys.path``: first
+the baseline's, then this tree's, so that both see the machine at about the same load. A
+flight's inputs depend only on the seed and its index, so the two result sets are the same
+flights flown by two controllers; besides each one's verdict counts, the figures name the
+flights that are bad (over a limit, out of the box or lost) in one tree and not in the other.
+This is the before-and-after a change to the controller reports. Compute per cycle is the
+controller thread's CPU time, the one figure here that depends on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from machine import RunConditions  # benchmarks/machine.py
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = ROOT / "campaigns" / "envelope.toml"
+BAD = ("limit_violated", "left_box", "lost")
+_SUMMARY_KEYS = ("flights", "arrived", "refused", "timed_out", "limit_violations", "left_box", "lost",
+                 "deadline_overruns", "flights_with_overruns", "settle_s", "compute_max_ms", "flights_per_s",
+                 "workers")
+_LISTED = 20  # flight indices kept per list of changed flights
+
+
+def verdict_changes(ours: Iterable[dict[str, Any]], baseline: Iterable[dict[str, Any]]) -> dict[str, Any]:
+    """The flights bad in one tree and not in the other, from the two trees' rows of the same flights."""
+    a = {int(r["flight"]): str(r["verdict"]) for r in ours}
+    b = {int(r["flight"]): str(r["verdict"]) for r in baseline}
+    shared = sorted(set(a) & set(b))
+    fixed = [i for i in shared if b[i] in BAD and a[i] not in BAD]
+    broken = [i for i in shared if a[i] in BAD and b[i] not in BAD]
+    return {"shared": len(shared), "changed": sum(1 for i in shared if a[i] != b[i]),
+            "bad_only_in_baseline": len(fixed), "bad_only_here": len(broken),
+            "bad_in_both": sum(1 for i in shared if a[i] in BAD and b[i] in BAD),
+            "bad_only_in_baseline_flights": fixed[:_LISTED], "bad_only_here_flights": broken[:_LISTED]}
+
+
+def _commit(tree: Path) -> str:
+    done = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    dirty = subprocess.run(["git", "-C", str(tree), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()
+    return (done.stdout.strip() or "unknown") + (" (modified)" if dirty else "")
+
+
+def _fly(tree: Path, seed: int, flights: int, out: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """``campaign run`` of ``tree`` on this tree's envelope: its summary and rows."""
+    import pandas as pd
+
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    subprocess.run([sys.executable, "-m", "campaign", "run", str(SPEC), "--flights", str(flights),
+                    "--seed", str(seed), "--out", str(out), "--no-figures"],
+                   check=True, cwd=tree, env=env, stdout=subprocess.DEVNULL)
+    summary = json.loads((out / "summary.json").read_text())
+    rows = pd.read_parquet(out / "results.parquet", columns=["flight", "verdict"]).to_dict("records")
+    return {k: summary[k] for k in _SUMMARY_KEYS}, rows
+
+
+def measure(flights: int, seeds: list[int], baseline: Path | None) -> dict[str, Any]:
+    figures: dict[str, Any] = {"flights": flights, "seeds": {}, "commit": _commit(ROOT)}
+    if baseline is not None:
+        figures["baseline_commit"] = _commit(baseline)
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in seeds:
+            entry: dict[str, Any] = {}
+            rows: dict[str, list[dict[str, Any]]] = {}
+            for name, tree in (("baseline", baseline), ("ours", ROOT)):
+                if tree is None:
+                    continue
+                entry[name], rows[name] = _fly(tree, seed, flights, Path(tmp) / f"{name}-{seed}")
+                print(f"seed {seed} {name}: " + ", ".join(f"{k} {entry[name][k]}" for k in _SUMMARY_KEYS[:8]),
+                      flush=True)
+            if baseline is not None:
+                entry["changes"] = verdict_changes(rows["ours"], rows["baseline"])
+                print(f"seed {seed}: {entry['changes']}", flush=True)
+            figures["seeds"][str(seed)] = entry
+    return figures
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--flights", type=int, default=2000, help="flights per seed (default 2000)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="campaign seeds (default 0 1)")
+    parser.add_argument("--baseline", type=Path, help="checkout to fly side by side (main)")
+    parser.add_argument("--json", type=Path, help="write the figures here")
+    args = parser.parse_args(argv)
+    if args.flights < 1:
+        print(f"envelope: --flights {args.flights} must be >= 1", file=sys.stderr)
+        return 2
+    if args.baseline is not None and not (args.baseline / "campaign").is_dir():
+        print(f"envelope: --baseline {args.baseline} has no campaign package", file=sys.stderr)
+        return 2
+    conditions = RunConditions()
+    figures = measure(args.flights, args.seeds, None if args.baseline is None else args.baseline.resolve())
+    figures["conditions"] = conditions.finish()
+    if args.json is not None:
+        args.json.write_text(json.dumps(figures, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
