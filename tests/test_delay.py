@@ -229,3 +229,24 @@ def test_state_ages_that_mix_do_not_bias_the_link_latency(link_ms: int) -> None:
             comp.observe_unit(unit_usec, (acts_usec - (release_usec - age_usec)) / 1e6)
     assert comp.link_latency_s == pytest.approx(link_ms / 1000, abs=1e-9)
     assert comp.delay_s(0.0) == pytest.approx(link_ms / 1000, abs=1e-9)
+
+
+def test_a_report_that_may_be_about_either_of_two_commands_of_one_unit_is_not_filed() -> None:
+    """With no newer unit, two releases answer the same one (own shares 0 and 100 ms). A report
+    names no command, so one reporting either can be read as a link of ``L`` or ``L - 0.1 s``;
+    only the reports of commands alone on their unit are filed."""
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
+    link_usec = 60_000
+    comp.record_command(1_000_000, HOVER, state_age_s=0.0, response_s=0.0)
+    comp.observe_unit(1_080_000, link_usec / 1e6)  # the first, alone on its unit: filed
+    assert comp.link_latency_s == pytest.approx(0.06, abs=1e-9)
+    comp.record_command(1_000_000, HOVER, state_age_s=0.1, response_s=0.0)  # no newer unit came
+    for unit_usec in (1_100_000, 1_120_000, 1_140_000):  # the first in force: reads 60 ms or -40 ms
+        comp.observe_unit(unit_usec, link_usec / 1e6)
+    for unit_usec in (1_180_000, 1_200_000):  # the second in force: 160 ms from the unit it answered
+        comp.observe_unit(unit_usec, (100_000 + link_usec) / 1e6)
+    assert comp.link_latency_s == pytest.approx(0.06, abs=1e-9)  # filed, three would read 10 ms
+    comp.record_command(1_200_000, HOVER, state_age_s=0.0, response_s=0.0)
+    comp.observe_unit(1_280_000, 0.07)  # the link slowed: the next lone command's reports count
+    comp.observe_unit(1_300_000, 0.07)
+    assert comp.link_latency_s == pytest.approx(0.07, abs=1e-9)

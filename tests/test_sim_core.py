@@ -202,3 +202,58 @@ def test_lockstep_waits_for_the_first_answer_without_advancing() -> None:
     assert [t for _, t in link.units if t == 0][:1] == [0]
     assert stats.failsafe_engagements == 0 and stats.commands == 2
     assert clock.now_s >= 105.0
+
+
+class _CommandingAutopilot:
+    """A fake link that swallows the units and hands the runner the commands a test queues."""
+
+    def __init__(self) -> None:
+        self.mav = new_mav(1, 200)
+        self._peer = new_mav(1, 1)
+        self._assembler = StateAssembler()
+        self.unit_usec: list[int] = []
+        self._pending: list[Received] = []
+
+    def fileno(self) -> int:
+        return -1
+
+    def send(self, msg: object) -> None:
+        unit = self._assembler.add(msg)  # type: ignore[arg-type]
+        if unit is not None:
+            self.unit_usec.append(unit.time_usec)
+
+    def command(self, unit_usec: int, thrust_n: tuple[float, float]) -> None:
+        msg = encode_actuator(self._peer, unit_usec, np.array(thrust_n), P.thrust_limit_n)
+        self._pending.append(Received(msg, ("127.0.0.1", 1)))
+
+    def poll(self) -> list[Received]:
+        out, self._pending = self._pending, []
+        return out
+
+
+def test_a_new_command_answering_the_unit_already_answered_acts_and_copies_do_not() -> None:
+    # When no newer state unit reaches the autopilot (every unit of a period lost), its next
+    # cycle plans again from the same unit: that command is new and must act; the copies of
+    # each command are repeats, even a late copy of the first after the second.
+    clock = _FakeClock()
+    link = _CommandingAutopilot()
+    runner = Runner(_sim(), link, RunnerConfig(), clock=clock, wait=clock.wait)
+    runner.start()
+
+    def deliver(unit_usec: int, thrust_n: tuple[float, float]) -> tuple[float, float]:
+        link.command(unit_usec, thrust_n)
+        for _ in range(2):  # takes the command mid-period, then emits the next unit, integrating up to it
+            clock.now_s += 0.01
+            runner.wake()
+        return runner.sim.sample().thrust_n
+
+    clock.now_s += 0.025
+    runner.wake()
+    unit = link.unit_usec[-1]
+    assert unit == 20_000
+    assert deliver(unit, (5.0, 6.0)) == (5.0, 6.0)
+    assert deliver(unit, (5.0, 6.0)) == (5.0, 6.0)  # a copy
+    assert deliver(unit, (7.0, 8.0)) == (7.0, 8.0)  # planned again from the same unit
+    assert deliver(unit, (5.0, 6.0)) == (7.0, 8.0)  # a late copy of the first: still a repeat
+    assert deliver(0, (1.0, 1.0)) == (7.0, 8.0)  # an older unit's answer
+    assert runner.stats.commands == 2 and runner.stats.ignored == {"repeat": 2, "stale": 1}

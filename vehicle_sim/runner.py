@@ -26,9 +26,12 @@ Real-time mode (default)
     State unit k is released at wall time ``t0 + k / rate`` (absolute schedule, no drift)
     with simulated time ``k / rate``; between releases the loop waits in ``select`` on the
     socket. A command is accepted when its ``time_usec`` is not later than the latest
-    emitted unit's and later than the last accepted command's (a repeat of the command in
-    force is counted and ignored); it acts from the
-    simulated instant it arrived (rounded down to a step). Releases the loop missed (the process was
+    emitted unit's and either later than the last accepted command's, or equal to it with
+    controls not yet accepted for that unit: when no newer unit reached the autopilot it
+    plans again from the same one, and that new command must act. A copy of a command
+    already accepted for its unit (the autopilot sends each command several times) is
+    counted as a repeat and ignored, even when it arrives after a newer one. A command
+    acts from the simulated instant it arrived (rounded down to a step). Releases the loop missed (the process was
     suspended) are skipped and counted as late, not replayed.
 
 Lockstep mode (``--lockstep``)
@@ -202,6 +205,7 @@ class Runner:
         self._unit_usec = 0  # time_usec of the latest emitted unit
         self._unit_sent_s = 0.0  # wall time the latest unit was last sent
         self._last_command_unit_usec = -1  # real-time: time_usec of the last accepted command
+        self._accepted_controls: set[tuple[float, float]] = set()  # the controls accepted for that unit
         # of the autopilot command in force (always 0 in lockstep); None before the first and in failsafe
         self._actuation_latency_usec: int | None = None
         self._free_run_next_s: float | None = None  # lockstep failsafe: wall time of the next advance
@@ -356,10 +360,13 @@ class Runner:
                 self._emit(now_s)
         elif t_usec < self._last_command_unit_usec:
             self._ignore("stale")
-        elif t_usec == self._last_command_unit_usec:
+        elif t_usec == self._last_command_unit_usec and (msg.controls[0], msg.controls[1]) in self._accepted_controls:
             self._ignore("repeat")  # the autopilot sends each command more than once; the first copy is in force
         else:
             self._advance_realtime(self._elapsed_usec(now_s), self._unit_usec + self._period_usec)
+            if t_usec != self._last_command_unit_usec:
+                self._accepted_controls.clear()
+            self._accepted_controls.add((msg.controls[0], msg.controls[1]))
             self._last_command_unit_usec = t_usec
             self._actuation_latency_usec = self.sim.time_usec - t_usec  # reported in later units
             self._accept(thrust, self.sim.time_usec)

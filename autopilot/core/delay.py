@@ -72,13 +72,20 @@ class DelayCompensator:
         shares taken apart mix two populations (at 20 % loss of the 50 Hz units the state
         ages are 0 or one unit interval, and each command is reported by several units), which
         read a link without delay as one unit interval and predicted every state that much too far.
+        When two commands answered the unit a report points to (no newer unit reached the
+        autopilot, so it planned again from the same one), the report may be about either, a
+        period apart in own share, and it is not filed.
         """
         if actuation_latency_s is None:
             return
         self._ours_acted = True
         acted_by_usec = time_usec - int(round(actuation_latency_s * 1e6))
-        for unit_usec, own_s, _ in reversed(self._commands):
+        commands = self._commands
+        for k in range(len(commands) - 1, -1, -1):
+            unit_usec, own_s, _ = commands[k]
             if unit_usec <= acted_by_usec:
+                if k > 0 and commands[k - 1][0] == unit_usec:
+                    return  # two commands answered this unit: the report may be about either
                 self._link.append(actuation_latency_s - own_s)
                 self._link_latency_cache_s = None
                 return
