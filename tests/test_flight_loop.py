@@ -154,16 +154,16 @@ def _fly_scripted(clock: VirtualClock, loop: FlightLoop, sim: ScriptedSim, until
         sim.collect(clock.now_s)
 
 
-def test_one_command_per_release_on_the_absolute_schedule_each_sent_four_times() -> None:
+def test_one_command_per_release_on_the_absolute_schedule_each_sent_six_times() -> None:
     clock = VirtualClock(100.0)
     loop, sim, _ = _loop(clock)
     loop.start()
     _fly_scripted(clock, loop, sim, 100.95)
     firsts = [c for i, c in enumerate(sim.commands) if i == 0 or c[1] != sim.commands[i - 1][1]]
     assert [round(t - 100.0, 6) for t, _, _ in firsts] == [round(0.1 * k, 6) for k in range(10)]
-    for t0, usec0, u0 in firsts:  # the same command again 5, 10 and 15 ms later, and no more
+    for t0, usec0, u0 in firsts:  # the same command again 5, 10, 15, 20 and 25 ms later, and no more
         copies = [(t, u) for t, usec, u in sim.commands if usec == usec0]
-        assert [round(t - t0, 6) for t, _ in copies] == [0.0, 0.005, 0.01, 0.015]
+        assert [round(t - t0, 6) for t, _ in copies] == [0.0, 0.005, 0.01, 0.015, 0.02, 0.025]
         assert all(np.array_equal(u, u0) for _, u in copies)
     rep = loop.report()
     assert rep["cycles"] == 10 and rep["slips"] == 0 and rep["misses"] == 0

@@ -3,7 +3,7 @@ worst); the vehicle still reaches (5, 5).
 
 The autopilot compensates the loop delay the simulator reports (autopilot.core.delay: the
 nonlinear prediction through the commands in flight, the force estimate sampled on the
-measured states) and sends each command four times, 5 ms apart.
+measured states) and sends each command six times, 5 ms apart.
 
 Real time (the simulator's loss and delay act on the wall clock). The settle time is truth
 time from the first cycle flying the (5, 5) target to the last truth sample outside 0.1 m,

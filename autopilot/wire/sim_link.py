@@ -21,8 +21,10 @@ The link is MAVLink 2, common dialect, as PX4 SITL does it:
 * **Actuator command** (autopilot -> simulator): ``HIL_ACTUATOR_CONTROLS`` with
   ``controls[0]`` = u1 / thrust limit, ``controls[1]`` = u2 / thrust limit (normalised to
   [-1, 1]), the other 14 zero; ``time_usec`` echoes the state unit the command answers
-  (how lockstep knows its answer arrived); ``flags`` bit 0 (``LOCKSTEP``) set when the
-  autopilot runs in lockstep; ``mode`` = ``MAV_MODE_FLAG_SAFETY_ARMED``.
+  (how lockstep knows its answer arrived; in real time, two commands may answer one unit
+  when no newer one arrived, and their controls tell them apart from copies); ``flags``
+  bit 0 (``LOCKSTEP``) set when the autopilot runs in lockstep; ``mode`` =
+  ``MAV_MODE_FLAG_SAFETY_ARMED``.
 
 Everything here is pure: encoders return message objects, decoders validate what they are
 given and never raise on hostile content (they return ``None`` and a reason).
