@@ -128,7 +128,8 @@ class _FakeClock:
 
 
 class _ScriptedAutopilot:
-    """A fake link whose peer answers lockstep units unless ``silent(time_usec)`` says otherwise."""
+    """A fake link whose peer answers lockstep units unless ``silent(time_usec)`` says otherwise,
+    and hands the runner the real-time commands a test queues."""
 
     def __init__(self, clock: _FakeClock, silent: object) -> None:
         self.mav = new_mav(1, 200)
@@ -151,6 +152,11 @@ class _ScriptedAutopilot:
         if not self._silent(unit.time_usec, self._clock.now_s):  # type: ignore[operator]
             cmd = encode_actuator(self._peer, unit.time_usec, np.full(2, P.hover_thrust_n), 20.0, lockstep=True)
             self._pending.append(Received(cmd, ("127.0.0.1", 1)))
+
+    def command(self, unit_usec: int, thrust_n: tuple[float, float]) -> None:
+        """Queue a real-time command answering ``unit_usec`` (a test scripts the autopilot)."""
+        msg = encode_actuator(self._peer, unit_usec, np.array(thrust_n), P.thrust_limit_n)
+        self._pending.append(Received(msg, ("127.0.0.1", 1)))
 
     def poll(self) -> list[Received]:
         out, self._pending = self._pending, []
@@ -204,39 +210,12 @@ def test_lockstep_waits_for_the_first_answer_without_advancing() -> None:
     assert clock.now_s >= 105.0
 
 
-class _CommandingAutopilot:
-    """A fake link that swallows the units and hands the runner the commands a test queues."""
-
-    def __init__(self) -> None:
-        self.mav = new_mav(1, 200)
-        self._peer = new_mav(1, 1)
-        self._assembler = StateAssembler()
-        self.unit_usec: list[int] = []
-        self._pending: list[Received] = []
-
-    def fileno(self) -> int:
-        return -1
-
-    def send(self, msg: object) -> None:
-        unit = self._assembler.add(msg)  # type: ignore[arg-type]
-        if unit is not None:
-            self.unit_usec.append(unit.time_usec)
-
-    def command(self, unit_usec: int, thrust_n: tuple[float, float]) -> None:
-        msg = encode_actuator(self._peer, unit_usec, np.array(thrust_n), P.thrust_limit_n)
-        self._pending.append(Received(msg, ("127.0.0.1", 1)))
-
-    def poll(self) -> list[Received]:
-        out, self._pending = self._pending, []
-        return out
-
-
 def test_a_new_command_answering_the_unit_already_answered_acts_and_copies_do_not() -> None:
     # When no newer state unit reaches the autopilot (every unit of a period lost), its next
     # cycle plans again from the same unit: that command is new and must act; the copies of
     # each command are repeats, even a late copy of the first after the second.
     clock = _FakeClock()
-    link = _CommandingAutopilot()
+    link = _ScriptedAutopilot(clock, lambda t, now: True)  # answers nothing by itself
     runner = Runner(_sim(), link, RunnerConfig(), clock=clock, wait=clock.wait)
     runner.start()
 
@@ -249,7 +228,7 @@ def test_a_new_command_answering_the_unit_already_answered_acts_and_copies_do_no
 
     clock.now_s += 0.025
     runner.wake()
-    unit = link.unit_usec[-1]
+    unit = link.units[-1][1]
     assert unit == 20_000
     assert deliver(unit, (5.0, 6.0)) == (5.0, 6.0)
     assert deliver(unit, (5.0, 6.0)) == (5.0, 6.0)  # a copy

@@ -31,8 +31,8 @@ Real-time mode (default)
     plans again from the same one, and that new command must act. A copy of a command
     already accepted for its unit (the autopilot sends each command several times) is
     counted as a repeat and ignored, even when it arrives after a newer one. A command
-    acts from the simulated instant it arrived (rounded down to a step). Releases the loop missed (the process was
-    suspended) are skipped and counted as late, not replayed.
+    acts from the simulated instant it arrived (rounded down to a step). Releases the loop
+    missed (the process was suspended) are skipped and counted as late, not replayed.
 
 Lockstep mode (``--lockstep``)
     The simulator emits a unit and waits for the HIL_ACTUATOR_CONTROLS whose ``time_usec``
