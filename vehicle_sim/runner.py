@@ -347,6 +347,7 @@ class Runner:
             self._ignore(reason)
             return
         t_usec = int(msg.time_usec)
+        controls = (msg.controls[0], msg.controls[1])  # what tells a re-planned command from a copy
         if t_usec > self._unit_usec:
             self._ignore("unknown_unit")  # never emitted by this run (e.g. before a restart)
         elif self.config.lockstep:
@@ -360,13 +361,13 @@ class Runner:
                 self._emit(now_s)
         elif t_usec < self._last_command_unit_usec:
             self._ignore("stale")
-        elif t_usec == self._last_command_unit_usec and (msg.controls[0], msg.controls[1]) in self._accepted_controls:
+        elif t_usec == self._last_command_unit_usec and controls in self._accepted_controls:
             self._ignore("repeat")  # the autopilot sends each command more than once; the first copy is in force
         else:
             self._advance_realtime(self._elapsed_usec(now_s), self._unit_usec + self._period_usec)
             if t_usec != self._last_command_unit_usec:
                 self._accepted_controls.clear()
-            self._accepted_controls.add((msg.controls[0], msg.controls[1]))
+            self._accepted_controls.add(controls)
             self._last_command_unit_usec = t_usec
             self._actuation_latency_usec = self.sim.time_usec - t_usec  # reported in later units
             self._accept(thrust, self.sim.time_usec)
