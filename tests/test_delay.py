@@ -32,13 +32,33 @@ def test_no_latency_reported_means_no_prediction_beyond_the_own_share() -> None:
 
 def test_units_with_no_command_in_force_do_not_pull_the_latency_estimate_down() -> None:
     comp = DelayCompensator(P, HOVER, max_delay_s=0.2, force_filter=_filter())
-    comp.record_command(100_000, HOVER, state_age_s=0.010, response_s=0.001)
-    for k in range(15):  # start-up: the simulator has no command of ours in force yet
+    comp.record_command(100_000, HOVER, state_age_s=0.010, response_s=0.001)  # acts at 211 ms
+    for k in range(5):  # start-up: the simulator has no command of ours in force yet
         comp.observe_unit(120_000 + 20_000 * k, None)
-    assert comp.link_latency_s == 0.0
     for k in range(3):
-        comp.observe_unit(420_000 + 20_000 * k, 0.111)
-    assert abs(comp.link_latency_s - 0.100) < 1e-12  # not the median of 15 zeros and 3 reports
+        comp.observe_unit(220_000 + 20_000 * k, 0.111)
+    assert abs(comp.link_latency_s - 0.100) < 1e-12  # not the median of 5 zeros and 3 reports
+
+
+def test_before_a_command_of_ours_acts_the_units_bound_the_link_latency_from_below() -> None:
+    """A 100 ms link (33 up, 70 down, the autopilot 9.6 ms): the first command answers the unit
+    of 20 ms and acts at 133 ms. Every unit until then reports none of ours in force, so the
+    link is longer than the unit's time less 20 ms less 9.6 ms; at the second release (unit of
+    120 ms) that is 90.4 ms, where zero would predict its command acting a period early."""
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
+    comp.observe_unit(0, None)  # before any command: says nothing
+    assert comp.link_latency_s == 0.0
+    comp.record_command(20_000, HOVER, state_age_s=0.0096, response_s=0.0)
+    for unit_usec, floor_s in ((20_000, 0.0), (40_000, 0.0104), (100_000, 0.0704), (60_000, 0.0704),
+                               (120_000, 0.0904)):  # a late unit does not lower it
+        comp.observe_unit(unit_usec, None)
+        assert comp.link_latency_s == pytest.approx(floor_s, abs=1e-9)
+    assert comp.delay_s(0.0096) == pytest.approx(0.1, abs=1e-9)
+    comp.observe_unit(140_000, 0.113)  # the first report: the link measured, 103.4 ms
+    assert comp.link_latency_s == pytest.approx(0.1034, abs=1e-9)
+    comp.observe_unit(900_000, None)  # the simulator's failsafe flies: no bound on the link
+    comp.observe_unit(920_000, 0.113)
+    assert comp.link_latency_s == pytest.approx(0.1034, abs=1e-9)
 
 
 def test_prediction_follows_the_command_timeline() -> None:
@@ -231,22 +251,35 @@ def test_state_ages_that_mix_do_not_bias_the_link_latency(link_ms: int) -> None:
     assert comp.delay_s(0.0) == pytest.approx(link_ms / 1000, abs=1e-9)
 
 
-def test_a_report_that_may_be_about_either_of_two_commands_of_one_unit_is_not_filed() -> None:
+def test_a_report_that_may_be_about_either_of_two_commands_of_one_unit_is_filed_only_when_one_reading_can_be() -> None:
     """With no newer unit, two releases answer the same one (own shares 0 and 100 ms). A report
-    names no command, so one reporting either can be read as a link of ``L`` or ``L - 0.1 s``;
-    only the reports of commands alone on their unit are filed."""
+    names no command, so one reporting either reads as a link of ``L`` or ``L - 0.1 s``. It is
+    filed when the other reading is impossible (a negative link) and not otherwise."""
     comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
     link_usec = 60_000
     comp.record_command(1_000_000, HOVER, state_age_s=0.0, response_s=0.0)
-    comp.observe_unit(1_080_000, link_usec / 1e6)  # the first, alone on its unit: filed
-    assert comp.link_latency_s == pytest.approx(0.06, abs=1e-9)
     comp.record_command(1_000_000, HOVER, state_age_s=0.1, response_s=0.0)  # no newer unit came
-    for unit_usec in (1_100_000, 1_120_000, 1_140_000):  # the first in force: reads 60 ms or -40 ms
+    for unit_usec in (1_080_000, 1_100_000, 1_120_000, 1_140_000):  # the first in force: 60 or -40 ms
         comp.observe_unit(unit_usec, link_usec / 1e6)
-    for unit_usec in (1_180_000, 1_200_000):  # the second in force: 160 ms from the unit it answered
+    assert comp.link_latency_s == pytest.approx(0.06, abs=1e-9)
+    for unit_usec in range(1_180_000, 1_280_000, 20_000):  # the second: 160 ms or 60 ms, five times
         comp.observe_unit(unit_usec, (100_000 + link_usec) / 1e6)
-    assert comp.link_latency_s == pytest.approx(0.06, abs=1e-9)  # filed, three would read 10 ms
-    comp.record_command(1_200_000, HOVER, state_age_s=0.0, response_s=0.0)
-    comp.observe_unit(1_280_000, 0.07)  # the link slowed: the next lone command's reports count
-    comp.observe_unit(1_300_000, 0.07)
-    assert comp.link_latency_s == pytest.approx(0.07, abs=1e-9)
+    assert comp.link_latency_s == pytest.approx(0.06, abs=1e-9)  # four 60s; filed, five would read 160
+
+
+def test_the_start_up_floor_tells_which_of_two_commands_of_one_unit_a_report_is_about() -> None:
+    """The start of a delayed flight (the link 103.4 ms, as above) in which every unit between
+    the releases was lost, so the second and third releases both answered the unit of 120 ms:
+    a report of 113 ms reads 103.4 ms or 3.4 ms of link, and the floor of 90.4 ms rules out
+    the second; one of 218 ms reads 108.4 or 208.4 ms, both above it, and is not filed."""
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
+    comp.record_command(20_000, HOVER, state_age_s=0.0096, response_s=0.0)
+    for unit_usec in range(20_000, 140_000, 20_000):
+        comp.observe_unit(unit_usec, None)
+    comp.record_command(120_000, HOVER, state_age_s=0.0096, response_s=0.0)
+    comp.record_command(120_000, HOVER, state_age_s=0.1096, response_s=0.0)
+    comp.observe_unit(300_000, 0.113)  # the first of the two in force since 233 ms
+    assert comp.link_latency_s == pytest.approx(0.1034, abs=1e-9)
+    for unit_usec in range(340_000, 440_000, 20_000):  # the second, in force since 338 ms
+        comp.observe_unit(unit_usec, 0.218)
+    assert comp.link_latency_s == pytest.approx(0.1034, abs=1e-9)  # filed, five would read 108.4 or 208.4

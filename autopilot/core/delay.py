@@ -15,6 +15,12 @@ command it sends. A report names no command, but the one in force at a unit meas
     link latency   = median over reports of (L - own share of that command),
     command m acts at  t_m + link latency + own share of m   (t_m: the unit it answered),
 
+Until the first report is filed, the units that report no command of ours in force bound it
+from below: the first command sent, answering ``t_m`` with own share ``s``, has not acted
+by such a unit's ``t_u``, so the link latency exceeds ``t_u - t_m - s``. That bound is the
+estimate meanwhile (on a 100 ms link it is 90 ms at the second release, where zero
+predicted the tilt-up into a wind a period too short), and no report implies a link below it.
+
 and the state measured at ``t_k`` is propagated to the instant the command being computed
 will act, ``t_k + link latency + age_k + median response``, through the commands that take
 effect in between: each segment by the belief's nonlinear dynamics
@@ -51,6 +57,7 @@ class DelayCompensator:
         self.max_delay_s = max_delay_s
         self._link: deque[float] = deque(maxlen=window)  # one sample per report: L - own share
         self._ours_acted = False  # a unit has reported a command of ours in force
+        self._link_floor_s = 0.0  # the link latency is above this: units with none of ours in force yet
         self._response: deque[float] = deque(maxlen=window)
         # (unit time_usec, own share s, thrust_n) of the latest commands sent
         self._commands: deque[tuple[int, float, np.ndarray]] = deque(maxlen=8)
@@ -66,27 +73,39 @@ class DelayCompensator:
         """File the latency the state unit measured at ``time_usec`` reports for the command in
         force (None: none of ours is), less that command's own share.
 
-        Units with no command of ours in force say nothing about the link: counted as zero
+        Units with no command of ours in force are not samples of the link: counted as zero
         latency, the first ones after start-up hid the real delay and the take-off diverged.
         Each report is paired with its own command: the medians of the reports and of the own
         shares taken apart mix two populations (at 20 % loss of the 50 Hz units the state
         ages are 0 or one unit interval, and each command is reported by several units), which
         read a link without delay as one unit interval and predicted every state that much too far.
-        When two commands answered the unit a report points to (no newer unit reached the
-        autopilot, so it planned again from the same one), the report may be about either, a
-        period apart in own share, and it is not filed.
+        Until one of ours is in force, each unit raises the floor under the link latency: the
+        first command sent has not acted by its time. When two commands answered the unit a
+        report points to (no newer unit reached the autopilot, so it planned again from the
+        same one), the report may be about either, a period apart in own share: it is filed
+        when only one of the two readings is at or above that floor, and not filed otherwise.
         """
+        commands = self._commands
         if actuation_latency_s is None:
+            if not self._ours_acted and commands:
+                unit_usec, own_s, _ = commands[0]
+                floor_s = (time_usec - unit_usec) / 1e6 - own_s
+                if floor_s > self._link_floor_s:
+                    self._link_floor_s = floor_s
+                    self._link_latency_cache_s = None
             return
         self._ours_acted = True
         acted_by_usec = time_usec - int(round(actuation_latency_s * 1e6))
-        commands = self._commands
         for k in range(len(commands) - 1, -1, -1):
             unit_usec, own_s, _ = commands[k]
             if unit_usec <= acted_by_usec:
-                if k > 0 and commands[k - 1][0] == unit_usec:
-                    return  # two commands answered this unit: the report may be about either
-                self._link.append(actuation_latency_s - own_s)
+                readings = [actuation_latency_s - own_s]
+                if k > 0 and commands[k - 1][0] == unit_usec:  # two commands answered this unit
+                    readings.append(actuation_latency_s - commands[k - 1][1])
+                    readings = [r for r in readings if r >= self._link_floor_s]
+                    if len(readings) != 1:
+                        return  # the report may be about either
+                self._link.append(readings[0])
                 self._link_latency_cache_s = None
                 return
 
@@ -102,9 +121,11 @@ class DelayCompensator:
 
     @property
     def link_latency_s(self) -> float:
-        """Latency outside the autopilot, both ways together (s); 0 until measured."""
+        """Latency outside the autopilot, both ways together (s); until a report is filed, the
+        floor the units with no command of ours in force set (0 before the first command)."""
         if self._link_latency_cache_s is None:
-            self._link_latency_cache_s = max(0.0, statistics.median(self._link)) if self._link else 0.0
+            self._link_latency_cache_s = (max(0.0, statistics.median(self._link)) if self._link
+                                          else self._link_floor_s)
         return self._link_latency_cache_s
 
     def measured_delay_s(self, state_age_s: float) -> float:
