@@ -63,8 +63,11 @@ def _fly(tree: Path, seed: int, flights: int, out: Path) -> tuple[dict[str, Any]
                     "--seed", str(seed), "--out", str(out), "--no-figures"],
                    check=True, cwd=tree, env=env, stdout=subprocess.DEVNULL)
     summary = json.loads((out / "summary.json").read_text())
-    rows = pd.read_parquet(out / "results.parquet", columns=["flight", "verdict"]).to_dict("records")
-    return {k: summary[k] for k in _SUMMARY_KEYS}, rows
+    table = pd.read_parquet(out / "results.parquet", columns=["flight", "verdict", "deadline_overruns"])
+    figures = {k: summary[k] for k in _SUMMARY_KEYS}
+    # which flights overran, so that a slow cycle can be flown again (the results directory is temporary)
+    figures["overrun_flights"] = sorted(int(i) for i in table.loc[table["deadline_overruns"] > 0, "flight"])[:_LISTED]
+    return figures, table[["flight", "verdict"]].to_dict("records")
 
 
 def measure(flights: int, seeds: list[int], baseline: Path | None) -> dict[str, Any]:

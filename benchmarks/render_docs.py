@@ -124,8 +124,11 @@ def _envelope() -> tuple[Row, ...]:
             return d["seeds"].get(seed, {}).get(name)  # type: ignore[no-any-return]
 
         def timing(r: Data | None) -> str:
-            return "-" if r is None else (f"{r['deadline_overruns']} ({r['flights_with_overruns']}), "
-                                          f"{r['compute_max_ms']:.1f} ms")
+            if r is None:
+                return "-"
+            which = r.get("overrun_flights")  # recorded since 2026-12-24
+            flights = f": {', '.join(map(str, which))}" if which else ""
+            return f"{r['deadline_overruns']} ({r['flights_with_overruns']}{flights}), {r['compute_max_ms']:.1f} ms"
 
         def settle(r: Data | None) -> str:
             s = None if r is None else r["settle_s"]

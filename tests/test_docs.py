@@ -74,6 +74,11 @@ def test_the_envelope_benchmark_names_the_flights_that_turned_bad_or_good() -> N
     assert changes["bad_in_both"] == 1  # flight 1: lost in both
     line = _render_docs()._changes(changes)
     assert line == "2 (0, 2) / 2 (3, 4) / 1"
+    run = {"deadline_overruns": 2, "flights_with_overruns": 1, "overrun_flights": [1139], "compute_max_ms": 26.5}
+    older = {"deadline_overruns": 0, "flights_with_overruns": 0, "compute_max_ms": 9.0}  # before flights were named
+    timing = next(r for r in _render_docs()._envelope() if r.figure.startswith("seed 1: cycles over the deadline"))
+    assert timing.value({"seeds": {"1": {"ours": run, "baseline": older}}}) == \
+        "2 (1: 1139), 26.5 ms (baseline 0 (0), 9.0 ms)"
 
 
 def test_the_envelope_benchmark_flies_a_tree_against_itself_and_finds_no_change(tmp_path: Path) -> None:
@@ -94,5 +99,6 @@ def test_the_envelope_benchmark_flies_a_tree_against_itself_and_finds_no_change(
     assert sum(seed["ours"][k] for k in counts) == 3 == seed["ours"]["flights"]
     assert [seed["ours"][k] for k in counts] == [seed["baseline"][k] for k in counts]
     assert seed["changes"]["shared"] == 3 and seed["changes"]["changed"] == 0, seed["changes"]
+    assert len(seed["ours"]["overrun_flights"]) == seed["ours"]["flights_with_overruns"]
     assert figures["commit"] == figures["baseline_commit"] and figures["conditions"]["cores"] >= 1
     assert b"seed 4 ours: flights 3" in stdout
