@@ -33,8 +33,8 @@ residual holds only what the model does not know (wind, gusts, a heavier load, n
 and a force cannot ask for a moving target. The first-order filter of one-period samples
 it replaced passed the velocity noise through as force (a velocity difference over 0.1 s
 scales it by ``m / dt``); the Kalman filter runs on every state unit in the loop
-(:meth:`~autopilot.core.delay.DelayCompensator.filter_state`). README, "Robust in wind",
-measures both.
+(:meth:`~autopilot.core.delay.DelayCompensator.filter_state`). docs/robustness.md measures
+both.
 """
 
 from __future__ import annotations
