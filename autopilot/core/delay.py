@@ -15,12 +15,6 @@ command it sends. A report names no command, but the one in force at a unit meas
     link latency   = median over reports of (L - own share of that command),
     command m acts at  t_m + link latency + own share of m   (t_m: the unit it answered),
 
-Until the first report is filed, the units that report no command of ours in force bound it
-from below: the first command sent, answering ``t_m`` with own share ``s``, has not acted
-by such a unit's ``t_u``, so the link latency exceeds ``t_u - t_m - s``. That bound is the
-estimate meanwhile (on a 100 ms link it is 90 ms at the second release, where zero
-predicted the tilt-up into a wind a period too short), and no report implies a link below it.
-
 and the state measured at ``t_k`` is propagated to the instant the command being computed
 will act, ``t_k + link latency + age_k + median response``, through the commands that take
 effect in between: each segment by the belief's nonlinear dynamics
@@ -29,6 +23,13 @@ force: the hover linearisation without the force drifts off within a couple of p
 a strong wind, and the envelope's delayed flights in strong wind were the ones lost.
 A lost state unit only makes ``age_k`` larger, which is measured. In lockstep the
 simulator waits for each answer, the delay is zero and nothing is predicted.
+
+Until the first report is filed, the units that report no command of ours in force bound the
+link latency from below: the first command sent, answering ``t_m`` with own share ``s``, has
+not acted by such a unit's ``t_u``, so the link latency exceeds ``t_u - t_m - s``. That
+bound is the estimate meanwhile (on a 100 ms link it is 90 ms at the second release, where
+zero predicted the tilt-up into a wind a period too short), and no report is read as a link
+below it.
 """
 
 from __future__ import annotations
