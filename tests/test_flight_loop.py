@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import socket
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -256,6 +257,46 @@ def test_delay_compensation_predicts_over_the_reported_latency() -> None:
     rep = loop.report()
     assert rep["loop_delay"]["p50"] == pytest.approx(60.0, abs=15.0)  # ms: what the simulator reported
     assert rep["delay_capped_cycles"] == 0
+
+
+def test_the_delay_prediction_takes_the_force_estimate_of_its_own_cycle() -> None:
+    """A vehicle left to drift from rest under 4 N: the filter reads the force off the units
+    before any command acts, and each cycle predicts over the loop delay with the estimate
+    its plan then takes, not the one the controller held from the cycle before (zero at the
+    second cycle, which made the start-up prediction ignore the wind)."""
+    clock = VirtualClock()
+    loop, sim, _ = _loop(clock)
+    accel = 4.0 / (P.drone_mass_kg + P.load_mass_kg)
+    used: list[tuple[float, float]] = []  # the force of the latest prediction
+    pairs: list[tuple[tuple[float, float], tuple[float, float] | None]] = []
+    predict, step = loop.delay.predict, loop.controller.step
+
+    def spy_predict(state: np.ndarray, time_usec: int, delay_s: float,
+                    force_n: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+        used.append((float(force_n[0]), float(force_n[1])))
+        return predict(state, time_usec, delay_s, force_n)
+
+    def spy_step(state: np.ndarray, time_limit_s: float | None = None, **kwargs: Any) -> Any:
+        pairs.append((used[-1], kwargs.get("force_estimate_n")))
+        return step(state, time_limit_s, **kwargs)
+
+    loop.delay.predict = spy_predict  # type: ignore[method-assign]
+    loop.controller.step = spy_step  # type: ignore[method-assign]
+    loop.start()
+    t = 0.0
+    while t < 0.5:  # a unit every 20 ms, none of ours in force (the simulator's failsafe hovers)
+        clock.advance_to(t)
+        drift = HOVER.copy()
+        drift[0], drift[4] = 0.5 * accel * t * t, accel * t
+        sim.send_unit(round(t * 1e6), drift, latency_s=None)
+        loop.wake()
+        while loop.next_wake_s() < t + 0.02:
+            clock.advance_to(loop.next_wake_s())
+            loop.wake()
+        t = round(t + 0.02, 6)
+    fresh = [(p, f) for p, f in pairs if f is not None]
+    assert len(fresh) >= 3 and abs(fresh[-1][1][0] - 4.0) < 0.5  # the filter has read the wind
+    assert all(p == (float(f[0]), float(f[1])) for p, f in fresh), fresh
 
 
 # ---- the loop against the real simulator loop ----------------------------------------------

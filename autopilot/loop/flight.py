@@ -624,7 +624,10 @@ class FlightLoop:
             if not self.options.lockstep:  # lockstep has no loop delay: the simulator waits
                 force = self.delay.force_estimate(unit.time_usec)
                 loop_delay = self.delay.delay_s(state_age_s)
-                state = self.delay.predict(state, unit.time_usec, loop_delay, self.controller.external_force_n)
+                # over the delay, the force this cycle's plan will take (the controller's own
+                # is last cycle's: zero at the second cycle of a start in wind)
+                state = self.delay.predict(state, unit.time_usec, loop_delay,
+                                           self.controller.external_force_n if force is None else force)
             time_left = self.config.deadline_s - (self.clock() - release_s) - _SEND_MARGIN_S
             result = self.controller.step(state, time_limit_s=max(time_left, 0.0),
                                           delayed=not self.options.lockstep, force_estimate_n=force)
