@@ -544,10 +544,17 @@ class FlightLoop:
         if unit is None or last is None or not self._has_reference or self.stale.stale:
             return
         delay_s = self.delay.delay_s(release_s - self.stale.latest_arrival_s)
-        state = self.delay.predict(unit.state, unit.time_usec, delay_s, self.controller.external_force_n)
+        state = self._predicted(unit, delay_s, self.delay.force_estimate(unit.time_usec))
         self.controller.rehearse(state, time_limit_s=self.options.warm_lead_s / 2.0)
         command = encode_actuator(self.sim.mav, unit.time_usec, last.u_n, self.model.thrust_limit_n)
         frame(command, payload_of(command), 0, self.system_id, self.component_id)
+
+    def _predicted(self, unit: StateUnit, delay_s: float, force_n: tuple[float, float] | None) -> np.ndarray:
+        """``unit``'s state over ``delay_s`` under the force the cycle's plan takes: ``force_n``, the
+        filter's estimate for this unit, else the one the controller holds (which is last
+        cycle's: zero at the second cycle of a start in wind, so it cannot stand in for a new one)."""
+        return self.delay.predict(unit.state, unit.time_usec, delay_s,
+                                  self.controller.external_force_n if force_n is None else force_n)
 
     def _wake_lockstep(self, now_s: float) -> None:
         unit = self._read_sim(now_s)
@@ -624,10 +631,7 @@ class FlightLoop:
             if not self.options.lockstep:  # lockstep has no loop delay: the simulator waits
                 force = self.delay.force_estimate(unit.time_usec)
                 loop_delay = self.delay.delay_s(state_age_s)
-                # over the delay, the force this cycle's plan will take (the controller's own
-                # is last cycle's: zero at the second cycle of a start in wind)
-                state = self.delay.predict(state, unit.time_usec, loop_delay,
-                                           self.controller.external_force_n if force is None else force)
+                state = self._predicted(unit, loop_delay, force)
             time_left = self.config.deadline_s - (self.clock() - release_s) - _SEND_MARGIN_S
             result = self.controller.step(state, time_limit_s=max(time_left, 0.0),
                                           delayed=not self.options.lockstep, force_estimate_n=force)
