@@ -66,6 +66,48 @@ def test_trim_target_is_a_steady_state_of_the_linear_model_too() -> None:
     assert refused.reason.endswith("outside |psi| <= 0.523599 rad")
 
 
+def test_a_force_past_the_tilt_limit_is_capped_to_the_trim_at_the_limit() -> None:
+    limits = constraint_set(CFG, CFG.angle_margin_rad)
+    tilt_limit = float(limits.h_limit[2])
+    selector = TrimTargetSelector(BELIEF, discretise(linearise(BELIEF), 0.1), limits)
+    for force in ([7.5, 0.5], [-9.0, -2.0], [6.0, 3.0]):
+        full = selector.solve((2.0, -1.0), np.array(force))
+        assert not full.admissible and full.reason.startswith("psi = ")
+        capped = selector.tilt_capped((2.0, -1.0), np.array(force))
+        assert capped.admissible and capped.target is not None
+        x_ref, u_ref = capped.target.x_ref, capped.target.u_ref
+        assert abs(x_ref[2]) == pytest.approx(tilt_limit, abs=1e-8) and abs(x_ref[2]) <= tilt_limit
+        assert math.copysign(1.0, x_ref[2]) == math.copysign(1.0, force[0])  # into the wind
+        np.testing.assert_array_equal(x_ref[:2], [2.0, -1.0])
+        # The simulator's dynamics (the oracle): still under the horizontal force the limit holds
+        # and the same vertical one, drifting under the whole force.
+        fx_held = next(fx for fx in np.linspace(0.0, force[0], 200001)
+                       if abs(trim(BELIEF, np.array([fx, force[1]]), (0.0, 0.0))[0][2]) >= abs(x_ref[2]))
+        np.testing.assert_allclose(derivative(x_ref, u_ref, BELIEF, (float(fx_held), force[1])), 0.0,
+                                   atol=2e-4)
+        assert abs(derivative(x_ref, u_ref, BELIEF, tuple(force))[4]) > 0.5
+    held = np.array([3.0, 0.5])  # within the limit: the trim itself
+    np.testing.assert_array_equal(selector.tilt_capped((1.0, 1.0), held).target.xu_ref,
+                                  selector.solve((1.0, 1.0), held).target.xu_ref)
+    lifted = selector.tilt_capped((1.0, 1.0), np.array([8.0, 12.0]))  # an updraft above the weight
+    assert not lifted.admissible
+    outside = selector.tilt_capped((12.0, 0.0), np.array([8.0, 0.0]))
+    assert not outside.admissible and outside.reason.startswith("x = 12")
+
+
+def test_the_controller_flies_the_capped_trim_not_the_target_it_held() -> None:
+    state = np.zeros(8)
+    robust = Controller(BELIEF, CFG)
+    robust.set_reference((0.0, 0.0))
+    result = robust.step(state, delayed=True, force_estimate_n=(7.0, 0.0))
+    assert result.target_status.startswith("tilt_capped: psi = ")
+    assert result.x_ref[2] == pytest.approx(CFG.psi_limit_rad - CFG.angle_margin_rad, abs=1e-8)
+    assert result.u_n[1] > result.u_n[0] and result.x_plan[1, 2] > 0.0  # it starts the tilt into the wind
+    next_cycle = robust.step(state, delayed=True, force_estimate_n=(3.0, 0.0))
+    assert next_cycle.target_status == "ok"  # a force the limit holds: its own trim again
+    np.testing.assert_allclose(next_cycle.x_ref, trim(BELIEF, np.array([3.0, 0.0]), (0.0, 0.0))[0], atol=1e-12)
+
+
 def _manoeuvre(force: tuple[float, float]) -> list[tuple[np.ndarray, np.ndarray]]:
     """(state, input) each period of a hard climb-and-tilt sequence on the truth with ``force``."""
     sim = Simulator(BELIEF, np.zeros(8), np.random.default_rng(0), wind=Wind(constant_n=force))

@@ -77,7 +77,7 @@ class StepResult:
     u_ref: np.ndarray
     d_hat: np.ndarray
     gamma: float
-    target_status: str  # "ok" or "held_previous: <reason>"
+    target_status: str  # "ok", "tilt_capped: <reason>" or "held_previous: <reason>"
     terminal_active: bool
     iterations: int
     cost: float
@@ -266,12 +266,17 @@ class Controller:
         else:
             estimate = self._estimator.update(x0)
         t1 = self._timer()
-        solution = self._selector.solve(self._governed_reference(x_list), estimate)
+        reference = self._governed_reference(x_list)
+        solution = self._selector.solve(reference, estimate)
         if solution.target is not None:
             self._d_hat = self._selector.equivalent_disturbance(solution.target, estimate)
         if solution.admissible and solution.target is not None:
             self._set_target(solution.target)
             target_status = "ok"
+        elif isinstance(self._selector, TrimTargetSelector) and (
+                capped := self._selector.tilt_capped(reference, estimate)).admissible and capped.target is not None:
+            self._set_target(capped.target)
+            target_status = f"tilt_capped: {solution.reason}"
         else:
             target_status = f"held_previous: {solution.reason}"
         safe = self._safe_command(x0)

@@ -117,6 +117,7 @@ class TrimTargetSelector:
         self._steady = np.hstack([np.eye(N_STATES) - model.ad, -model.bd])  # [I - Ad, -Bd]
         self._cd = model.cd
         self._limits = limits
+        self._tilt_limit_rad = float(limits.h_limit[limits.names.index("psi")])
 
     def equivalent_disturbance(self, target: Target, force_n: np.ndarray) -> np.ndarray:
         """``d = (I - Ad) x_ref - Bd u_ref - cd``, with which ``target`` is a steady state of
@@ -131,6 +132,27 @@ class TrimTargetSelector:
             return TargetSolution(False, f"reference ({y0}, {y1}) m is not finite", None)
         target = Target(xu_ref=trim_point(self._params, force_n, (y0, y1)), y_ref_m=(y0, y1))
         return TargetSolution(*check_limits(self._limits, target), target)
+
+    def tilt_capped(self, y_ref_m: tuple[float, float], force_n: np.ndarray) -> TargetSolution:
+        """The trim under ``force_n`` with its horizontal part cut to what the tilt limit holds.
+
+        When the estimated force would tilt the trim past the limit, no steady state holds
+        the vehicle still, and the nearest admissible one leans into the wind at the limit:
+        ``fx`` becomes ``(m g - fy) sin p / (cos p + (m_l / m_d) sin p sin 2p)`` (the trim
+        equations of :func:`~autopilot.core.model.trim_point` at ``psi = p``, ``p`` the psi
+        row's limit), ``fy`` stays. That is where a tilt-limited autopilot saturates its
+        attitude setpoint. Inadmissible (with the limit it breaks) when the capped trim still
+        breaks one, e.g. the reference outside the box or an updraft above the weight.
+        """
+        fx, fy = float(force_n[0]), float(force_n[1])
+        vertical = self._params.total_mass_kg * self._params.gravity_m_s2 - fy
+        if vertical > 0.0:
+            p = self._tilt_limit_rad * (1.0 - 1e-9)  # Newton's last step must not cross the limit
+            sp, cp = math.sin(p), math.cos(p)
+            r = self._params.load_mass_kg / self._params.drone_mass_kg
+            fx_cap = vertical * sp / (cp + 2.0 * r * sp * sp * cp)
+            fx = min(max(fx, -fx_cap), fx_cap)
+        return self.solve(y_ref_m, np.array([fx, fy]))
 
 
 def check_limits(lim: ConstraintSet, target: Target) -> tuple[bool, str]:
