@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+import scipy.optimize
 
 from autopilot.core.controller import Controller
 from autopilot.core.estimator import DisturbanceEstimator, ForceEstimator
@@ -81,10 +82,10 @@ def test_a_force_past_the_tilt_limit_is_capped_to_the_trim_at_the_limit() -> Non
         np.testing.assert_array_equal(x_ref[:2], [2.0, -1.0])
         # The simulator's dynamics (the oracle): still under the horizontal force the limit holds
         # and the same vertical one, drifting under the whole force.
-        fx_held = next(fx for fx in np.linspace(0.0, force[0], 200001)
-                       if abs(trim(BELIEF, np.array([fx, force[1]]), (0.0, 0.0))[0][2]) >= abs(x_ref[2]))
-        np.testing.assert_allclose(derivative(x_ref, u_ref, BELIEF, (float(fx_held), force[1])), 0.0,
-                                   atol=2e-4)
+        fx_held = scipy.optimize.brentq(
+            lambda fx, fy, tilt: abs(trim(BELIEF, np.array([fx, fy]), (0.0, 0.0))[0][2]) - tilt,
+            0.0, force[0], args=(force[1], abs(x_ref[2])), xtol=1e-12)
+        np.testing.assert_allclose(derivative(x_ref, u_ref, BELIEF, (fx_held, force[1])), 0.0, atol=1e-9)
         assert abs(derivative(x_ref, u_ref, BELIEF, tuple(force))[4]) > 0.5
     held = np.array([3.0, 0.5])  # within the limit: the trim itself
     np.testing.assert_array_equal(selector.tilt_capped((1.0, 1.0), held).target.xu_ref,
