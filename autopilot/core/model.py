@@ -45,6 +45,7 @@ __all__ = [
     "predict",
     "predict_floats",
     "trim",
+    "trim_horizontal_force_n",
     "trim_point",
 ]
 
@@ -240,10 +241,25 @@ def trim_point(params: VehicleParams, force_n: np.ndarray, position_m: tuple[flo
         psi = min(max(psi - step, -1.5), 1.5)
         if abs(step) < 1e-13:
             break
-    sp, cp = math.sin(psi), math.cos(psi)
-    ft = vertical / (cp + 2.0 * r * sp * sp * cp)
+    ft = vertical / _thrust_share(r, psi)
     xu_ref = np.zeros(N_STATES + N_INPUTS)
     xu_ref[0], xu_ref[1] = position_m
     xu_ref[2] = xu_ref[3] = psi
     xu_ref[N_STATES:] = 0.5 * ft
     return xu_ref
+
+
+def trim_horizontal_force_n(params: VehicleParams, psi: float, fy_n: float) -> float:
+    """The horizontal force (N) whose trim under the vertical force ``fy_n`` tilts by ``psi``:
+    the trim equations of :func:`trim_point` solved for ``fx`` (0 when ``fy_n`` outweighs the vehicle)."""
+    vertical = params.total_mass_kg * params.gravity_m_s2 - fy_n
+    if vertical <= 0.0:
+        return 0.0
+    return vertical * math.sin(psi) / _thrust_share(params.load_mass_kg / params.drone_mass_kg, psi)
+
+
+def _thrust_share(r: float, psi: float) -> float:
+    """``cos psi + r sin psi sin 2 psi``: the share of the trim's total thrust that holds the
+    vertical force at tilt ``psi`` with the load in line (``r = m_l / m_d``)."""
+    sp, cp = math.sin(psi), math.cos(psi)
+    return cp + 2.0 * r * sp * sp * cp

@@ -32,7 +32,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from autopilot.core.model import N_INPUTS, N_OUTPUTS, N_STATES, ConstraintSet, DiscreteModel, trim_point
+from autopilot.core.model import (
+    N_INPUTS,
+    N_OUTPUTS,
+    N_STATES,
+    ConstraintSet,
+    DiscreteModel,
+    trim_horizontal_force_n,
+    trim_point,
+)
 from autopilot.errors import ModelStructureError
 from autopilot.params import VehicleParams
 
@@ -138,19 +146,16 @@ class TrimTargetSelector:
 
         When the estimated force would tilt the trim past the limit, no steady state holds
         the vehicle still, and the nearest admissible one leans into the wind at the limit:
-        ``fx`` becomes ``(m g - fy) sin p / (cos p + (m_l / m_d) sin p sin 2p)`` (the trim
-        equations of :func:`~autopilot.core.model.trim_point` at ``psi = p``, ``p`` the psi
-        row's limit), ``fy`` stays. That is where a tilt-limited autopilot saturates its
-        attitude setpoint. Inadmissible (with the limit it breaks) when the capped trim still
-        breaks one, e.g. the reference outside the box or an updraft above the weight.
+        ``fx`` becomes the one whose trim tilts by the psi row's limit
+        (:func:`~autopilot.core.model.trim_horizontal_force_n`), ``fy`` stays. That is where a
+        tilt-limited autopilot saturates its attitude setpoint. Inadmissible (with the limit it
+        breaks) when the capped trim still breaks one, e.g. the reference outside the box or an
+        updraft above the weight.
         """
         fx, fy = float(force_n[0]), float(force_n[1])
-        vertical = self._params.total_mass_kg * self._params.gravity_m_s2 - fy
-        if vertical > 0.0:
-            p = self._tilt_limit_rad * (1.0 - 1e-9)  # Newton's last step must not cross the limit
-            sp, cp = math.sin(p), math.cos(p)
-            r = self._params.load_mass_kg / self._params.drone_mass_kg
-            fx_cap = vertical * sp / (cp + 2.0 * r * sp * sp * cp)
+        if self._params.total_mass_kg * self._params.gravity_m_s2 > fy:
+            # Newton's last step in trim_point must not cross the limit: aim just inside it
+            fx_cap = trim_horizontal_force_n(self._params, self._tilt_limit_rad * (1.0 - 1e-9), fy)
             fx = min(max(fx, -fx_cap), fx_cap)
         return self.solve(y_ref_m, np.array([fx, fy]))
 
