@@ -12,8 +12,9 @@ Usage: ``python benchmarks/hostile_flood.py [--json PATH] [--only parse|flight] 
 (b) Flight. ``--pairs`` alternating clean and flooded real-time flights to (2, 3) through
     the relay (``tests.hostile_flight``), 5,000 hostile datagrams a second into each of the
     three ports for the whole flight. Figures: the autopilot's per-cycle compute pooled over
-    each condition (p50, p95, p99, max), the p99 ratio flooded/clean (target <= 1.2), and
-    the misses. A p99 needs many cycles to resolve a 20 % difference: 2 pairs of 60 s give
+    each condition (p50, p95, p99, max), the p99 ratio flooded/clean (target <= 1.2), the
+    misses, and the intake: state units received against those relayed, and the datagrams
+    the kernel dropped from the autopilot's full sockets, by link. A p99 needs many cycles to resolve a 20 % difference: 2 pairs of 60 s give
     1,200 cycles per condition.
 """
 
@@ -112,6 +113,7 @@ def flight_figures(pairs: int, flight_s: float) -> dict[str, Any]:
     count = int(RATE_HZ * flight_s)  # the flood outlasts the flight; the relay stops with it
     compute: dict[str, list[np.ndarray]] = {"clean": [], "flood": []}
     misses = {"clean": 0, "flood": 0}
+    intake = {c: {"relayed": 0, "received": 0, "kernel_drops": {"sim": 0, "gcs": 0}} for c in compute}
     per_pair = []
     with tempfile.TemporaryDirectory(prefix="hostile-flood-") as tmp:
         for i in range(pairs):
@@ -123,13 +125,17 @@ def flight_figures(pairs: int, flight_s: float) -> dict[str, Any]:
                 ms = ms[np.isfinite(ms)]
                 compute[condition].append(ms)
                 misses[condition] += run["report"]["misses"]
+                intake[condition]["relayed"] += run["relay"]["units_down"]
+                intake[condition]["received"] += run["report"]["state_units"]
+                for link, n in run["kernel_drops"].items():
+                    intake[condition]["kernel_drops"][link] += n
                 p99[condition] = float(np.percentile(ms, 99))
             per_pair.append({"clean_p99_ms": p99["clean"], "flood_p99_ms": p99["flood"],
                              "ratio": p99["flood"] / p99["clean"]})
     pooled = {c: _percentiles(np.concatenate(v)) for c, v in compute.items()}
     return {"rate_per_port_hz": RATE_HZ, "flight_s": flight_s, "pairs": per_pair,
             "compute_ms": pooled, "p99_ratio": pooled["flood"]["p99"] / pooled["clean"]["p99"],
-            "misses": misses}
+            "misses": misses, "state_intake": intake}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -162,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         console.print(table)
         pairs = ", ".join(f"x{p['ratio']:.2f}" for p in fl["pairs"])
         console.print(f"p99 flooded / clean: x{fl['p99_ratio']:.2f} pooled (target <= 1.2); per pair {pairs}")
+        for condition, row in fl["state_intake"].items():
+            console.print(f"{condition}: state units received {row['received']} of {row['relayed']} relayed; "
+                          f"datagrams the kernel dropped from the autopilot's sockets {row['kernel_drops']}")
     if args.json is not None:
         args.json.write_text(json.dumps(figures, indent=2))
     return 0

@@ -50,6 +50,52 @@ def _wait_text(prog: Program, words: str, timeout_s: float) -> bool:
     return False
 
 
+def _udp_drops(pid: int) -> dict[tuple[int, int], int]:
+    """The kernel's drop count for each of ``pid``'s UDP sockets, keyed by (local port, remote port).
+
+    A datagram the kernel drops because the socket's buffer is full never reaches the parser, so
+    the counts by reason can only be checked against what arrived. ``/proc/net/udp`` holds the
+    count only while the socket is open: poll it while the process runs.
+    """
+    inodes = set()
+    try:
+        fds = os.listdir(f"/proc/{pid}/fd")
+    except OSError:
+        return {}
+    for fd in fds:
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[len("socket:["):-1])
+    drops = {}
+    with open("/proc/net/udp") as fh:
+        next(fh)  # sl local rem st tx:rx tr:when retrnsmt uid timeout inode ref pointer drops
+        for line in fh:
+            fields = line.split()
+            if fields[9] in inodes:
+                local, remote = (int(addr.split(":")[1], 16) for addr in fields[1:3])
+                drops[(local, remote)] = int(fields[12])
+    return drops
+
+
+def _wait_counting_drops(ap: Program, timeout_s: float, gcs_port: int, sim_port: int) -> tuple[int, dict[str, int]]:
+    """Wait for the autopilot to exit; its return code and the kernel drops on its two links."""
+    deadline, drops = time.monotonic() + timeout_s, {"sim": 0, "gcs": 0}
+    while True:
+        for (local, remote), n in _udp_drops(ap.pid).items():  # counters only grow while a socket lives
+            if local == gcs_port:
+                drops["gcs"] = max(drops["gcs"], n)
+            elif remote == sim_port:
+                drops["sim"] = max(drops["sim"], n)
+        try:
+            return ap.wait(min(0.2, max(deadline - time.monotonic(), 0.01))), drops
+        except subprocess.TimeoutExpired:
+            if time.monotonic() > deadline:
+                raise
+
+
 def _goto(gs: GroundStation, x_m: float, y_m: float) -> M.MAVLink_message | None:
     setpoint = encode_position_setpoint(gs.mav, x_m, y_m)
     offboard = gs.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
@@ -64,7 +110,8 @@ def fly(workdir: Path, *, flood: bool, flight_s: float, count: int, rate_hz: flo
     """Fly to ``target_m`` for ``flight_s`` seconds; with ``flood``, ``count`` hostile datagrams per
     target at ``rate_hz`` (drawn from ``pool`` distinct ones) start once the target is accepted.
 
-    Returns the relay's counts, the autopilot's report, the simulator's trajectory rows and
+    Returns the relay's counts, the autopilot's report, the datagrams the kernel dropped from
+    the autopilot's sockets (``kernel_drops``, by link), the simulator's trajectory rows and
     its ignored/rejected counts, every program's stderr and which stayed alive; with
     ``flight_log``, also the autopilot's per-cycle records (``cycles``).
     """
@@ -95,7 +142,8 @@ def fly(workdir: Path, *, flood: bool, flight_s: float, count: int, rate_hz: flo
             assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, ap.stderr()
             if flood:
                 relay.signal(signal.SIGUSR1)
-            assert ap.wait(flight_s + 30.0) == 0, ap.stderr()
+            code, kernel_drops = _wait_counting_drops(ap, flight_s + 30.0, ports.gcs, relay_port)
+            assert code == 0, ap.stderr()
         finally:
             gs.close()
         alive = {"relay": relay.popen.poll() is None, "vehicle-sim": sim.popen.poll() is None}
@@ -108,7 +156,7 @@ def fly(workdir: Path, *, flood: bool, flight_s: float, count: int, rate_hz: flo
     match = re.search(r"ignored commands (\{.*?\}); rejected frames (\{.*?\})", summary)
     assert match is not None, summary
     result = {"relay": json.loads(out["relay"].read_text()), "report": json.loads(out["report"].read_text()),
-              "rows": rows, "stderr": stderr, "alive": alive,
+              "kernel_drops": kernel_drops, "rows": rows, "stderr": stderr, "alive": alive,
               "sim_ignored": json.loads(match.group(1)), "sim_rejected": json.loads(match.group(2))}
     if flight_log:
         result["cycles"] = read_flight_log(workdir / "flight.jsonl")[1]
