@@ -14,8 +14,8 @@ Usage: ``python benchmarks/hostile_flood.py [--json PATH] [--only parse|flight] 
     three ports for the whole flight. Figures: the autopilot's per-cycle compute pooled over
     each condition (p50, p95, p99, max), the p99 ratio flooded/clean (target <= 1.2), the
     misses, and the intake: state units received against those relayed, and the datagrams
-    the kernel dropped from the autopilot's full sockets, by link. A p99 needs many cycles to resolve a 20 % difference: 2 pairs of 60 s give
-    1,200 cycles per condition.
+    the kernel dropped from the autopilot's full sockets, by link. A p99 needs many cycles to
+    resolve a 20 % difference: 2 pairs of 60 s give 1,200 cycles per condition.
 """
 
 from __future__ import annotations
