@@ -9,15 +9,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import signal
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import autopilot.ui.one_blas_thread  # noqa: F401  (first of the project's imports: before numpy loads)
+from autopilot.core.controller import ControllerDesign, controller_design
 from autopilot.core.fault_injection import TEST_HOOKS_ENV, parse_fault_spec, require_test_hooks
 from autopilot.links.flight_log import FlightLog, TlogWriter
 from autopilot.links.mcap_log import McapRecorder
@@ -181,6 +184,16 @@ def _warm_lead_s(lead_ms: float, period_s: float) -> float:
     return lead_ms * 1e-3
 
 
+def _design_line(design: ControllerDesign, made_s: float) -> str:
+    """What the banner says of the controller's design cells."""
+    tilts = design.tilts_rad
+    if len(tilts) == 1:
+        return "design: hover linearisation"
+    step_deg = math.degrees(tilts[1] - tilts[0])
+    return (f"design: {len(tilts)} cells, every {step_deg:g} deg of trim tilt to {math.degrees(tilts[-1]):g}, "
+            f"made in {made_s:.1f} s")
+
+
 def _telemetry(args: argparse.Namespace, system_id: int) -> Telemetry | None:
     if args.no_zenoh:
         return None
@@ -231,6 +244,10 @@ def _main(argv: list[str] | None) -> int:
                                                            "controller": dataclasses.asdict(config)}) \
             if args.mcap else None
         truth_subscriber = _record_truth(telemetry, mcap) if mcap is not None and telemetry is not None else None
+        design_s = time.perf_counter()
+        design = controller_design(model, config)
+        design.prepare()  # every cell before the links open: no cycle makes one
+        design_s = time.perf_counter() - design_s
         sim_link, gcs_links = _open_links(links, options, tlog_sim)
         loop = FlightLoop(options, model, config, sim_link=sim_link, gcs_links=gcs_links, telemetry=telemetry,
                           flight_log=flight_log, fault_plan=fault_plan, recorder=mcap.record if mcap else None,
@@ -251,7 +268,8 @@ def _main(argv: list[str] | None) -> int:
     sims = "lockstep" if options.lockstep else "real time"
     print(f"autopilot[{options.system_id}]: {sims}, sim {links.sim_endpoint}, "
           f"gcs {', '.join(links.gcs_endpoints)}; signing: gcs {'on' if links.gcs_signing_key else 'off'}, "
-          f"sim {'on' if links.sim_signing_key else 'off'}; {scheduler}", file=sys.stderr, flush=True)
+          f"sim {'on' if links.sim_signing_key else 'off'}; {scheduler}; {_design_line(design, design_s)}",
+          file=sys.stderr, flush=True)
     try:
         report = loop.run(lambda: stop["requested"])
     finally:

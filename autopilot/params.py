@@ -118,6 +118,10 @@ class ControllerConfig:
     disturbance_model: str = "force"
     governor_distance_m: float = 6.0  # MPC reference at most this far from the vehicle; 0: off
     angle_margin_rad: float = 0.035  # the MPC and the target keep both angle limits less this
+    # With "force": the MPC's model, terminal set and safe law are linearised about the trims at
+    # every this much tilt within the tilt limit, and each cycle flies the one nearest its target's
+    # tilt (the controller's docstring); 0: the hover linearisation only, as the paper.
+    tilt_schedule_step_rad: float = math.radians(2.0)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 500):
@@ -139,6 +143,10 @@ class ControllerConfig:
                 and 0.0 <= self.angle_margin_rad < min(self.psi_limit_rad, self.relative_angle_limit_rad)):
             raise ParameterError(f"angle_margin_rad = {self.angle_margin_rad!r} must be >= 0 and below "
                                  "both angle limits")
+        if not (isinstance(self.tilt_schedule_step_rad, (int, float)) and math.isfinite(self.tilt_schedule_step_rad)
+                and 0.0 <= self.tilt_schedule_step_rad <= self.psi_limit_rad):
+            raise ParameterError(f"tilt_schedule_step_rad = {self.tilt_schedule_step_rad!r} must be >= 0 (0: hover "
+                                 f"only) and at most the tilt limit {self.psi_limit_rad:g} rad")
         if self.disturbance_model not in DISTURBANCE_MODELS:
             raise ParameterError(f"disturbance_model = {self.disturbance_model!r} must be one of "
                                  f"{', '.join(DISTURBANCE_MODELS)}")
@@ -173,7 +181,8 @@ DISTURBANCE_MODELS = ("force", "state")
 # Named tunings: "robust" is the default (ControllerConfig()), "paper" the paper's own.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"disturbance_model": "state", "filter_coefficient": 0.4, "governor_distance_m": 0.0,
-              "angle_margin_rad": 0.0, "r_diag": (0.1, 0.1), "tilt_rate_limit_rad_s": 10.0},
+              "angle_margin_rad": 0.0, "r_diag": (0.1, 0.1), "tilt_rate_limit_rad_s": 10.0,
+              "tilt_schedule_step_rad": 0.0},
     "robust": {},
 }
 

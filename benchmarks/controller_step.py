@@ -72,6 +72,7 @@ def fly(start: tuple[float, float], with_baseline: bool, preset: str) -> dict:
     """One closed-loop flight; times in s per cycle and the flight's outcome."""
     params = VehicleParams()
     ctl = Controller(params, ControllerConfig.preset(preset))
+    ctl.design.prepare()  # every design cell made before the timed cycles
     ctl.set_reference(REFERENCE_M)
     x = np.zeros(8)
     x[:2] = start

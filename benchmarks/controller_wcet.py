@@ -95,6 +95,8 @@ def measure(count: int) -> dict:
 
     config = ControllerConfig()
     ctl = Controller(VehicleParams(), config)
+    if hasattr(ctl, "design"):  # a tree with design cells (a baseline may predate them): all made first
+        ctl.design.prepare()
     u_limit = config.input_limit_n
     per_class: dict[str, list[float]] = {k: [] for k in CLASSES}
     cpu_s: list[float] = []

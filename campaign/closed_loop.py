@@ -21,14 +21,15 @@ The truth is recorded at every integration step (the simulator's ``record``), an
 stops early once the vehicle is lost.
 
 What depends only on the belief and the controller configuration (the controller's
-:class:`~autopilot.core.controller.ControllerDesign`: model, limits, terminal set, MPC
-matrices) is made once per process by :func:`design` and shared, read-only, by the flights
-flown there; each flight's controller, estimator and solver workspaces start fresh.
+:class:`~autopilot.core.controller.ControllerDesign`: limits and design cells, each a model,
+terminal set, MPC matrices and solver) is made once per process
+(:func:`~autopilot.core.controller.controller_design` is memoised, and every cell is made
+before the first flight's first cycle) and shared by the flights flown there; each flight's
+controller and estimator start fresh, and a solver keeps nothing from one solve to the next.
 """
 
 from __future__ import annotations
 
-import functools
 import gc
 import json
 import math
@@ -39,14 +40,13 @@ from typing import Any
 
 import numpy as np
 
-from autopilot.core.controller import Controller, ControllerDesign, StepResult, controller_design
+from autopilot.core.controller import Controller, StepResult
 from autopilot.core.outcome import FallbackKind
 from autopilot.links.flight_log import FlightLog
 from autopilot.links.memory import memory_pair
 from autopilot.links.transport import MavlinkLink
 from autopilot.loop.flight import FlightLoop, FlightOptions
 from autopilot.loop.virtual import VirtualClock, run_virtual
-from autopilot.params import ControllerConfig, VehicleParams
 from campaign.memory_link import MemoryLink
 from campaign.spec import FlightSpec
 from vehicle_sim import compiled
@@ -60,12 +60,6 @@ compiled.enable()  # the simulator's inner loops compiled in every process that 
 __all__ = ["VERDICTS", "Flight", "fly"]
 
 VERDICTS = ("arrived", "refused", "timed_out", "limit_violated", "left_box", "lost")
-
-
-@functools.lru_cache(maxsize=8)
-def design(belief: VehicleParams, config: ControllerConfig) -> ControllerDesign:
-    """The controller's set-up for ``belief`` and ``config``, made once per process and shared by its flights."""
-    return controller_design(belief, config)
 
 
 class _Recorder:
@@ -146,7 +140,8 @@ class Flight:
         self._log = FlightLog(flight_log, spec.belief, spec.controller) if flight_log is not None else None
         self.loop = FlightLoop(FlightOptions(), spec.belief, spec.controller, sim_link=ap_end, clock=self.clock,
                                wait=lambda timeout_s: None, flight_log=self._log, log=lambda line: None,
-                               timer=time.thread_time, controller_design=design(spec.belief, spec.controller))
+                               timer=time.thread_time)
+        self.loop.controller.design.prepare()  # once per process: no measured cycle makes a cell
         self.recorder = _Recorder(self.loop.controller)
         self.refusal = ""
 

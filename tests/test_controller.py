@@ -74,14 +74,14 @@ def test_controllers_sharing_one_design_fly_as_a_controller_built_alone() -> Non
         assert {Source.QP_RELAXED, Source.LQR_UNCONSTRAINED} <= sources
         return out
 
-    alone = commands(Controller(TRUTH, cfg))
+    alone = commands(Controller(TRUTH, cfg, design=controller_design.__wrapped__(TRUTH, cfg)))  # unshared
     first = Controller(TRUTH, cfg, design=design)
     assert commands(first) == alone
     assert commands(Controller(TRUTH, cfg, design=design), other=first) == alone
     with pytest.raises(ControllerError, match="another belief or configuration"):
         Controller(TRUTH, ControllerConfig.preset("paper"), design=design)
     with pytest.raises(ValueError, match="read-only"):
-        design.terminal.k[0, 0] = 1.0  # shared pieces cannot be changed by one controller
+        design.hover.terminal.k[0, 0] = 1.0  # shared pieces cannot be changed by one controller
 
 
 def test_swung_load_is_flown_back_with_the_relaxed_qp() -> None:

@@ -53,15 +53,20 @@ def test_trim_is_a_steady_state_of_the_truth(force: tuple[float, float]) -> None
 
 
 def test_trim_target_is_a_steady_state_of_the_linear_model_too() -> None:
-    model = discretise(linearise(BELIEF), 0.1)
-    selector = TrimTargetSelector(BELIEF, model, constraint_set(CFG))
+    selector = TrimTargetSelector(BELIEF, constraint_set(CFG))
     force = np.array([3.0, 0.5])
     solution = selector.solve((1.0, 1.0), force)
     assert solution.admissible and solution.target is not None
     t = solution.target
     assert 16.0 < math.degrees(t.x_ref[2]) < 17.0  # tilted into the wind (atan(3 / 10.3) = 16.2)
-    d = selector.equivalent_disturbance(t, force)
-    np.testing.assert_allclose(model.ad @ t.x_ref + model.bd @ t.u_ref + model.cd + d, t.x_ref, atol=1e-12)
+    # With the d the controller reports for its model, the hover one or the one about 16 degrees
+    ctl = Controller(BELIEF, CFG)
+    for psi in (0.0, math.radians(16.0)):
+        model = discretise(linearise(BELIEF, psi), 0.1)
+        d = (np.eye(8) - model.ad) @ t.x_ref - model.bd @ t.u_ref - model.cd
+        np.testing.assert_allclose(model.ad @ t.x_ref + model.bd @ t.u_ref + model.cd + d, t.x_ref, atol=1e-12)
+        ctl._use_cell(ctl.design.cell_index(psi))
+        np.testing.assert_allclose(ctl._equivalent_disturbance(t, force), d, atol=1e-12)
     refused = selector.solve((1.0, 1.0), np.array([8.0, 0.0]))
     assert not refused.admissible and refused.reason.startswith("psi = 0.6")
     assert refused.reason.endswith("outside |psi| <= 0.523599 rad")
@@ -70,7 +75,7 @@ def test_trim_target_is_a_steady_state_of_the_linear_model_too() -> None:
 def test_a_force_past_the_tilt_limit_is_capped_to_the_trim_at_the_limit() -> None:
     limits = constraint_set(CFG, CFG.angle_margin_rad)
     tilt_limit = float(limits.h_limit[2])
-    selector = TrimTargetSelector(BELIEF, discretise(linearise(BELIEF), 0.1), limits)
+    selector = TrimTargetSelector(BELIEF, limits)
     for force in ([7.5, 0.5], [-9.0, -2.0], [6.0, 3.0]):
         full = selector.solve((2.0, -1.0), np.array(force))
         assert not full.admissible and full.reason.startswith("psi = ")
@@ -178,14 +183,15 @@ def test_presets_and_their_validation(tmp_path) -> None:
 
 def _diagonal_flight(config: ControllerConfig) -> tuple[bool, bool, float]:
     """(arrived, left the box, largest angle excess over its limit in degrees) from rest at
-    (-8, -8) to (8, 8) under a steady 3 N along +x, the truth checked every 1 ms."""
+    (-8, -8) to (8, 8) under a steady 3 N along +x within 30 s, the truth checked every 1 ms
+    (the default arrives in 21 s, 19.5 s with the hover design alone)."""
     start = np.zeros(8)
     start[:2] = -8.0
     sim = Simulator(BELIEF, start, np.random.default_rng(0), wind=Wind(constant_n=(3.0, 0.0)))
     ctl = Controller(BELIEF, config)
     assert ctl.set_reference((8.0, 8.0)).accepted
     excess, left, settled = -math.inf, False, 0
-    for _ in range(200):
+    for _ in range(300):
         result = ctl.step(sim.state)
         assert np.all(np.isfinite(result.u_n))
         sim.set_command(result.u_n)

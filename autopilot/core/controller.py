@@ -14,6 +14,14 @@ vehicle, on the way to the accepted reference), and the MPC and the target keep 
 angle limits less ``config.angle_margin_rad``. A reference is accepted or refused on the
 accepted reference itself.
 
+The design is scheduled on the trim tilt (``config.tilt_schedule_step_rad``, the force model
+only): the MPC's model, terminal set and safe LQR law are linearised about the belief's trims
+at every step of tilt within the tilt limit (:class:`ControllerDesign`), and each cycle flies
+the cell nearest the tilt of the target it just selected, switching the solver, gamma and
+``d_hat`` with it. A tilted vehicle whose thrust holds the height turns tilt into horizontal
+force ``1 / cos^2 psi`` times as fast as at hover, so the hover model alone plans braking that
+the truth does not need and crosses the tilt limit to keep the box.
+
 The initial reference is ``(0.0, 0.0)`` m until :meth:`Controller.set_reference` accepts
 another. When the state limits (or the terminal set) cannot be met from the measured
 state, the MPC's relaxed solution is applied and counted as fallback
@@ -32,10 +40,11 @@ default) makes the MPC solve of its cycles fail with status ``MpcStatus.INJECTED
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -50,8 +59,8 @@ from autopilot.core.terminal_set import TerminalSet, terminal_set
 from autopilot.errors import ControllerError
 from autopilot.params import ControllerConfig, VehicleParams
 
-__all__ = ["Controller", "ControllerDesign", "ControllerError", "Source", "StepResult", "TargetDecision",
-           "controller_design"]
+__all__ = ["Controller", "ControllerDesign", "ControllerError", "DesignCell", "Source", "StepResult",
+           "TargetDecision", "controller_design"]
 
 
 @dataclass(frozen=True)
@@ -78,6 +87,7 @@ class StepResult:
     d_hat: np.ndarray
     gamma: float
     target_status: str  # "ok", "tilt_capped: <reason>" or "held_previous: <reason>"
+    design_tilt_rad: float  # the trim tilt the cycle's model, terminal set and safe law are linearised about
     terminal_active: bool
     iterations: int
     cost: float
@@ -88,31 +98,103 @@ class StepResult:
 
 
 @dataclass(frozen=True, eq=False)
+class DesignCell:
+    """The MPC's set-up about one trim tilt: the discrete model linearised there, its terminal
+    set (with the safe law's LQR gain), the MPC's matrices and one solver for them."""
+
+    tilt_rad: float
+    model: DiscreteModel
+    terminal: TerminalSet
+    mpc: MpcMatrices
+    solver: MpcSolver
+    steady: np.ndarray  # (8, 10): [I - Ad, -Bd], the steady-state residual's matrix
+
+
+@dataclass(frozen=True, eq=False)
 class ControllerDesign:
     """What a :class:`Controller` is built from that depends only on the belief and the
-    configuration: the discrete model, the limits, the terminal set and the MPC's matrices.
-    Immutable, so one design serves any number of controllers (a campaign makes it once
-    per worker process); each controller keeps its own state and solver workspaces."""
+    configuration: the limits and the design cells, one per trim tilt of the schedule
+    (``config.tilt_schedule_step_rad``; the hover cell alone when it is 0 or the disturbance
+    model is the paper's ``"state"``).
+
+    A cell is made the first time :meth:`cell` asks for it (about 60 ms: the model, the
+    DARE, the MPC's matrices and the solver's factorisations), or all at once by
+    :meth:`prepare`. Cells are immutable once made and their solvers keep no state from one
+    solve to the next, so one design serves any number of controllers in one thread (a
+    process makes it once per belief and configuration: :func:`controller_design` is
+    memoised); each controller keeps its own state and a solver of its own for checks.
+    """
 
     params: VehicleParams
     config: ControllerConfig
-    model: DiscreteModel
     limits: ConstraintSet
-    terminal: TerminalSet
-    mpc: MpcMatrices
+    tilts_rad: tuple[float, ...]  # the schedule's trim tilts, ascending; 0.0 among them
+    _cells: dict[int, DesignCell] = field(default_factory=dict, repr=False)
+
+    @property
+    def hover(self) -> DesignCell:
+        """The cell linearised about level hover (the paper's model)."""
+        return self.cell(self.tilts_rad.index(0.0))
+
+    def cell_index(self, tilt_rad: float) -> int:
+        """The index of the cell whose tilt is nearest ``tilt_rad`` (rad)."""
+        tilts = self.tilts_rad
+        if len(tilts) == 1 or not math.isfinite(tilt_rad):
+            return tilts.index(0.0)
+        step = tilts[1] - tilts[0]
+        return min(max(round((tilt_rad - tilts[0]) / step), 0), len(tilts) - 1)
+
+    def cell(self, index: int) -> DesignCell:
+        """The cell at ``tilts_rad[index]``, made now if it was not yet."""
+        made = self._cells.get(index)
+        if made is None:
+            made = self._cells[index] = _design_cell(self.params, self.config, self.limits, self.tilts_rad[index])
+        return made
+
+    def is_made(self, index: int) -> bool:
+        """Whether :meth:`cell` returns cell ``index`` without making it."""
+        return index in self._cells
+
+    def prepare(self) -> None:
+        """Make every cell now, so that no cycle ever waits for one."""
+        for index in range(len(self.tilts_rad)):
+            self.cell(index)
 
 
-def controller_design(model_params: VehicleParams, config: ControllerConfig) -> ControllerDesign:
-    """The set-up of a :class:`Controller` for ``model_params`` and ``config``."""
-    model = discretise(linearise(model_params), config.dt_s)
-    limits = constraint_set(config, config.angle_margin_rad)
+def _design_cell(params: VehicleParams, config: ControllerConfig, limits: ConstraintSet,
+                 tilt_rad: float) -> DesignCell:
+    model = discretise(linearise(params, tilt_rad), config.dt_s)
     terminal = terminal_set(model, limits, config)
-    pieces = (model, limits, terminal, mpc_matrices(model, limits, terminal, config))
-    for piece in pieces:
+    matrices = mpc_matrices(model, limits, terminal, config)
+    for piece in (model, terminal, matrices):
         for value in vars(piece).values():
             if isinstance(value, np.ndarray):
                 value.flags.writeable = False  # shared by every controller built from the design
-    return ControllerDesign(model_params, config, *pieces)
+    steady = np.hstack([np.eye(N_STATES) - model.ad, -model.bd])
+    steady.flags.writeable = False
+    return DesignCell(tilt_rad, model, terminal, matrices, MpcSolver(model, limits, terminal, config,
+                                                                     matrices=matrices), steady)
+
+
+def schedule_tilts(config: ControllerConfig, limits: ConstraintSet) -> tuple[float, ...]:
+    """The trim tilts the design is linearised about: every ``config.tilt_schedule_step_rad``
+    both ways, up to the first at or past the MPC's tilt limit (only 0 without a schedule)."""
+    step = config.tilt_schedule_step_rad
+    if step <= 0.0 or config.disturbance_model != "force":
+        return (0.0,)
+    count = math.ceil(float(limits.h_limit[limits.names.index("psi")]) / step - 1e-9)
+    return tuple(k * step if k else 0.0 for k in range(-count, count + 1))
+
+
+@functools.lru_cache(maxsize=8)
+def controller_design(model_params: VehicleParams, config: ControllerConfig) -> ControllerDesign:
+    """The set-up of a :class:`Controller` for ``model_params`` and ``config``, made once per
+    process (memoised; the hover cell is made now, the others when first needed)."""
+    limits = constraint_set(config, config.angle_margin_rad)
+    limits.h.flags.writeable = limits.h_limit.flags.writeable = False
+    design = ControllerDesign(model_params, config, limits, schedule_tilts(config, limits))
+    design.cell(design.cell_index(0.0))  # made now: every controller starts on it
+    return design
 
 
 class Controller:
@@ -132,17 +214,16 @@ class Controller:
         self._cycle = 0  # step() and coast() calls so far
         self._config = config
         self._timer = timer
-        self._model = design.model
+        self._design = design
         self._limits = design.limits
-        self._terminal = design.terminal
-        self._mpc_matrices = design.mpc
+        self._cell = design.cell(design.cell_index(0.0))  # the cell in use: model, terminal set, solver
+        self._model, self._terminal, self._mpc = self._cell.model, self._cell.terminal, self._cell.solver
         self._selector: TargetSelector | TrimTargetSelector
         if config.disturbance_model == "force":
-            self._selector = TrimTargetSelector(model_params, self._model, self._limits)
+            self._selector = TrimTargetSelector(model_params, self._limits)
         else:
             self._selector = TargetSelector(self._model, self._limits)
-        self._mpc = MpcSolver(self._model, self._limits, self._terminal, config, timer, design.mpc)
-        self._checker: MpcSolver | None = None  # own instance, so checks never disturb step()
+        self._checker: tuple[DesignCell, MpcSolver] | None = None  # own solver, so checks never disturb step()
         self._estimator = self._new_estimator(None)
         self._u_limit_n = config.input_limit_n
         self._tilt_limit_rad = float(self._limits.h_limit[2])  # the psi row
@@ -151,7 +232,7 @@ class Controller:
         if not solution.admissible or solution.target is None:
             raise ControllerError(f"the initial reference (0, 0) m is not admissible: {solution.reason}")
         self._target = solution.target
-        self._d_hat = self._selector.equivalent_disturbance(self._target, self._estimator.estimate)
+        self._d_hat = self._equivalent_disturbance(self._target, self._estimator.estimate)
         self._gamma = self._terminal.gamma_at(self._target.xu_ref)
         self._plan_x: np.ndarray | None = None  # last applied plan, absolute
         self._plan_u: np.ndarray | None = None
@@ -160,8 +241,18 @@ class Controller:
     # --- properties -------------------------------------------------------------------
     @property
     def model(self) -> DiscreteModel:
-        """Discrete prediction model (shared, do not modify)."""
+        """Discrete prediction model of the design cell in use (shared, read-only)."""
         return self._model
+
+    @property
+    def design(self) -> ControllerDesign:
+        """The set-up this controller flies (shared)."""
+        return self._design
+
+    @property
+    def design_tilt_rad(self) -> float:
+        """The trim tilt (rad) the model, terminal set and safe law in use are linearised about."""
+        return self._cell.tilt_rad
 
     @property
     def config(self) -> ControllerConfig:
@@ -170,7 +261,7 @@ class Controller:
 
     @property
     def terminal(self) -> TerminalSet:
-        """LQR gain, terminal cost and gamma rows (shared, do not modify)."""
+        """LQR gain, terminal cost and gamma rows of the design cell in use (shared, read-only)."""
         return self._terminal
 
     @property
@@ -268,8 +359,6 @@ class Controller:
         t1 = self._timer()
         reference = self._governed_reference(x_list)
         solution = self._selector.solve(reference, estimate)
-        if solution.target is not None:
-            self._d_hat = self._selector.equivalent_disturbance(solution.target, estimate)
         if solution.admissible and solution.target is not None:
             self._set_target(solution.target)
             target_status = "ok"
@@ -279,6 +368,9 @@ class Controller:
             target_status = f"tilt_capped: {solution.reason}"
         else:
             target_status = f"held_previous: {solution.reason}"
+        self._use_cell(self._design.cell_index(float(self._target.x_ref[2])))
+        if solution.target is not None:
+            self._d_hat = self._equivalent_disturbance(solution.target, estimate)
         safe = self._safe_command(x0)
         t2 = self._timer()
         budget_s = math.inf if time_limit_s is None else time_limit_s
@@ -286,7 +378,7 @@ class Controller:
             mpc = self._injected_fault(x0)
         else:
             mpc = self._mpc.solve(x0, self._target, self._gamma,
-                                  None if math.isinf(budget_s) else budget_s, start_s=t0)
+                                  None if math.isinf(budget_s) else budget_s, start_s=t0, timer=self._timer)
         t3 = self._timer()
 
         fallback: FallbackKind | None
@@ -311,7 +403,8 @@ class Controller:
         return StepResult(
             u_n=u_n, source=source, status=mpc.status, fallback=fallback, x_plan=x_plan,
             u_plan=u_plan, x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=self._d_hat.copy(),
-            gamma=self._gamma, target_status=target_status, terminal_active=mpc.terminal_active,
+            gamma=self._gamma, target_status=target_status, design_tilt_rad=self._cell.tilt_rad,
+            terminal_active=mpc.terminal_active,
             iterations=mpc.iterations, cost=mpc.cost, estimator_s=t1 - t0, ots_s=t2 - t1,
             mpc_s=t3 - t2, total_s=t4 - t0,
         )
@@ -332,7 +425,7 @@ class Controller:
         start_s = self._timer()
         self._selector.solve(self._governed_reference(x_list), self._estimator.estimate)
         self._safe_command(x0)
-        self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=start_s)
+        self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=start_s, timer=self._timer)
 
     def _governed_reference(self, x_list: list[float]) -> tuple[float, float]:
         """The reference target selection solves for from the state ``x_list``: the accepted one, governed."""
@@ -362,10 +455,11 @@ class Controller:
             return False
         if np.any(np.abs(self._limits.h @ x) > self._limits.h_limit):
             return False
-        if self._checker is None:
-            self._checker = MpcSolver(self._model, self._limits, self._terminal, self._config,
-                                      self._timer, self._mpc_matrices)
-        solution = self._checker.solve(x, self._target, self._gamma)
+        if self._checker is None or self._checker[0] is not self._cell:
+            cell = self._cell
+            self._checker = cell, MpcSolver(cell.model, self._limits, cell.terminal, self._config, self._timer,
+                                            cell.mpc)
+        solution = self._checker[1].solve(x, self._target, self._gamma)
         return solution.usable and solution.relaxed is None
 
     def reconfigure(self, config: ControllerConfig) -> Controller:
@@ -401,6 +495,23 @@ class Controller:
         return MpcSolution(False, None, MpcStatus.INJECTED_FAULT, None,
                            self._mpc.rollout(x0, u_plan, self._target), u_plan, False, 0,
                            math.nan)
+
+    def _use_cell(self, index: int) -> None:
+        """Fly design cell ``index`` from now on (made now if it was not yet); gamma re-sized for it."""
+        cell = self._design.cell(index)
+        if cell is not self._cell:
+            self._cell = cell
+            self._model, self._terminal, self._mpc = cell.model, cell.terminal, cell.solver
+            self._gamma = self._terminal.gamma_at(self._target.xu_ref)
+
+    def _equivalent_disturbance(self, target: Target, estimate: np.ndarray) -> np.ndarray:
+        """The disturbance of the linear model in use that ``target`` was solved for: the paper's
+        estimate itself, or (``"force"``) the one that makes the exact trim a steady state,
+        ``(I - Ad) x_ref - Bd u_ref - cd``."""
+        if isinstance(self._selector, TargetSelector):
+            return estimate
+        d: np.ndarray = self._cell.steady @ target.xu_ref - self._model.cd
+        return d
 
     def _set_target(self, target: Target) -> None:
         """Make ``target`` the active one; gamma is re-sized only when the steady state changed."""
@@ -465,7 +576,8 @@ class Controller:
         return StepResult(
             u_n=u_n, source=source, status=status, fallback=status, x_plan=x_plan, u_plan=u_plan,
             x_ref=self._target.x_ref, u_ref=self._target.u_ref, d_hat=self._d_hat.copy(),
-            gamma=self._gamma, target_status="ok", terminal_active=False, iterations=0,
+            gamma=self._gamma, target_status="ok", design_tilt_rad=self._cell.tilt_rad,
+            terminal_active=False, iterations=0,
             cost=math.nan, estimator_s=0.0, ots_s=0.0, mpc_s=0.0, total_s=total_s,
         )
 

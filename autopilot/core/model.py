@@ -1,4 +1,4 @@
-"""Linear prediction model of the controller: hover linearisation, exact ZOH, constraints.
+"""Linear prediction model of the controller: linearisation about a trim, exact ZOH, constraints.
 
 Continuous model (paper, appendix VI-B), with ``u`` the absolute thruster forces (N)::
 
@@ -91,22 +91,44 @@ class ConstraintSet:
     units: tuple[str, ...]
 
 
-def linearise(params: VehicleParams) -> LinearModel:
-    """The hover linearisation of appendix VI-B, with the gravity drift ``c``."""
+def linearise(params: VehicleParams, psi_rad: float = 0.0) -> LinearModel:
+    """The belief's dynamics linearised about its trim at tilt ``psi_rad``, with the affine
+    term ``c`` that makes that trim a steady state; at ``0`` the hover linearisation of
+    appendix VI-B, whose ``c`` is the gravity drift.
+
+    The trim (:func:`trim_point`) is still, the load in line (``theta = psi``), the thrust
+    ``ft = m g / (cos psi + (m_l / m_d) sin psi sin 2 psi)`` split equally, under the
+    horizontal force that holds the tilt (:func:`trim_horizontal_force_n`, no vertical force).
+    About it, with ``a = ft / m``, ``b = ft m_l / (m_d m)`` and ``k = ft / (l_r m_d)``, the
+    tilt's horizontal effect is ``-(a + b) cos psi`` instead of hover's ``-(a + b)``, the
+    thrust's is ``-sin psi / m`` horizontally, and the tilt and the load angle also move the
+    vertical acceleration; the load's pendulum row keeps ``+-k``. At 26 degrees the tilt
+    beyond the trim moves the vehicle 1.24 times as fast as the hover model says once the
+    thrust holds the height.
+    """
     md, ml = params.drone_mass_kg, params.load_mass_kg
     lr, ld = params.tether_length_m, params.arm_length_m
     g, inertia = params.gravity_m_s2, params.inertia_kg_m2
+    m = md + ml
+    sp, cp = math.sin(psi_rad), math.cos(psi_rad)
+    scale = 1.0 / _thrust_share(ml / md, psi_rad)  # ft / (m g): exactly 1 at hover
+    a_g, b_g = g * scale, g * ml / md * scale  # a and b of the docstring
     a = np.zeros((N_STATES, N_STATES))
     a[0:4, 4:8] = np.eye(4)
-    a[4, 2] = -g * (md + ml) / md
-    a[4, 3] = g * ml / md
-    a[7, 2] = g * (md + ml) / (lr * md)
-    a[7, 3] = -g * (md + ml) / (lr * md)
+    a[4, 2] = -g * m / md * scale * cp
+    a[4, 3] = b_g * cp
+    a[5, 2] = (-a_g + b_g * math.cos(2.0 * psi_rad)) * sp
+    a[5, 3] = b_g * math.sin(3.0 * psi_rad)
+    a[7, 2] = g * m / (lr * md) * scale
+    a[7, 3] = -g * m / (lr * md) * scale
     b = np.zeros((N_STATES, N_INPUTS))
-    b[5, :] = 1.0 / (md + ml)
+    b[4, :] = -sp / m
+    b[5, :] = cp / m + ml / (md * m) * sp * math.sin(2.0 * psi_rad)
     b[6, 0], b[6, 1] = -ld / inertia, ld / inertia
+    # c = -(a x* + b u*): at the trim b u* adds (-a_g sin psi, g) to the accelerations
     c = np.zeros(N_STATES)
-    c[5] = -g
+    c[4] = -(a[4, 2] + a[4, 3]) * psi_rad + a_g * sp
+    c[5] = -(a[5, 2] + a[5, 3]) * psi_rad - g
     c_out = np.zeros((N_OUTPUTS, N_STATES))
     c_out[0, 0] = c_out[1, 1] = 1.0
     return LinearModel(a=a, b=b, c=c, c_out=c_out)

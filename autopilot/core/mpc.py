@@ -374,8 +374,9 @@ def mpc_matrices(model: DiscreteModel, limits: ConstraintSet, terminal: Terminal
 class MpcSolver:
     """The MPC for one model, tuning and constraint set; :meth:`solve` once per cycle.
 
-    ``matrices`` (from :func:`mpc_matrices` for the same arguments) skips computing them:
-    a campaign builds them once per process and every flight's solver shares them.
+    ``matrices`` (from :func:`mpc_matrices` for the same arguments) skips computing them.
+    A solve keeps nothing for the next (it writes scratch buffers only and returns arrays of
+    its own), so controllers in one thread may share a solver: a design cell holds one.
     """
 
     def __init__(self, model: DiscreteModel, limits: ConstraintSet, terminal: TerminalSet,
@@ -470,7 +471,8 @@ class MpcSolver:
 
     def solve(self, x0: np.ndarray, target: Target, gamma: float,
               time_limit_s: float | None = None, closed_form: bool = True,
-              relaxed: bool = False, start_s: float | None = None) -> MpcSolution:
+              relaxed: bool = False, start_s: float | None = None,
+              timer: Callable[[], float] | None = None) -> MpcSolution:
         """The optimal plan from the finite state ``x0`` towards ``target``.
 
         Parameters
@@ -485,7 +487,11 @@ class MpcSolver:
         relaxed : go straight to the state-relaxed QP (for checking that it equals the hard
             QP when that is feasible).
         start_s : the injected timer's reading the budget counts from; ``None`` for now.
+        timer : the clock of the budget from this call on (``None``: the one it had); the
+            controllers sharing one solver each pass their own.
         """
+        if timer is not None:
+            self._timer = timer
         if start_s is None:
             start_s = self._timer()
         n, horizon, n_h = N_STATES, self.horizon, self._n_h

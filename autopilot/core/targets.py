@@ -17,11 +17,10 @@ by the 8-dimensional estimate (preset ``"paper"``).
 :class:`TrimTargetSelector` (the default) takes the estimated external force instead and
 returns the belief's *exact* nonlinear steady state under it (:func:`~autopilot.core.model.trim_point`:
 tilted into the wind, the load in line, the thrust that holds it), with the same limit
-check. Against the hover linearisation that trim is a steady state of
-``x+ = Ad x + Bd u + cd + d`` for one ``d`` (:meth:`TrimTargetSelector.equivalent_disturbance`),
-so the MPC's deviation model is exact at the target; the linear target under 4.4 N of
-wind is 1.2 degrees and 0.9 N of thrust away from the true one, which a tracking loop
-would hold as an offset.
+check. Against any linear model that trim is a steady state of ``x+ = Ad x + Bd u + cd + d``
+for one ``d`` (the controller reports it as ``d_hat``), so the MPC's deviation model is
+exact at the target; the linear target under 4.4 N of wind is 1.2 degrees and 0.9 N of
+thrust away from the true one, which a tracking loop would hold as an offset.
 """
 
 from __future__ import annotations
@@ -97,10 +96,6 @@ class TargetSelector:
         self._cd = model.cd.copy()
         self._limits = limits
 
-    def equivalent_disturbance(self, target: Target, d_hat: np.ndarray) -> np.ndarray:
-        """The model's disturbance (state units per period) that the target was solved for."""
-        return d_hat
-
     def solve(self, y_ref_m: tuple[float, float], d_hat: np.ndarray) -> TargetSolution:
         """The target for output ``y_ref_m`` (m) under disturbance ``d_hat`` (state units per period)."""
         y0, y1 = float(y_ref_m[0]), float(y_ref_m[1])
@@ -120,18 +115,10 @@ class TargetSelector:
 class TrimTargetSelector:
     """The exact steady state under the estimated external force, and its limit check."""
 
-    def __init__(self, params: VehicleParams, model: DiscreteModel, limits: ConstraintSet) -> None:
+    def __init__(self, params: VehicleParams, limits: ConstraintSet) -> None:
         self._params = params
-        self._steady = np.hstack([np.eye(N_STATES) - model.ad, -model.bd])  # [I - Ad, -Bd]
-        self._cd = model.cd
         self._limits = limits
         self._tilt_limit_rad = float(limits.h_limit[limits.names.index("psi")])
-
-    def equivalent_disturbance(self, target: Target, force_n: np.ndarray) -> np.ndarray:
-        """``d = (I - Ad) x_ref - Bd u_ref - cd``, with which ``target`` is a steady state of
-        ``x+ = Ad x + Bd u + cd + d`` (state units per period)."""
-        d: np.ndarray = self._steady @ target.xu_ref - self._cd
-        return d
 
     def solve(self, y_ref_m: tuple[float, float], force_n: np.ndarray) -> TargetSolution:
         """The target for output ``y_ref_m`` (m) under the external force ``force_n`` (N)."""

@@ -73,9 +73,12 @@ check as any setpoint, and a refusal ends the mission in HOLD with the reason. H
 OFFBOARD interrupt a mission, and MISSION resumes it where it was; a mission changed or
 cleared while flying ends in HOLD where the vehicle is. RTL flies home and holds there.
 
-Set-up. ``controller_design`` (:func:`autopilot.core.controller.controller_design` for the
-loop's belief and configuration) lets many loops in one process share the controller's
-immutable set-up; each loop's controller still starts from a fresh state.
+Set-up. The loops of one process share the controller's set-up for their belief and
+configuration (:func:`autopilot.core.controller.controller_design`, memoised); each loop's
+controller still starts from a fresh state. A design cell not yet made is made in the cycle
+that first flies it (about 60 ms); the ``autopilot`` program and the campaign make them all
+before the first cycle (:meth:`~autopilot.core.controller.ControllerDesign.prepare`), and
+after a reconfiguration the new design's cells are made as they are first flown.
 
 Recording. Everything published as telemetry also goes to the optional ``recorder``
 (``(topic, payload, simulated time s)``, e.g. :meth:`autopilot.links.mcap_log.McapRecorder.record`).
@@ -94,7 +97,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from autopilot.core.controller import Controller, ControllerDesign, StepResult
+from autopilot.core.controller import Controller, StepResult
 from autopilot.core.delay import DelayCompensator
 from autopilot.core.estimator import velocity_force_filter
 from autopilot.core.fault_injection import FaultPlan
@@ -204,8 +207,7 @@ class FlightLoop:
                  flight_log: RowSink | None = None, fault_plan: FaultPlan | None = None,
                  log: Callable[[str], None] | None = None, timer: Callable[[], float] = time.perf_counter,
                  recorder: Callable[[str, Mapping[str, Any], float], None] | None = None,
-                 gcs_recorder: Callable[[bytes], None] | None = None,
-                 controller_design: ControllerDesign | None = None) -> None:
+                 gcs_recorder: Callable[[bytes], None] | None = None) -> None:
         self.options = options
         self.model = model
         self.config = config
@@ -221,7 +223,7 @@ class FlightLoop:
         self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.system_id = options.system_id
         self.component_id = options.component_id
-        self.controller = Controller(model, config, timer=timer, fault_plan=fault_plan, design=controller_design)
+        self.controller = Controller(model, config, timer=timer, fault_plan=fault_plan)
         self.delay = DelayCompensator(model, np.full(2, model.hover_thrust_n),
                                       max_delay_s=_COMPENSATED_PERIODS * self.period_s,
                                       force_filter=velocity_force_filter(model, config))

@@ -45,7 +45,7 @@ def cycle_payload(unit: StateUnit, rec: CycleRecord, result: StepResult) -> dict
             "compute_ms": rec.compute_s * 1e3, "response_ms": rec.response_s * 1e3, "iterations": rec.iterations,
             "status": rec.solver_status, "source": rec.source, "fallback": rec.fallback,
             "terminal_active": bool(result.terminal_active), "gamma": float(result.gamma),
-            "target_status": result.target_status}
+            "target_status": result.target_status, "design_tilt_rad": float(result.design_tilt_rad)}
 
 
 def target_payload(reference_m: tuple[float, float], target: tuple[np.ndarray, np.ndarray], gamma: float,
