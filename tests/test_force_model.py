@@ -59,14 +59,17 @@ def test_trim_target_is_a_steady_state_of_the_linear_model_too() -> None:
     assert solution.admissible and solution.target is not None
     t = solution.target
     assert 16.0 < math.degrees(t.x_ref[2]) < 17.0  # tilted into the wind (atan(3 / 10.3) = 16.2)
-    # With the d the controller reports for its model, the hover one or the one about 16 degrees
-    ctl = Controller(BELIEF, CFG)
-    for psi in (0.0, math.radians(16.0)):
+    # The d a controller reports makes that target a steady state of the model it flies: the hover
+    # one without the schedule, the one about 16 degrees with it.
+    for config, psi in ((CFG.with_changes(tilt_schedule_step_rad=0.0), 0.0), (CFG, math.radians(16.0))):
+        ctl = Controller(BELIEF, config)
+        assert ctl.set_reference((1.0, 1.0)).accepted
+        result = ctl.step(t.x_ref, delayed=True, force_estimate_n=(3.0, 0.5))  # the estimate taken as it is
+        np.testing.assert_allclose(result.x_ref, t.x_ref, atol=1e-12)
+        assert result.design_tilt_rad == pytest.approx(psi)
         model = discretise(linearise(BELIEF, psi), 0.1)
-        d = (np.eye(8) - model.ad) @ t.x_ref - model.bd @ t.u_ref - model.cd
-        np.testing.assert_allclose(model.ad @ t.x_ref + model.bd @ t.u_ref + model.cd + d, t.x_ref, atol=1e-12)
-        ctl._use_cell(ctl.design.cell_index(psi))
-        np.testing.assert_allclose(ctl._equivalent_disturbance(t, force), d, atol=1e-12)
+        np.testing.assert_allclose(model.ad @ t.x_ref + model.bd @ t.u_ref + model.cd + result.d_hat, t.x_ref,
+                                   atol=1e-12)
     refused = selector.solve((1.0, 1.0), np.array([8.0, 0.0]))
     assert not refused.admissible and refused.reason.startswith("psi = 0.6")
     assert refused.reason.endswith("outside |psi| <= 0.523599 rad")

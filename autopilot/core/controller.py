@@ -193,7 +193,7 @@ def controller_design(model_params: VehicleParams, config: ControllerConfig) -> 
     limits = constraint_set(config, config.angle_margin_rad)
     limits.h.flags.writeable = limits.h_limit.flags.writeable = False
     design = ControllerDesign(model_params, config, limits, schedule_tilts(config, limits))
-    design.cell(design.cell_index(0.0))  # made now: every controller starts on it
+    design.cell(design.cell_index(0.0))  # the hover cell, made now: every controller starts on it
     return design
 
 
@@ -216,7 +216,7 @@ class Controller:
         self._timer = timer
         self._design = design
         self._limits = design.limits
-        self._cell = design.cell(design.cell_index(0.0))  # the cell in use: model, terminal set, solver
+        self._cell = design.hover  # the cell in use: model, terminal set, solver
         self._model, self._terminal, self._mpc = self._cell.model, self._cell.terminal, self._cell.solver
         self._selector: TargetSelector | TrimTargetSelector
         if config.disturbance_model == "force":
