@@ -121,7 +121,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                                 "ots_ms", "mpc_ms", "compute_ms", "response_ms")},
         "iterations": {"type": ["integer", "null"]}, "status": _TEXT, "source": _TEXT,
         "fallback": {"type": ["string", "null"]}, "terminal_active": _FLAG, "gamma": _NUMBER,
-        "target_status": _TEXT}),
+        "target_status": _TEXT, "design_tilt_rad": _NUMBER}),
     "timing": _object("tethered.TimingReport", {"cycles": {"type": "integer"}, "period_ms": _NUMBER,
                                                 "deadline_ms": _NUMBER, "misses": {"type": "integer"}},
                       open_ended=True),
