@@ -212,6 +212,23 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                    lambda d: f"{d['compute_ms']['p99']:.2f} / {d['compute_ms']['max']:.2f} ms; "
                              f"{d['response_ms']['p99']:.2f} / {d['response_ms']['max']:.2f} ms"),
                Row("autopilot RSS growth after the first window", lambda d: f"{d['rss_growth_mb']:+.1f} MB"))),
+    Benchmark("retune", "python benchmarks/retune.py --baseline MAIN_CHECKOUT --json docs/data/retune.json",
+              "vehicle-sim and the autopilot in real time (SCHED_FIFO 20) hold (3, 2) m while `gcs param set` "
+              "changes MPC_Q_X 12 times, 4 s apart, each to a value not flown before; two flights of each tree, "
+              "interleaved; the baseline is a checkout of main",
+              (Row("deadline misses (overruns, slips), cycles: ours; baseline",
+                   lambda d: "; ".join(f"{r['misses']} ({r['overruns']}, {r['slips']}), {r['cycles']}"
+                                       for r in (d["ours"], d["baseline"])), "0"),
+               Row("response max: ours; baseline", lambda d: f"{d['ours']['response_max_ms']:.2f}; "
+                   f"{d['baseline']['response_max_ms']:.2f} ms"),
+               Row("changes acknowledged; reported in force (median, max s after set)",
+                   lambda d: f"{d['ours']['changes']}; {d['ours']['in_force']} ({d['ours']['in_force_s_median']:.2f}, "
+                             f"{d['ours']['in_force_s_max']:.2f})"),
+               Row("after-command work max: ours; baseline", lambda d: f"{d['ours']['after_command_max_ms']:.1f}; "
+                   f"{d['baseline']['after_command_max_ms']:.1f} ms"),
+               Row("autopilot RSS after the goto, at the end: ours; baseline",
+                   lambda d: "; ".join(", ".join(f"{f['rss_mb'][0]:.0f} -> {f['rss_mb'][1]:.0f}" for f in r["flights"])
+                                       + " MB" for r in (d["ours"], d["baseline"]))))),
     Benchmark("sitl_flight", "python benchmarks/sitl_flight.py --baseline /tmp/speed-base --json "
               "docs/data/sitl_flight.json",
               "the three programs as processes, flying (5, 5), (-5, 8), (0, 0); the baseline is the tree before "

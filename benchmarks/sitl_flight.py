@@ -61,13 +61,13 @@ TARGETS = ((0.0, (5.0, 5.0)), (20.0, (-5.0, 8.0)), (40.0, (0.0, 0.0)))
 POSITION_ONLY = 0b0000_1101_1111_1000
 
 
-def _port(kind: int = socket.SOCK_DGRAM) -> int:
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-class _Procs:
+class Procs:
     """Started programs of one tree, all killed by pid on exit."""
 
     def __init__(self, workdir: Path, tree: Path) -> None:
@@ -82,7 +82,7 @@ class _Procs:
         self.started.append(proc)
         return proc
 
-    def __enter__(self) -> _Procs:
+    def __enter__(self) -> Procs:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -92,7 +92,7 @@ class _Procs:
                 proc.wait(timeout=5)
 
 
-def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 15.0) -> None:
+def stop_program(proc: subprocess.Popen[bytes], timeout_s: float = 15.0) -> None:
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
     proc.wait(timeout=timeout_s)
@@ -130,7 +130,7 @@ def _offboard(gcs: MavlinkLink, target: tuple[float, float], workdir: Path) -> N
 def lockstep_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: int,
                     with_gcs: bool = True, autopilot_args: tuple[str, ...] = ()) -> dict[str, Any]:
     """One lockstep flight of ``tree``'s programs; with ``with_gcs`` a scripted ground station flies the targets."""
-    sim_port, gcs_port, z_port = _port(), _port(), _port(socket.SOCK_STREAM)
+    sim_port, gcs_port, z_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
     zenoh_ep = f"tcp/127.0.0.1:{z_port}"
     report = workdir / "lockstep-report.json"
     flight_log = workdir / "lockstep-flight.jsonl"
@@ -148,7 +148,7 @@ def lockstep_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: i
             stamps[1] = stamp
         seen.set()
 
-    with _Procs(workdir, tree) as procs:
+    with Procs(workdir, tree) as procs:
         ap = procs.start("ap-lockstep", "autopilot", "--lockstep", "--sim", f"udpout:127.0.0.1:{sim_port}",
                          "--gcs", f"udpin:127.0.0.1:{gcs_port}", "--zenoh-listen", zenoh_ep,
                          "--report", str(report), "--flight-log", str(flight_log), "--quiet",
@@ -184,7 +184,7 @@ def lockstep_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: i
                 gcs.close()
             sub.undeclare()
             session.close()
-        _stop(ap)
+        stop_program(ap)
     rep = json.loads(report.read_text())
     (wall0_s, sim0_s), (wall1_s, sim1_s) = stamps[0], stamps[-1]
     out: dict[str, Any] = {
@@ -210,7 +210,7 @@ def lockstep_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: i
 def realtime_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: int,
                     autopilot_args: tuple[str, ...] = ()) -> dict[str, Any]:
     """A real-time flight of ``tree``'s programs with three ground-station links, flown by ``gcs goto``."""
-    sim_port, gcs_port, z_port = _port(), _port(), _port(socket.SOCK_STREAM)
+    sim_port, gcs_port, z_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
     report = workdir / "realtime-report.json"
     gcs_args = ["--link", f"udpout:127.0.0.1:{gcs_port}", "--connect-timeout", "20"]
     arrivals: list[dict[str, Any]] = []
@@ -220,7 +220,7 @@ def realtime_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: i
         for sink in sinks:
             sink.bind(("127.0.0.1", 0))
         links = [f"udpin:127.0.0.1:{gcs_port}", *(f"udpout:127.0.0.1:{sink.getsockname()[1]}" for sink in sinks)]
-        with _Procs(workdir, tree) as procs:
+        with Procs(workdir, tree) as procs:
             sim = procs.start("sim-rt", "vehicle_sim", "--link", f"udpin:127.0.0.1:{sim_port}", "--no-zenoh")
             ap = procs.start("ap-rt", "autopilot", "--sim", f"udpout:127.0.0.1:{sim_port}",
                              *(arg for link in links for arg in ("--gcs", link)),
@@ -235,7 +235,7 @@ def realtime_flight(workdir: Path, tree: Path, duration_s: float, rt_priority: i
                 arrivals.append({"target_m": [x, y], "exit_code": code,
                                  "seconds": round(time.monotonic() - start, 2)})
             ap.wait(timeout=duration_s + 30 - (time.monotonic() - t0))
-            _stop(sim)
+            stop_program(sim)
     finally:
         for sink in sinks:
             sink.close()

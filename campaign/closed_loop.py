@@ -23,7 +23,7 @@ stops early once the vehicle is lost.
 What depends only on the belief and the controller configuration (the controller's
 :class:`~autopilot.core.controller.ControllerDesign`: limits and design cells, each a model,
 terminal set, MPC matrices and solver) is made once per process
-(:func:`~autopilot.core.controller.controller_design` is memoised, and every cell is made
+(:func:`~autopilot.core.controller.controller_design` shares it, and every cell is made
 before the first flight's first cycle) and shared by the flights flown there; each flight's
 controller and estimator start fresh, and a solver keeps nothing from one solve to the next.
 """

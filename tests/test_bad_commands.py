@@ -71,7 +71,7 @@ BAD_PARAMS = [("MPC_Q_X", v) for v in (-1.0, 1e5, NAN, INF)] + [
     ("MPC_LIM_STATE", 0.1), ("MPC_LIM_STATE", 11.0), ("MPC_LIM_PSI_DEG", 0.0), ("MPC_LIM_PSI_DEG", 46.0),
     ("MPC_LIM_REL_DEG", 50.0), ("MPC_LIM_U_N", 5.0), ("MPC_LIM_U_N", 21.0), ("MPC_Q_THETA", -INF),
     ("MPC_KF_VEL_NOISE", 0.0), ("MPC_KF_F_DRIFT", -1.0), ("MPC_KF_F_DRIFT", 101.0), ("MPC_LIM_PSID_DEG", 4.0),
-    ("MPC_LIM_PSID_DEG", 600.0)]
+    ("MPC_LIM_PSID_DEG", 600.0), ("MPC_LIM_STATE", 1.5)]  # the last in range, but the target (1, 2) m is not
 
 
 class Station:

@@ -8,7 +8,7 @@ from array import array
 import numpy as np
 import pytest
 
-from autopilot.core.controller import Controller, ControllerError, Source, controller_design
+from autopilot.core.controller import Controller, ControllerError, Source, controller_design, new_design
 from autopilot.core.model import constraint_set, discretise, linearise
 from autopilot.core.mpc import MpcSolver
 from autopilot.core.targets import TargetSelector
@@ -74,7 +74,7 @@ def test_controllers_sharing_one_design_fly_as_a_controller_built_alone() -> Non
         assert {Source.QP_RELAXED, Source.LQR_UNCONSTRAINED} <= sources
         return out
 
-    alone = commands(Controller(TRUTH, cfg, design=controller_design.__wrapped__(TRUTH, cfg)))  # unshared
+    alone = commands(Controller(TRUTH, cfg, design=new_design(TRUTH, cfg)))  # unshared
     first = Controller(TRUTH, cfg, design=design)
     assert commands(first) == alone
     assert commands(Controller(TRUTH, cfg, design=design), other=first) == alone

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from autopilot.core import controller as controller_module
 from autopilot.links.memory import MemoryEndpoint, memory_pair
 from autopilot.links.transport import MavlinkLink, open_endpoint
 from autopilot.loop.flight import FlightLoop, FlightOptions
@@ -238,6 +239,61 @@ def test_a_parameter_change_applies_between_cycles() -> None:
     _fly_scripted(clock, loop, sim, 0.55)
     assert loop.config.velocity_noise_m_s == pytest.approx(0.05)
     assert loop.delay.force_filter._noise_var == pytest.approx(0.05 ** 2)
+
+
+def test_a_parameter_change_is_made_in_the_idle_time_and_no_cycle_waits_for_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    clock = VirtualClock()
+    made: list[float] = []  # when each design cell was made, on the loop's clock
+    plain_cell = controller_module._design_cell
+
+    def cell_costing_25_ms(*args: Any) -> Any:
+        made.append(clock.now_s)
+        clock.advance_to(clock.now_s + 0.025)
+        return plain_cell(*args)
+    config = C.with_changes(tilt_schedule_step_rad=math.radians(7.0))  # 9 cells
+    assert controller_module.controller_design(P, config.with_changes(deadline_s=0.03)).unmade == 9  # no other test's
+    log: list[str] = []
+    loop, sim, _ = _loop(clock, config=config, log=log)
+    loop.start()
+    assert loop.reposition((2.0, 1.0)) is None
+    _fly_scripted(clock, loop, sim, 0.35)
+    monkeypatch.setattr(controller_module, "_design_cell", cell_costing_25_ms)
+    assert loop.set_param("MPC_DEADLINE_MS", 30.0) is None
+    new = loop.params()
+    assert new.deadline_s == pytest.approx(0.030) and loop.config.deadline_s == C.deadline_s
+    _fly_scripted(clock, loop, sim, 0.55)
+    assert 0 < len(made) < 9 and loop.config.deadline_s == C.deadline_s  # not in force before its cells are
+    _fly_scripted(clock, loop, sim, 1.2)
+    assert loop.config == new and loop.controller.config == new and loop.monitor.deadline_s == pytest.approx(0.030)
+    assert len(made) == 9 and controller_module.controller_design(P, new).unmade == 0
+    # A cell is started where twice its cost fits before 3 ms ahead of the next release: two per period.
+    periods = [math.floor(t / 0.1 + 1e-9) for t in made]
+    assert max(periods.count(k) for k in set(periods)) == 2 and len(set(periods)) == 5
+    into_period = [t - 0.1 * k for t, k in zip(made, periods, strict=True)]
+    assert all(0.0 <= t and t + 2 * 0.025 <= 0.097 + 1e-9 for t in into_period)
+    rep = loop.report()
+    assert rep["misses"] == 0 and rep["slips"] == 0 and rep["release_jitter"]["max"] == 0.0
+    answered = {usec for _, usec, _ in sim.commands}  # the unit each cycle answered
+    assert len(answered) == rep["cycles"] == 12  # a cycle and its command at every release of the 1.2 s
+    assert any(line.endswith("parameters in force, 0.48 s after they were set") for line in log), log
+
+
+def test_a_parameter_change_the_active_reference_does_not_fit_is_refused_and_the_loop_flies_on() -> None:
+    clock = VirtualClock()
+    loop, sim, _ = _loop(clock)
+    loop.start()
+    assert loop.reposition((5.0, 5.0)) is None
+    _fly_scripted(clock, loop, sim, 0.35)
+    reason = loop.set_param("MPC_LIM_STATE", 2.0)
+    assert reason == ("MPC_LIM_STATE = 2: the active reference (5.0, 5.0) m would not be admissible: "
+                      "x = 5 m at the target is outside |x| <= 2 m")
+    assert loop.params() == loop.config == C
+    _fly_scripted(clock, loop, sim, 0.8)
+    assert loop.config == C and loop.controller.reference_m == (5.0, 5.0) and loop.report()["cycles"] == 9
+    assert loop.set_param("MPC_LIM_STATE", 6.0) is None  # the reference fits: accepted
+    _fly_scripted(clock, loop, sim, 1.0)
+    assert loop.config.state_limit == 6.0
 
 
 def test_delay_compensation_predicts_over_the_reported_latency() -> None:

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from autopilot.core.controller import Controller, controller_design
+from autopilot.core.controller import Controller, controller_design, new_design
 from autopilot.core.model import discretise, linearise, trim_horizontal_force_n, trim_point
 from autopilot.params import ControllerConfig, VehicleParams
 from vehicle_sim.disturbances import Wind
@@ -70,12 +70,16 @@ def test_about_a_tilted_trim_the_cell_predicts_the_truth_and_hover_does_not() ->
 @pytest.mark.parametrize("step_deg", [2.0, 7.0])
 def test_a_design_holds_a_cell_every_step_of_tilt_and_makes_them_when_asked(step_deg: float) -> None:
     config = CFG.with_changes(tilt_schedule_step_rad=math.radians(step_deg))
-    design = controller_design.__wrapped__(BELIEF, config)  # unshared, so that no other test made its cells
+    design = new_design(BELIEF, config)  # unshared, so that no other test made its cells
     step, limit = config.tilt_schedule_step_rad, config.psi_limit_rad - config.angle_margin_rad
     tilts = np.array(design.tilts_rad)
     np.testing.assert_allclose(np.diff(tilts), step, rtol=1e-12)
     assert tilts[-1] >= limit > tilts[-1] - step and tilts[0] == -tilts[-1] and 0.0 in design.tilts_rad
-    assert [design.is_made(i) for i in range(len(tilts))].count(True) == 1  # hover only, so far
+    hover = design.tilts_rad.index(0.0)
+    assert design.unmade == len(tilts) and not any(design.is_made(i) for i in range(len(tilts)))
+    assert design.make_next() and design.is_made(hover) and design.unmade == len(tilts) - 1  # hover first
+    assert design.make_next() and design.make_next()
+    assert design.is_made(hover - 1) and design.is_made(hover + 1) and design.unmade == len(tilts) - 3  # outwards
     assert design.cell_index(math.radians(15.2)) == design.tilts_rad.index(0.0) + round(15.2 / step_deg)
     assert design.cell_index(math.radians(-40.0)) == 0 and design.cell_index(math.nan) == design.tilts_rad.index(0.0)
     cell = design.cell(design.cell_index(math.radians(14.5)))
@@ -83,7 +87,8 @@ def test_a_design_holds_a_cell_every_step_of_tilt_and_makes_them_when_asked(step
     assert not np.allclose(cell.terminal.k, design.hover.terminal.k)
     if step_deg > 2.0:  # the default's 29 take 3 s
         design.prepare()
-        assert all(design.is_made(i) for i in range(len(tilts)))
+        assert all(design.is_made(i) for i in range(len(tilts))) and design.unmade == 0
+        assert not design.make_next()
     for config in (ControllerConfig.preset("paper"), CFG.with_changes(tilt_schedule_step_rad=0.0),
                    CFG.with_changes(disturbance_model="state")):
         assert controller_design(BELIEF, config).tilts_rad == (0.0,)
@@ -131,7 +136,7 @@ def test_controllers_sharing_the_cells_in_wind_fly_as_controllers_with_cells_of_
         assert len(cells) >= 3
         return out
 
-    alone = commands(Controller(BELIEF, CFG, design=controller_design.__wrapped__(BELIEF, CFG)))
+    alone = commands(Controller(BELIEF, CFG, design=new_design(BELIEF, CFG)))
     shared = controller_design(BELIEF, CFG)
     first = Controller(BELIEF, CFG, design=shared)
     assert commands(first) == alone

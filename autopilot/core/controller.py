@@ -40,9 +40,10 @@ default) makes the MPC solve of its cycles fail with status ``MpcStatus.INJECTED
 
 from __future__ import annotations
 
-import functools
+import collections
 import math
 import time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -60,7 +61,7 @@ from autopilot.errors import ControllerError
 from autopilot.params import ControllerConfig, VehicleParams
 
 __all__ = ["Controller", "ControllerDesign", "ControllerError", "DesignCell", "Source", "StepResult",
-           "TargetDecision", "controller_design"]
+           "TargetDecision", "controller_design", "new_design"]
 
 
 @dataclass(frozen=True)
@@ -118,17 +119,20 @@ class ControllerDesign:
     model is the paper's ``"state"``).
 
     A cell is made the first time :meth:`cell` asks for it (about 60 ms: the model, the
-    DARE, the MPC's matrices and the solver's factorisations), or all at once by
-    :meth:`prepare`. Cells are immutable once made and their solvers keep no state from one
-    solve to the next, so one design serves any number of controllers in one thread (a
-    process makes it once per belief and configuration: :func:`controller_design` is
-    memoised); each controller keeps its own state and a solver of its own for checks.
+    DARE, the MPC's matrices and the solver's factorisations), one at a time by
+    :meth:`make_next` (as the flight loop does in the idle part of its periods), or all at
+    once by :meth:`prepare`. Cells are immutable once made, and neither their solvers nor the
+    target selector keep state from one solve to the next, so one design serves any number
+    of controllers in one thread (:func:`controller_design` shares it in the process per
+    belief and configuration); each controller keeps its own state and a solver of its own
+    for checks.
     """
 
     params: VehicleParams
     config: ControllerConfig
     limits: ConstraintSet
     tilts_rad: tuple[float, ...]  # the schedule's trim tilts, ascending; 0.0 among them
+    selector: TargetSelector | TrimTargetSelector  # the target selection the controller flies
     _cells: dict[int, DesignCell] = field(default_factory=dict, repr=False)
 
     @property
@@ -155,10 +159,25 @@ class ControllerDesign:
         """Whether :meth:`cell` returns cell ``index`` without making it."""
         return index in self._cells
 
+    @property
+    def unmade(self) -> int:
+        """How many cells are not made yet."""
+        return len(self.tilts_rad) - len(self._cells)
+
+    def make_next(self) -> bool:
+        """Make one cell not yet made, the hover cell first and then outwards from it; False
+        (and nothing made) when every cell is."""
+        hover = self.tilts_rad.index(0.0)
+        for index in sorted(range(len(self.tilts_rad)), key=lambda i: abs(i - hover)):
+            if index not in self._cells:
+                self.cell(index)
+                return True
+        return False
+
     def prepare(self) -> None:
         """Make every cell now, so that no cycle ever waits for one."""
-        for index in range(len(self.tilts_rad)):
-            self.cell(index)
+        while self.make_next():
+            pass
 
 
 def _design_cell(params: VehicleParams, config: ControllerConfig, limits: ConstraintSet,
@@ -186,15 +205,40 @@ def schedule_tilts(config: ControllerConfig, limits: ConstraintSet) -> tuple[flo
     return tuple(k * step if k else 0.0 for k in range(-count, count + 1))
 
 
-@functools.lru_cache(maxsize=8)
+# The designs of the process, shared: each while anything flies it or while it is the one asked
+# for last (so that a controller made after another of the same configuration finds its cells
+# made), then freed: a prepared design of the default takes about 200 MB, and an autopilot
+# retuned in flight should not keep the designs of its old tunings.
+_SHARED: weakref.WeakValueDictionary[tuple[VehicleParams, ControllerConfig], ControllerDesign] = \
+    weakref.WeakValueDictionary()
+_RECENT: collections.deque[ControllerDesign] = collections.deque(maxlen=1)
+
+
 def controller_design(model_params: VehicleParams, config: ControllerConfig) -> ControllerDesign:
-    """The set-up of a :class:`Controller` for ``model_params`` and ``config``, made once per
-    process (memoised; the hover cell is made now, the others when first needed)."""
+    """The set-up of a :class:`Controller` for ``model_params`` and ``config``, shared in the
+    process (the same object while one is alive: see ``_SHARED`` above); else a
+    :func:`new_design`."""
+    key = (model_params, config)
+    design = _SHARED.get(key)
+    if design is None:
+        design = _SHARED[key] = new_design(model_params, config)
+    if not any(recent is design for recent in _RECENT):
+        _RECENT.append(design)
+    return design
+
+
+def new_design(model_params: VehicleParams, config: ControllerConfig) -> ControllerDesign:
+    """A design of its own for ``model_params`` and ``config`` (not shared). Only the limits and
+    the target selector are made now (about a millisecond); the cells when first needed, or
+    by :meth:`ControllerDesign.make_next` and :meth:`~ControllerDesign.prepare`."""
     limits = constraint_set(config, config.angle_margin_rad)
     limits.h.flags.writeable = limits.h_limit.flags.writeable = False
-    design = ControllerDesign(model_params, config, limits, schedule_tilts(config, limits))
-    design.cell(design.cell_index(0.0))  # the hover cell, made now: every controller starts on it
-    return design
+    selector: TargetSelector | TrimTargetSelector
+    if config.disturbance_model == "force":
+        selector = TrimTargetSelector(model_params, limits)
+    else:  # the paper's steady-state equations of the hover model
+        selector = TargetSelector(discretise(linearise(model_params), config.dt_s), limits)
+    return ControllerDesign(model_params, config, limits, schedule_tilts(config, limits), selector)
 
 
 class Controller:
@@ -218,11 +262,7 @@ class Controller:
         self._limits = design.limits
         self._cell = design.hover  # the cell in use: model, terminal set, solver
         self._model, self._terminal, self._mpc = self._cell.model, self._cell.terminal, self._cell.solver
-        self._selector: TargetSelector | TrimTargetSelector
-        if config.disturbance_model == "force":
-            self._selector = TrimTargetSelector(model_params, self._limits)
-        else:
-            self._selector = TargetSelector(self._model, self._limits)
+        self._selector = design.selector
         self._checker: tuple[DesignCell, MpcSolver] | None = None  # own solver, so checks never disturb step()
         self._estimator = self._new_estimator(None)
         self._u_limit_n = config.input_limit_n
@@ -462,13 +502,27 @@ class Controller:
         solution = self._checker[1].solve(x, self._target, self._gamma)
         return solution.usable and solution.relaxed is None
 
-    def reconfigure(self, config: ControllerConfig) -> Controller:
-        """A new controller with ``config``, keeping the reference, ``d_hat`` and plan where they fit.
+    def reconfiguration_refused(self, config: ControllerConfig) -> str | None:
+        """Why :meth:`reconfigure` to ``config`` would fail now, or None. Makes no design cell
+        (about a millisecond), so it can answer a parameter change at once."""
+        selector = controller_design(self._params, config).selector
+        if config.disturbance_model == self._config.disturbance_model:
+            estimate = self._estimator.estimate
+        else:  # a new estimator starts from zero (a force, or the paper's state disturbance)
+            estimate = np.zeros(2 if config.disturbance_model == "force" else N_STATES)
+        solution = selector.solve(self._reference_m, estimate)
+        if solution.admissible and solution.target is not None:
+            return None
+        return f"the active reference {self._reference_m} m would not be admissible: {solution.reason}"
+
+    def reconfigure(self, config: ControllerConfig, design: ControllerDesign | None = None) -> Controller:
+        """A new controller with ``config`` (and ``design``, as for the constructor), keeping the
+        reference, the disturbance estimate and the plan where they fit.
 
         Raises :class:`ControllerError` when the active reference is not admissible under
-        the new limits.
+        the new limits (:meth:`reconfiguration_refused` says so beforehand).
         """
-        new = Controller(self._params, config, self._timer, self._fault_plan)
+        new = Controller(self._params, config, self._timer, self._fault_plan, design)
         new._cycle = self._cycle
         if config.disturbance_model == self._config.disturbance_model:
             new._estimator = new._new_estimator(self._estimator.estimate)

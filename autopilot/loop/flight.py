@@ -74,11 +74,18 @@ OFFBOARD interrupt a mission, and MISSION resumes it where it was; a mission cha
 cleared while flying ends in HOLD where the vehicle is. RTL flies home and holds there.
 
 Set-up. The loops of one process share the controller's set-up for their belief and
-configuration (:func:`autopilot.core.controller.controller_design`, memoised); each loop's
+configuration (:func:`autopilot.core.controller.controller_design`); each loop's
 controller still starts from a fresh state. A design cell not yet made is made in the cycle
 that first flies it (about 60 ms); the ``autopilot`` program and the campaign make them all
-before the first cycle (:meth:`~autopilot.core.controller.ControllerDesign.prepare`), and
-after a reconfiguration the new design's cells are made as they are first flown.
+before the first cycle (:meth:`~autopilot.core.controller.ControllerDesign.prepare`).
+
+Parameters. A parameter change (:meth:`FlightLoop.set_param`, from PARAM_SET) is refused
+at once, naming the limit, when its value is out of range or the active reference would not
+be admissible under it. An accepted change is in force once the cells of its design are made:
+as many as fit in the idle part of each period (twice a cell's learned cost against the
+next release, as for the shed tasks; all at once in lockstep), then the switch to the new
+controller, after a command and never in a cycle. A change that the reference or the
+estimate has made inadmissible by then is dropped, with a warning.
 
 Recording. Everything published as telemetry also goes to the optional ``recorder``
 (``(topic, payload, simulated time s)``, e.g. :meth:`autopilot.links.mcap_log.McapRecorder.record`).
@@ -97,10 +104,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from autopilot.core.controller import Controller, StepResult
+from autopilot.core.controller import Controller, ControllerDesign, StepResult, controller_design
 from autopilot.core.delay import DelayCompensator
 from autopilot.core.estimator import velocity_force_filter
 from autopilot.core.fault_injection import FaultPlan
+from autopilot.errors import ControllerError
 from autopilot.links.transport import Address, Received
 from autopilot.loop import payloads
 from autopilot.loop.deadline import CycleRecord, TimingMonitor
@@ -117,7 +125,7 @@ from autopilot.wire import frames, param_table
 from autopilot.wire.mavlink import frame, mavlink2, payload_of
 from autopilot.wire.modes import FlightMode
 from autopilot.wire.sim_link import StateAssembler, StateUnit, encode_actuator
-from autopilot.wire.statustext import TARGET_REFUSED
+from autopilot.wire.statustext import PARAM_SET_REFUSED, TARGET_REFUSED
 
 __all__ = ["FlightLoop", "FlightOptions", "Link", "Publisher", "RowSink"]
 
@@ -127,6 +135,7 @@ _EVENT_REPEAT_S = 2.0  # the same event (by key) is not repeated more often than
 _PLAN_INTERVAL_S = 0.05  # loop-clock time between plan messages: every cycle at 10 Hz
 _REPEAT_AFTER_S = 0.005  # real time: each command is sent again this much later, ...
 _REPEATS = 5  # ... this many times: at 20 % loss all six are lost 0.0064 % of the time (four: 0.16 %)
+_CELL_COST_MARGIN = 2.0  # a design cell is started only where twice its learned cost fits: its cost varies more
 _CHORE_GUARD_S = 3e-3  # no housekeeping this close before a release, so it cannot delay the cycle
 _COMPENSATED_PERIODS = 4  # the longest loop delay predicted over, in periods (longer is warned of and counted)
 _POLL_LIMIT = 16  # datagrams read per link per wake-up, so a flood cannot delay a release
@@ -246,7 +255,9 @@ class FlightLoop:
         self._refused: tuple[tuple[float, float], str] | None = None  # the controller refused it
         self._last_result: StepResult | None = None
         self._command = _CommandRepeat()
-        self._pending_config: ControllerConfig | None = None
+        self._pending_config: ControllerConfig | None = None  # a parameter change not in force yet
+        self._pending_design: ControllerDesign | None = None  # its design, made in the idle time
+        self._pending_since_s = math.nan  # when the first parameter of the pending change was set
         self._realtime: ReleaseSchedule | None = None
         self._rehearsed_for = -math.inf  # the release the command path was last rehearsed for
         self._lockstep = LockstepSchedule(self.period_s)
@@ -401,7 +412,13 @@ class FlightLoop:
             return str(exc)
         if new.input_limit_n > self.model.thrust_limit_n:
             return f"{name} = {value:g}: above the vehicle's thrust limit {self.model.thrust_limit_n:g} N"
-        self._pending_config = new  # applied between cycles, off the 10 Hz path
+        refused = self.controller.reconfiguration_refused(new)
+        if refused is not None:
+            return f"{name} = {value:g}: {refused}"
+        if self._pending_config is None:
+            self._pending_since_s = self.clock()
+        # In force once its design is made, in the idle part of the periods (_make_pending).
+        self._pending_config, self._pending_design = new, controller_design(self.model, new)
         self.event(M.MAV_SEVERITY_INFO, f"param {name} = {value:g}")
         return None
 
@@ -582,6 +599,8 @@ class FlightLoop:
         if self.ground is not None:
             self._shed_or_run("ground_input", limit_s, self._read_ground)
         self._chores(self.clock(), limit_s)
+        if self._pending_config is not None:  # right after a command, where the idle time is longest
+            self._make_pending(limit_s)
         if rec is not None:
             self.monitor.record_after_command(self.clock() - start_s)
 
@@ -620,8 +639,6 @@ class FlightLoop:
     def _cycle_body(self, release_s: float, state_age_s: float, start_s: float,
                     receive_s: float) -> CycleRecord | None:
         """State to command, nothing else before the send; returns the cycle's record (None: nothing to fly)."""
-        if self._pending_config is not None:
-            self._reconfigure()
         unit = self.latest
         if unit is None or not self._has_reference:
             return None
@@ -663,14 +680,33 @@ class FlightLoop:
             solver_status=result.status, source=result.source, fallback=result.fallback,
             loop_delay_s=loop_delay, receive_s=receive_s, send_s=sent_s - encode_s)
 
+    def _make_pending(self, limit_s: float) -> None:
+        """The pending parameter change's design cells, as many as fit before ``limit_s``, then
+        the switch to it; the next cycle flies the new controller. Never in a cycle."""
+        design = self._pending_design
+        assert design is not None
+        while design.unmade:
+            start_s = self.clock()
+            if start_s + _CELL_COST_MARGIN * self.shedder.estimate_s("design_cell", start_s) > limit_s:
+                return  # deferred to the next idle time, not shed: the change waits for it
+            design.make_next()
+            self.shedder.ran("design_cell", start_s, self.clock())
+        self._shed_or_run("reconfigure", limit_s, self._reconfigure)
+
     def _reconfigure(self) -> None:
-        new, self._pending_config = self._pending_config, None
-        if new is None:
+        new, design = self._pending_config, self._pending_design
+        assert new is not None and design is not None
+        self._pending_config = self._pending_design = None
+        try:
+            self.controller = self.controller.reconfigure(new, design)
+        except ControllerError as exc:  # a reference accepted since the change was checked
+            self.event(M.MAV_SEVERITY_WARNING, f"{PARAM_SET_REFUSED}: dropped, {exc}", key="param")
             return
-        self.controller = self.controller.reconfigure(new)
         self.delay.force_filter.configure(new.velocity_noise_m_s, new.force_drift_n2_s)
         self.config = new
         self.monitor.deadline_s = new.deadline_s
+        self.event(M.MAV_SEVERITY_INFO, f"parameters in force, {self.clock() - self._pending_since_s:.2f} s "
+                   "after they were set")
 
     def _finish_cycle(self, rec: CycleRecord | None, limit_s: float) -> None:
         unit, result = self.latest, self._last_result
