@@ -23,7 +23,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from machine import RunConditions  # benchmarks/machine.py
+from machine import RunConditions, tree_commit  # benchmarks/machine.py
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "campaigns" / "envelope.toml"
@@ -47,13 +47,6 @@ def verdict_changes(ours: Iterable[dict[str, Any]], baseline: Iterable[dict[str,
             "bad_only_in_baseline_flights": fixed[:_LISTED], "bad_only_here_flights": broken[:_LISTED]}
 
 
-def _commit(tree: Path) -> str:
-    done = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-    dirty = subprocess.run(["git", "-C", str(tree), "status", "--porcelain", "--untracked-files=no"],
-                           capture_output=True, text=True).stdout.strip()
-    return (done.stdout.strip() or "unknown") + (" (modified)" if dirty else "")
-
-
 def _fly(tree: Path, seed: int, flights: int, out: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """``campaign run`` of ``tree`` on this tree's envelope: its summary and rows."""
     import pandas as pd
@@ -71,9 +64,9 @@ def _fly(tree: Path, seed: int, flights: int, out: Path) -> tuple[dict[str, Any]
 
 
 def measure(flights: int, seeds: list[int], baseline: Path | None) -> dict[str, Any]:
-    figures: dict[str, Any] = {"flights": flights, "seeds": {}, "commit": _commit(ROOT)}
+    figures: dict[str, Any] = {"flights": flights, "seeds": {}, "commit": tree_commit(ROOT)}
     if baseline is not None:
-        figures["baseline_commit"] = _commit(baseline)
+        figures["baseline_commit"] = tree_commit(baseline)
     with tempfile.TemporaryDirectory() as tmp:
         for seed in seeds:
             entry: dict[str, Any] = {}

@@ -1,4 +1,5 @@
-"""The conditions a benchmark ran in: when, on which CPU, and how much of it the host took.
+"""The conditions a benchmark ran in: when, on which CPU, how much of it the host took, and
+which commit of each tree it measured (:func:`tree_commit`).
 
 On a shared virtual machine a latency figure means little without the time the hypervisor
 took away while it was measured. Linux counts it as *steal* (the eighth field of the ``cpu``
@@ -14,11 +15,12 @@ from __future__ import annotations
 
 import datetime
 import os
+import subprocess
 import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["RunConditions", "cpu_model", "steal_s"]
+__all__ = ["RunConditions", "cpu_model", "steal_s", "tree_commit"]
 
 _PROC_STAT = Path("/proc/stat")
 _CPUINFO = Path("/proc/cpuinfo")
@@ -71,3 +73,11 @@ class RunConditions:
         return {"date": self._date, "cpu": cpu, "cores": cores, "wall_s": wall_s, "steal_s": stolen,
                 "steal_share": None if stolen is None else stolen / (wall_s * cores),
                 "loadavg_1min": [self._load_start, os.getloadavg()[0]]}
+
+
+def tree_commit(tree: Path) -> str:
+    """The short commit of the checkout at ``tree``, with " (modified)" when tracked files changed."""
+    done = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    dirty = subprocess.run(["git", "-C", str(tree), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()
+    return (done.stdout.strip() or "unknown") + (" (modified)" if dirty else "")

@@ -216,13 +216,14 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               "vehicle-sim and the autopilot in real time (SCHED_FIFO 20) hold (3, 2) m while `gcs param set` "
               "changes MPC_Q_X 12 times, 4 s apart, each to a value not flown before; two flights of each tree, "
               "interleaved; the baseline is a checkout of main",
-              (Row("deadline misses (overruns, slips), cycles: ours; baseline",
+              (Row("trees: this one, the baseline", lambda d: f"{d['ours']['commit']}, {d['baseline']['commit']}"),
+               Row("deadline misses (overruns, slips), cycles: ours; baseline",
                    lambda d: "; ".join(f"{r['misses']} ({r['overruns']}, {r['slips']}), {r['cycles']}"
                                        for r in (d["ours"], d["baseline"])), "0"),
                Row("response max: ours; baseline", lambda d: f"{d['ours']['response_max_ms']:.2f}; "
                    f"{d['baseline']['response_max_ms']:.2f} ms"),
-               Row("changes acknowledged; reported in force (median, max s after set)",
-                   lambda d: f"{d['ours']['changes']}; {d['ours']['in_force']} ({d['ours']['in_force_s_median']:.2f}, "
+               Row("changes acknowledged; switches to the new controller (T median, max: s after set)",
+                   lambda d: f"{d['ours']['changes']}; {d['ours']['switches']} ({d['ours']['in_force_s_median']:.2f}, "
                              f"{d['ours']['in_force_s_max']:.2f})"),
                Row("after-command work max: ours; baseline", lambda d: f"{d['ours']['after_command_max_ms']:.1f}; "
                    f"{d['baseline']['after_command_max_ms']:.1f} ms"),

@@ -9,9 +9,11 @@ holds there sets ``MPC_Q_X`` by ``gcs param set`` ``--changes`` times, ``--every
 to 1.05, 1.1, 1.15 and on (a change of the MPC's tuning, each to a value not flown before,
 so each needs a design of its own: 29 cells of the default). Figures per tree, from the
 autopilot's own report and its stderr: deadline misses (overruns, slips), response and
-release-jitter max, the after-command work max, the changes acknowledged, how many were
-reported in force and how long after they were set (the baseline may not report it: then
-None), and the autopilot's resident memory after the goto and at the end. ``--baseline TREE`` flies the same flights
+release-jitter max, the after-command work max, the changes acknowledged, the switches to a
+new controller reported (``parameters in force, T s after they were set``; changes closer
+together than a design takes are in force together, one switch) and T (the baseline may
+not report them: then None), and the autopilot's resident memory after the goto and at the
+end. Each flight ends once the last change is in force (15 s at most). ``--baseline TREE`` flies the same flights
 with another checkout's programs (for example ``git worktree add /tmp/base 7255f03``),
 interleaved with ours, ``--rounds`` times each; the figures are the sums of misses and the
 max of the maxima over the rounds. Every process is killed by pid at the end.
@@ -30,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import psutil
-from machine import RunConditions  # benchmarks/machine.py
+from machine import RunConditions, tree_commit  # benchmarks/machine.py
 from sitl_flight import Procs, free_port, stop_program  # benchmarks/sitl_flight.py
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,16 +59,24 @@ def flight(workdir: Path, tree: Path, changes: int, every_s: float, rt_priority:
             acknowledged += procs.start(f"param-{k}", "gcs_cli", "param", "set", "MPC_Q_X", value,
                                         *gcs).wait(timeout=30) == 0
             time.sleep(max(0.0, every_s - (time.monotonic() - start)))  # the schedule of changes
+        # Until the last change is in force: a switch reported after its acknowledgement (15 s at
+        # most; only in a tree that reports switches at all).
+        err = workdir / "ap.err"
+        acked_at = len(err.read_text())
+        until = time.monotonic() + 15.0
+        while IN_FORCE.search(err.read_text()) and not IN_FORCE.search(err.read_text(), acked_at) \
+                and time.monotonic() < until:
+            time.sleep(0.2)
         rss_mb.append(psutil.Process(ap.pid).memory_info().rss / 1e6)
         stop_program(ap)
         stop_program(sim)
     rep = json.loads(report.read_text())
-    in_force = [float(s) for s in IN_FORCE.findall((workdir / "ap.err").read_text())]
+    in_force = [float(s) for s in IN_FORCE.findall(err.read_text())]
     return {"goto_exit": goto, "cycles": rep["cycles"], "misses": rep["misses"], "overruns": rep["overruns"],
             "slips": rep["slips"], "response_max_ms": rep["response"]["max"],
             "release_jitter_max_ms": rep["release_jitter"]["max"],
             "after_command_max_ms": (rep.get("after_command") or {}).get("max"),
-            "acknowledged": acknowledged, "in_force": len(in_force),
+            "acknowledged": acknowledged, "switches": len(in_force),
             "in_force_s_median": statistics.median(in_force) if in_force else None,
             "in_force_s_max": max(in_force) if in_force else None,
             "rss_mb": [round(v, 1) for v in rss_mb]}
@@ -77,7 +87,7 @@ def _summary(flights: list[dict[str, Any]]) -> dict[str, Any]:
         values = [f[key] for f in flights if f[key] is not None]
         return max(values) if values else None
     return {"flights": flights, "changes": sum(f["acknowledged"] for f in flights),
-            "in_force": sum(f["in_force"] for f in flights),
+            "switches": sum(f["switches"] for f in flights),
             **{k: sum(f[k] for f in flights) for k in ("cycles", "misses", "overruns", "slips")},
             **{k: worst(k) for k in ("response_max_ms", "release_jitter_max_ms", "after_command_max_ms",
                                      "in_force_s_max")},
@@ -101,11 +111,9 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(args.rounds):
             for name, tree in trees.items():
                 flown[name].append(flight(Path(tmp), tree, args.changes, args.every_s, args.rt_priority))
-    results: dict[str, Any] = {name: _summary(f) for name, f in flown.items()}
-    if args.baseline is not None:
-        results["baseline"]["tree"] = str(trees["baseline"])
+    results: dict[str, Any] = {name: {"commit": tree_commit(trees[name]), **_summary(f)} for name, f in flown.items()}
     for name, r in results.items():
-        print(f"{name:>8}: {r['changes']} changes acknowledged, {r['in_force']} reported in force "
+        print(f"{name:>8}: {r['changes']} changes acknowledged, {r['switches']} switches reported "
               f"(median {r['in_force_s_median']} s, max {r['in_force_s_max']} s); misses {r['misses']} "
               f"(overruns {r['overruns']}, slips {r['slips']}) in {r['cycles']} cycles; response max "
               f"{r['response_max_ms']:.2f} ms, release jitter max {r['release_jitter_max_ms']:.2f} ms, "
