@@ -52,17 +52,16 @@ def flight(workdir: Path, tree: Path, changes: int, every_s: float, rt_priority:
                          "--rt-priority", str(rt_priority))
         goto = procs.start("goto", "gcs_cli", "goto", "3", "2", *gcs).wait(timeout=90)
         rss_mb = [psutil.Process(ap.pid).memory_info().rss / 1e6]
-        acknowledged = 0
+        err, acknowledged, acked_at = workdir / "ap.err", 0, 0
         for k in range(changes):
             start = time.monotonic()
             value = f"{1.0 + 0.05 * (k + 1):g}"
             acknowledged += procs.start(f"param-{k}", "gcs_cli", "param", "set", "MPC_Q_X", value,
                                         *gcs).wait(timeout=30) == 0
+            acked_at = len(err.read_text())  # what the autopilot had said when the change was acknowledged
             time.sleep(max(0.0, every_s - (time.monotonic() - start)))  # the schedule of changes
         # Until the last change is in force: a switch reported after its acknowledgement (15 s at
         # most; only in a tree that reports switches at all).
-        err = workdir / "ap.err"
-        acked_at = len(err.read_text())
         until = time.monotonic() + 15.0
         while IN_FORCE.search(err.read_text()) and not IN_FORCE.search(err.read_text(), acked_at) \
                 and time.monotonic() < until:
