@@ -241,42 +241,45 @@ def test_a_parameter_change_applies_between_cycles() -> None:
     assert loop.delay.force_filter._noise_var == pytest.approx(0.05 ** 2)
 
 
+@pytest.mark.parametrize(("cell_s", "per_period", "in_force_s"), [(0.025, 2, 0.48), (0.060, 1, 0.91)])
 def test_a_parameter_change_is_made_in_the_idle_time_and_no_cycle_waits_for_it(
-        monkeypatch: pytest.MonkeyPatch) -> None:
+        monkeypatch: pytest.MonkeyPatch, cell_s: float, per_period: int, in_force_s: float) -> None:
     clock = VirtualClock()
     made: list[float] = []  # when each design cell was made, on the loop's clock
     plain_cell = controller_module._design_cell
 
-    def cell_costing_25_ms(*args: Any) -> Any:
+    def costly_cell(*args: Any) -> Any:
         made.append(clock.now_s)
-        clock.advance_to(clock.now_s + 0.025)
+        clock.advance_to(clock.now_s + cell_s)
         return plain_cell(*args)
-    config = C.with_changes(tilt_schedule_step_rad=math.radians(7.0))  # 9 cells
-    assert controller_module.controller_design(P, config.with_changes(deadline_s=0.03)).unmade == 9  # no other test's
+    # 9 cells, and a thrust limit of this case alone, so that no other test made the new design
+    config = C.with_changes(tilt_schedule_step_rad=math.radians(7.0), input_limit_n=19.0 + cell_s)
+    assert controller_module.controller_design(P, config.with_changes(deadline_s=0.03)).unmade == 9
     log: list[str] = []
     loop, sim, _ = _loop(clock, config=config, log=log)
     loop.start()
     assert loop.reposition((2.0, 1.0)) is None
     _fly_scripted(clock, loop, sim, 0.35)
-    monkeypatch.setattr(controller_module, "_design_cell", cell_costing_25_ms)
+    monkeypatch.setattr(controller_module, "_design_cell", costly_cell)
     assert loop.set_param("MPC_DEADLINE_MS", 30.0) is None
     new = loop.params()
     assert new.deadline_s == pytest.approx(0.030) and loop.config.deadline_s == C.deadline_s
     _fly_scripted(clock, loop, sim, 0.55)
     assert 0 < len(made) < 9 and loop.config.deadline_s == C.deadline_s  # not in force before its cells are
-    _fly_scripted(clock, loop, sim, 1.2)
+    _fly_scripted(clock, loop, sim, 1.5)
     assert loop.config == new and loop.controller.config == new and loop.monitor.deadline_s == pytest.approx(0.030)
     assert len(made) == 9 and controller_module.controller_design(P, new).unmade == 0
-    # A cell is started where twice its cost fits before 3 ms ahead of the next release: two per period.
+    # Right after each command, a first cell where its cost fits before 3 ms ahead of the next
+    # release, and a further one where twice its cost does.
     periods = [math.floor(t / 0.1 + 1e-9) for t in made]
-    assert max(periods.count(k) for k in set(periods)) == 2 and len(set(periods)) == 5
+    assert max(periods.count(k) for k in set(periods)) == per_period and len(set(periods)) == math.ceil(9 / per_period)
     into_period = [t - 0.1 * k for t, k in zip(made, periods, strict=True)]
-    assert all(0.0 <= t and t + 2 * 0.025 <= 0.097 + 1e-9 for t in into_period)
+    assert all(t == 0.0 if i % per_period == 0 else t + 2 * cell_s <= 0.097 for i, t in enumerate(into_period))
     rep = loop.report()
     assert rep["misses"] == 0 and rep["slips"] == 0 and rep["release_jitter"]["max"] == 0.0
     answered = {usec for _, usec, _ in sim.commands}  # the unit each cycle answered
-    assert len(answered) == rep["cycles"] == 12  # a cycle and its command at every release of the 1.2 s
-    assert any(line.endswith("parameters in force, 0.48 s after they were set") for line in log), log
+    assert len(answered) == rep["cycles"] == 16  # a cycle and its command at every release, 0 to 1.5 s
+    assert any(line.endswith(f"parameters in force, {in_force_s:.2f} s after they were set") for line in log), log
 
 
 def test_a_parameter_change_the_active_reference_does_not_fit_is_refused_and_the_loop_flies_on() -> None:

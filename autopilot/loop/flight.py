@@ -82,8 +82,9 @@ before the first cycle (:meth:`~autopilot.core.controller.ControllerDesign.prepa
 Parameters. A parameter change (:meth:`FlightLoop.set_param`, from PARAM_SET) is refused
 at once, naming the limit, when its value is out of range or the active reference would not
 be admissible under it. An accepted change is in force once the cells of its design are made:
-as many as fit in the idle part of each period (twice a cell's learned cost against the
-next release, as for the shed tasks; all at once in lockstep), then the switch to the new
+as many as fit in the idle part of each period (the first where a cell's learned cost fits
+before the next release, as for the shed tasks, and each further one where twice it does:
+a cell's cost varies more; all at once in lockstep), then the switch to the new
 controller, after a command and never in a cycle. A change that the reference or the
 estimate has made inadmissible by then is dropped, with a warning.
 
@@ -135,7 +136,7 @@ _EVENT_REPEAT_S = 2.0  # the same event (by key) is not repeated more often than
 _PLAN_INTERVAL_S = 0.05  # loop-clock time between plan messages: every cycle at 10 Hz
 _REPEAT_AFTER_S = 0.005  # real time: each command is sent again this much later, ...
 _REPEATS = 5  # ... this many times: at 20 % loss all six are lost 0.0064 % of the time (four: 0.16 %)
-_CELL_COST_MARGIN = 2.0  # a design cell is started only where twice its learned cost fits: its cost varies more
+_CELL_COST_MARGIN = 2.0  # a second design cell in one idle time only where twice its learned cost fits
 _CHORE_GUARD_S = 3e-3  # no housekeeping this close before a release, so it cannot delay the cycle
 _COMPENSATED_PERIODS = 4  # the longest loop delay predicted over, in periods (longer is warned of and counted)
 _POLL_LIMIT = 16  # datagrams read per link per wake-up, so a flood cannot delay a release
@@ -685,10 +686,12 @@ class FlightLoop:
         the switch to it; the next cycle flies the new controller. Never in a cycle."""
         design = self._pending_design
         assert design is not None
+        margin = 1.0  # the first cell needs its learned cost to fit, each further one twice that
         while design.unmade:
             start_s = self.clock()
-            if start_s + _CELL_COST_MARGIN * self.shedder.estimate_s("design_cell", start_s) > limit_s:
+            if start_s + margin * self.shedder.estimate_s("design_cell", start_s) > limit_s:
                 return  # deferred to the next idle time, not shed: the change waits for it
+            margin = _CELL_COST_MARGIN
             design.make_next()
             self.shedder.ran("design_cell", start_s, self.clock())
         self._shed_or_run("reconfigure", limit_s, self._reconfigure)
