@@ -56,8 +56,11 @@ def _fly(tree: Path, seed: int, flights: int, out: Path) -> tuple[dict[str, Any]
                     "--seed", str(seed), "--out", str(out), "--no-figures"],
                    check=True, cwd=tree, env=env, stdout=subprocess.DEVNULL)
     summary = json.loads((out / "summary.json").read_text())
-    table = pd.read_parquet(out / "results.parquet", columns=["flight", "verdict", "deadline_overruns"])
+    table = pd.read_parquet(out / "results.parquet", columns=["flight", "verdict", "limit", "deadline_overruns"])
     figures = {k: summary[k] for k in _SUMMARY_KEYS}
+    # over an angle limit whatever the verdict (an exit from the box hides it there), from the
+    # rows, which every tree's campaign writes
+    figures["over_angle_limit"] = int((table["limit"] != "").sum())
     # which flights overran, so that a slow cycle can be flown again (the results directory is temporary)
     figures["overrun_flights"] = sorted(int(i) for i in table.loc[table["deadline_overruns"] > 0, "flight"])[:_LISTED]
     return figures, table[["flight", "verdict"]].to_dict("records")

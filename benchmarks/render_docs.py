@@ -130,6 +130,9 @@ def _envelope() -> tuple[Row, ...]:
             flights = f": {', '.join(map(str, which))}" if which else ""
             return f"{r['deadline_overruns']} ({r['flights_with_overruns']}{flights}), {r['compute_max_ms']:.1f} ms"
 
+        def over(r: Data | None) -> str:
+            return "-" if r is None or "over_angle_limit" not in r else str(r["over_angle_limit"])  # since 2026-12-24
+
         def settle(r: Data | None) -> str:
             s = None if r is None else r["settle_s"]
             return "-" if s is None or s["p50"] is None else f"{s['p50']:.1f} / {s['p95']:.1f} s"
@@ -137,6 +140,8 @@ def _envelope() -> tuple[Row, ...]:
             Row(f"seed {seed}: arrived / refused / timed out / over a limit / left box / lost",
                 lambda d: f"{_counts(run(d, 'ours'))} (baseline {_counts(run(d, 'baseline'))})",
                 "lost, left box, over a limit: 0; arrived: 99 % of the admissible"),
+            Row(f"seed {seed}: over an angle limit, whatever the verdict",
+                lambda d: f"{over(run(d, 'ours'))} (baseline {over(run(d, 'baseline'))})", "0"),
             Row(f"seed {seed}: flights bad only in the baseline / only here / in both",
                 lambda d: _changes(d["seeds"][seed]["changes"]) if "changes" in d["seeds"].get(seed, {}) else "-"),
             Row(f"seed {seed}: cycles over the deadline (flights), slowest cycle's CPU",

@@ -89,7 +89,8 @@ def _run(args: argparse.Namespace) -> int:
             write_figures(read_rows(args.out), args.out / "figures", spec.name)
     print(f"{s['flights']} of {s['requested']} flights: arrived {s['arrived']}, refused {s['refused']}, "
           f"timed out {s['timed_out']}, limit violations {s['limit_violations']}, left box {s['left_box']}, "
-          f"lost {s['lost']}; deadline overruns {s['deadline_overruns']}; {s['flights_per_s']:.2f} flights/s "
+          f"lost {s['lost']} (over an angle limit, any verdict: {s['over_angle_limit']}); "
+          f"deadline overruns {s['deadline_overruns']}; {s['flights_per_s']:.2f} flights/s "
           f"on {s['workers']} workers; results in {args.out}", flush=True)
     if outcome.interrupted:
         print("interrupted: the finished flights are kept; `--resume` flies the rest", file=sys.stderr)

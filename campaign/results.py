@@ -97,7 +97,11 @@ def _percentile(values: list[float], q: float) -> float | None:
 
 def summarise(rows: list[dict[str, Any]], spec: CampaignSpec, *, flights_per_s: float, wall_s: float,
               workers: int, engine: str, partial: bool, requested: int) -> dict[str, Any]:
-    """The summary JSON of a run: counts by verdict (keys of the issue), speed, worst cases."""
+    """The summary JSON of a run: counts by verdict (keys of the issue), speed, worst cases.
+
+    A flight has one verdict, the worst it earned (lost, then out of the box, then over an
+    angle limit); ``over_angle_limit`` counts every flight over an angle limit by more than
+    the tolerance, whatever its verdict, so that an exit from the box does not hide one."""
     counts = {v: sum(1 for r in rows if r["verdict"] == v) for v in VERDICTS}
     settle = [r["settle_s"] for r in rows if r["verdict"] == "arrived"]
     worst = sorted(rows, key=lambda r: (VERDICTS.index(r["verdict"]), r["max_psi_minus_theta_deg"]), reverse=True)
@@ -105,6 +109,7 @@ def summarise(rows: list[dict[str, Any]], spec: CampaignSpec, *, flights_per_s: 
         "name": spec.name, "seed": spec.seed, "flights": len(rows), "requested": requested, "partial": partial,
         "arrived": counts["arrived"], "refused": counts["refused"], "timed_out": counts["timed_out"],
         "limit_violations": counts["limit_violated"], "left_box": counts["left_box"], "lost": counts["lost"],
+        "over_angle_limit": sum(1 for r in rows if r["limit"]),
         "deadline_overruns": int(sum(r["deadline_overruns"] for r in rows)),
         "flights_with_overruns": sum(1 for r in rows if r["deadline_overruns"] > 0),
         "fallback_cycles": int(sum(r["fallbacks"] for r in rows)),

@@ -13,6 +13,7 @@ from autopilot.wire.mavlink import new_mav
 from autopilot.wire.sim_link import StateAssembler, decode_actuator, encode_actuator, encode_state
 from campaign.closed_loop import Flight, fly, outcome
 from campaign.memory_link import quantised
+from campaign.results import summarise
 from campaign.spec import parse_spec
 from vehicle_sim.disturbances import Wind
 from vehicle_sim.dynamics import integrate
@@ -160,6 +161,15 @@ def test_verdicts_on_hand_made_truths() -> None:
     out = settled.copy()
     out[120, 1] = 10.2
     assert _judge(out)["verdict"] == "left_box"
+    out_and_tilted = out.copy()
+    out_and_tilted[150, 2] = math.radians(32.0)  # the worse verdict shows; the limit is kept
+    both = _judge(out_and_tilted)
+    assert both["verdict"] == "left_box" and both["limit"] == "psi" and both["limit_excess"] == pytest.approx(2.0)
+    rows = [{**_judge(t), "flight": i} for i, t in enumerate((settled, tilted, out, out_and_tilted))]
+    summary = summarise(rows, _spec(), flights_per_s=1.0, wall_s=1.0, workers=1, engine="local", partial=False,
+                        requested=4)
+    assert (summary["arrived"], summary["limit_violations"], summary["left_box"]) == (1, 1, 2)
+    assert summary["over_angle_limit"] == 2  # the tilted flight and the one out of the box as well
     flipped = settled.copy()
     flipped[250, 2] = 1.7
     assert _judge(flipped)["verdict"] == "lost"
