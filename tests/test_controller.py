@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import gc
 import math
+import weakref
 from array import array
 
 import numpy as np
@@ -47,6 +49,18 @@ def test_step_to_5_5_within_5_cm_and_angles_kept(preset: str, settle_s: float) -
     first = int(np.argmax(within))
     assert within[first] and first * CFG.dt_s <= settle_s and np.all(within[first:])
     assert worst_psi <= math.pi / 6 and worst_rel <= math.pi / 6
+
+
+def test_a_design_is_shared_while_flown_or_asked_for_last_and_then_freed() -> None:
+    old_tuning, new_tuning = (CFG.with_changes(q_diag=(q, 1, 20, 20, 1, 1, 5, 5)) for q in (1.234, 1.235))
+    flying = Controller(TRUTH, old_tuning)
+    assert controller_design(TRUTH, old_tuning) is flying.design  # shared while a controller flies it
+    old = weakref.ref(flying.design)
+    assert controller_design(TRUTH, new_tuning) is controller_design(TRUTH, new_tuning)  # the last asked for
+    assert old() is flying.design
+    flying = flying.reconfigure(new_tuning)  # as the flight loop retunes: nothing holds the old design now
+    gc.collect()
+    assert old() is None and flying.design is controller_design(TRUTH, new_tuning)
 
 
 def test_controllers_sharing_one_design_fly_as_a_controller_built_alone() -> None:
