@@ -222,8 +222,7 @@ def controller_design(model_params: VehicleParams, config: ControllerConfig) -> 
     design = _SHARED.get(key)
     if design is None:
         design = _SHARED[key] = new_design(model_params, config)
-    if not any(recent is design for recent in _RECENT):
-        _RECENT.append(design)
+    _RECENT.append(design)  # in place of the one asked for before
     return design
 
 
