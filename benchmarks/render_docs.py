@@ -36,7 +36,7 @@ class Benchmark:
     name: str  # docs/data/NAME.json
     command: str
     what: str
-    rows: tuple[Row, ...]
+    rows: tuple[Row, ...] | Callable[[Data], tuple[Row, ...]]  # fixed, or one per item of the data
 
 
 def _step(scenario: str) -> tuple[Row, ...]:
@@ -154,6 +154,25 @@ def _envelope() -> tuple[Row, ...]:
             *seed_rows("0"), *seed_rows("1"))
 
 
+_FEASIBILITY_FLIGHTS = ("0:174", "0:919", "0:1008", "1:252", "1:1139", "1:1637", "1:1739",
+                        "0:714", "0:185", "0:681", "0:1380", "0:1485")
+
+
+def _feasibility(d: Data) -> tuple[Row, ...]:
+    """One row per flight of ``campaign feasible --json``."""
+    def text(f: Data) -> str:
+        def angle(r: Data) -> str:
+            if not r["found"]:
+                return "none found"
+            worst = max(r["replay_max_psi_deg"], r["replay_max_psi_minus_theta_deg"])
+            return f"{worst:.1f}" + ("" if r["flyable"] else f" ({r['replay_verdict']})")
+        hold = f["tolerated_hold_s"]
+        return (f"{f['wind_n']:.2f} N, gusts {f['gust_std_n']:.2f} N; {angle(f['instant'])}; "
+                f"{f['round_trip_s'] * 1e3:.0f} ms: {angle(f['holds'][0])}; "
+                + ("-" if hold is None else f"{hold:.1f} s"))
+    return tuple(Row(f"flight {f['seed']}:{f['flight']}", lambda _d, f=f: text(f)) for f in d["flights"])
+
+
 BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark("controller_step",
               "python benchmarks/controller_step.py --repeats 3 --json docs/data/controller_step.json",
@@ -204,6 +223,19 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                    lambda d: " / ".join(f"{d['formats'][k]['bytes'] / 1e3:.0f} ({d['formats'][k]['write_s'] * 1e3:.0f}"
                                         f" / {d['formats'][k]['read_s'] * 1e3:.0f})"
                                         for k in ("parquet", "feather", "csv", "jsonl"))))),
+    Benchmark("feasibility", "python -m campaign feasible campaigns/envelope.toml " + " ".join(_FEASIBILITY_FLIGHTS)
+              + " --json docs/data/feasibility.json",
+              "could any controller have kept these envelope flights within every limit? Optimal control on the "
+              "truth with its mean wind known (IPOPT through CasADi; the module docstring of "
+              "`campaign/feasibility.py` states the problem), each trajectory found flown again on the simulator "
+              "and judged by the campaign's verdict. The first seven are the envelope's bad flights (out of the "
+              "box or over an angle limit); the last five are flights of seed 0 with 4 N or more of wind that the "
+              "controller flew within every limit, the five that start nearest a wall on the downwind side of "
+              "either axis. Per flight: "
+              "wind and gusts; the largest angle (degrees) of the least-angle trajectory with no reaction time; "
+              "the same after the flight's loop round trip of failsafe flight; the longest such hold after which "
+              "a flyable trajectory is still found (one period at a time)",
+              _feasibility),
     Benchmark("soak", "python benchmarks/soak.py --minutes 10 --json docs/data/soak.json",
               "vehicle-sim and the autopilot in real time for 10 minutes, a new random target in |x|, |y| <= 5 m "
               "every 10 s, while a busy loop spins on the last core (the autopilot under SCHED_FIFO, as it asks "
@@ -269,7 +301,8 @@ def render(data_dir: Path = DATA) -> str:
         data = json.loads(path.read_text())
         lines += [f"## {bench.name}", "", f"`{bench.command}`: {bench.what}.", "",
                   "| figure | value | target |", "| --- | --- | --- |"]
-        lines += [f"| {row.figure} | {row.value(data)} | {row.target} |" for row in bench.rows]
+        rows = bench.rows(data) if callable(bench.rows) else bench.rows
+        lines += [f"| {row.figure} | {row.value(data)} | {row.target} |" for row in rows]
         lines.append("")
         if "conditions" in data:
             lines += [conditions(data["conditions"]), ""]

@@ -1,4 +1,5 @@
-"""``campaign``: fly thousands of seeded closed-loop flights, replay one, compare two result sets.
+"""``campaign``: fly thousands of seeded closed-loop flights, replay one, compare two result sets,
+ask whether a flight could have been flown at all.
 
 Exit codes: 0 done; 1 a replay differs from its row; 2 usage (bad flags, scenario file,
 results); 130 interrupted (the finished flights are kept and a partial summary written).
@@ -45,6 +46,19 @@ def build_parser() -> argparse.ArgumentParser:
                                          "and the flights whose verdict differs.")
     compare.add_argument("a", type=Path)
     compare.add_argument("b", type=Path)
+    feasible = sub.add_parser(
+        "feasible", formatter_class=HelpFormatter, help="could any controller keep these flights within limits?",
+        description="Solve each flight's optimal-control problem on the truth (mean wind known, no noise): the "
+                    "least largest angle that keeps it in the box with no reaction time, then with the loop's "
+                    "round trip and longer holds of failsafe flight at the start, one period more each time, "
+                    "up to the first hold that no flyable trajectory survives. Each trajectory found is flown "
+                    "again on the simulator and judged by the campaign's verdict. Needs CasADi "
+                    "(pip install -e '.[study]').")
+    feasible.add_argument("spec", type=Path, help="scenario file (TOML), e.g. campaigns/envelope.toml")
+    feasible.add_argument("flights", nargs="+", help="flight indices, or SEED:INDEX for a flight of another seed")
+    feasible.add_argument("--seed", type=int, help="campaign seed of bare indices (default: the file's)")
+    feasible.add_argument("--longest-hold-s", type=float, default=1.5, help="the longest hold tried")
+    feasible.add_argument("--json", type=Path, help="also write the figures as JSON here")
     return parser
 
 
@@ -159,6 +173,63 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _flight_ids(names: list[str], seed: int) -> list[tuple[int, int]]:
+    ids = []
+    for name in names:
+        seed_text, _, index_text = name.rpartition(":")
+        try:
+            ids.append((int(seed_text) if seed_text else seed, int(index_text)))
+        except ValueError:
+            raise SpecError(f"flight {name!r} must be an index or SEED:INDEX, e.g. 174 or 1:252") from None
+        if ids[-1][1] < 0:
+            raise SpecError(f"flight {name!r}: the index must be >= 0")
+    return ids
+
+
+def _feasible(args: argparse.Namespace) -> int:
+    import json
+
+    from campaign.feasibility import least_angle, tolerated_hold
+
+    spec = load_spec(args.spec)
+    ids = _flight_ids(args.flights, spec.seed if args.seed is None else args.seed)
+    if not (math.isfinite(args.longest_hold_s) and args.longest_hold_s >= 0.0):
+        raise SpecError(f"--longest-hold-s {args.longest_hold_s} must be >= 0")
+    rows = []
+    for seed, index in ids:
+        flight = spec.with_seed(seed).flight(index)
+        round_trip_s = flight.delay_up_s + flight.delay_down_s
+        instant = least_angle(flight)
+        hold_s, sweep = tolerated_hold(flight, from_s=round_trip_s, to_s=args.longest_hold_s)
+        row = {"seed": seed, "flight": index, "wind_n": math.hypot(*flight.wind_n), "gust_std_n": flight.gust_std_n,
+               "round_trip_s": round_trip_s, "instant": _solve_row(instant), "tolerated_hold_s": hold_s,
+               "holds": [_solve_row(r) for r in sweep]}
+        rows.append(row)
+        at_round_trip = sweep[0]
+        print(f"{seed}:{index}: wind {row['wind_n']:.2f} N; at once {_angle_text(instant)}; "
+              f"after the round trip ({at_round_trip.hold_s:.1f} s) {_angle_text(at_round_trip)}; "
+              f"flyable after a hold of up to {'-' if hold_s is None else f'{hold_s:.1f} s'}", flush=True)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"spec": str(args.spec), "flights": rows}, indent=1) + "\n")
+    return 0
+
+
+def _solve_row(result: Any) -> dict[str, Any]:
+    return {"hold_s": result.hold_s, "found": result.found, "status": result.status,
+            "least_angle_deg": result.least_angle_deg, "flyable": result.flyable,
+            "replay_max_psi_deg": result.replay["max_psi_deg"],
+            "replay_max_psi_minus_theta_deg": result.replay["max_psi_minus_theta_deg"],
+            "replay_verdict": result.replay["verdict"]}
+
+
+def _angle_text(result: Any) -> str:
+    if not result.found:
+        return f"no trajectory found ({result.status})"
+    worst = max(result.replay["max_psi_deg"], result.replay["max_psi_minus_theta_deg"])
+    return f"{worst:.1f} degrees ({'flyable' if result.flyable else result.replay['verdict']})"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one campaign command; returns its exit code."""
     try:
@@ -166,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2), already printed
         return int(exc.code or 0)
     try:
-        return {"run": _run, "replay": _replay, "compare": _compare}[args.command](args)
+        return {"run": _run, "replay": _replay, "compare": _compare, "feasible": _feasible}[args.command](args)
     except (SpecError, ResultsError) as exc:
         print(f"campaign {args.command}: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -38,7 +38,11 @@ def test_every_figure_names_a_benchmark_that_writes_its_data_file(tmp_path: Path
     assert docs.BENCHMARKS
     for bench in docs.BENCHMARKS:
         argv = shlex.split(bench.command)
-        assert argv[0] == "python" and (ROOT / argv[1]).is_file(), bench.command
+        assert argv[0] == "python", bench.command
+        if argv[1] == "-m":  # one of the project's programs, e.g. python -m campaign feasible
+            assert (ROOT / argv[2] / "__main__.py").is_file(), bench.command
+        else:
+            assert (ROOT / argv[1]).is_file(), bench.command
         assert argv[argv.index("--json") + 1] == f"docs/data/{bench.name}.json", bench.command
     assert "Not measured in this revision" in docs.render(tmp_path)  # an empty data folder says so
 
