@@ -118,6 +118,7 @@ class ControllerConfig:
     disturbance_model: str = "force"
     governor_distance_m: float = 6.0  # MPC reference at most this far from the vehicle; 0: off
     angle_margin_rad: float = 0.035  # the MPC and the target keep both angle limits less this
+    position_margin_m: float = 0.1  # ... and |x|, |y| within the state limit less this
     # With "force": the MPC's model, terminal set and safe law are linearised about the trims at
     # every this much tilt within the tilt limit, and each cycle flies the one nearest its target's
     # tilt (the controller's docstring); 0: the hover linearisation only, as the paper.
@@ -139,6 +140,10 @@ class ControllerConfig:
                 and math.isfinite(self.governor_distance_m) and self.governor_distance_m >= 0.0):
             raise ParameterError(f"governor_distance_m = {self.governor_distance_m!r} must be a "
                                  "finite number >= 0 (0 turns the governor off)")
+        if not (isinstance(self.position_margin_m, (int, float)) and math.isfinite(self.position_margin_m)
+                and 0.0 <= self.position_margin_m < self.state_limit):
+            raise ParameterError(f"position_margin_m = {self.position_margin_m!r} must be >= 0 and below "
+                                 f"state_limit = {self.state_limit!r}")
         if not (isinstance(self.angle_margin_rad, (int, float)) and math.isfinite(self.angle_margin_rad)
                 and 0.0 <= self.angle_margin_rad < min(self.psi_limit_rad, self.relative_angle_limit_rad)):
             raise ParameterError(f"angle_margin_rad = {self.angle_margin_rad!r} must be >= 0 and below "
@@ -181,7 +186,7 @@ DISTURBANCE_MODELS = ("force", "state")
 # Named tunings: "robust" is the default (ControllerConfig()), "paper" the paper's own.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"disturbance_model": "state", "filter_coefficient": 0.4, "governor_distance_m": 0.0,
-              "angle_margin_rad": 0.0, "r_diag": (0.1, 0.1), "tilt_rate_limit_rad_s": 10.0,
+              "angle_margin_rad": 0.0, "position_margin_m": 0.0, "r_diag": (0.1, 0.1), "tilt_rate_limit_rad_s": 10.0,
               "tilt_schedule_step_rad": 0.0},
     "robust": {},
 }

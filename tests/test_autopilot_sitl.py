@@ -80,8 +80,8 @@ def test_refused_targets_keep_the_previous_one(tmp_path: Path) -> None:
         try:
             assert gs.heartbeat() is not None, ap.stderr()
             assert gs.goto(1.0, 2.0).msg.result == M.MAV_RESULT_ACCEPTED
-            for (x, y), words in (((12.0, 0.0), "x = 12 m at the target is outside |x| <= 10 m"),
-                                  ((0.0, -10.5), "y = -10.5 m at the target is outside |y| <= 10 m"),
+            for (x, y), words in (((12.0, 0.0), "x = 12 m at the target is outside |x| <= 9.9 m"),
+                                  ((0.0, -10.5), "y = -10.5 m at the target is outside |y| <= 9.9 m"),
                                   ((math.nan, 1.0), "not a finite"),
                                   ((math.inf, 1.0), "not a finite")):
                 ack = gs.goto(x, y)

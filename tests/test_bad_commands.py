@@ -28,9 +28,9 @@ NAN, INF = math.nan, math.inf
 SETPOINTS = [
     *((f"north {v}", M.MAV_FRAME_LOCAL_NED, POS, (v, 0.0, -1.0), (0, 0, 0), "not a finite") for v in (NAN, INF, -INF)),
     *((f"down {v}", M.MAV_FRAME_LOCAL_NED, POS, (1.0, 0.0, v), (0, 0, 0), "not a finite") for v in (NAN, INF, -INF)),
-    *((f"x {v}", M.MAV_FRAME_LOCAL_NED, POS, (v, 0.0, -1.0), (0, 0, 0), "outside |x| <= 10 m")
+    *((f"x {v}", M.MAV_FRAME_LOCAL_NED, POS, (v, 0.0, -1.0), (0, 0, 0), "outside |x| <= 9.9 m")
       for v in (10.5, 12.0, -12.0, 100.0, 1e6)),
-    *((f"y {v}", M.MAV_FRAME_LOCAL_NED, POS, (1.0, 0.0, -v), (0, 0, 0), "outside |y| <= 10 m")
+    *((f"y {v}", M.MAV_FRAME_LOCAL_NED, POS, (1.0, 0.0, -v), (0, 0, 0), "outside |y| <= 9.9 m")
       for v in (-10.5, 11.0, 50.0)),
     *((f"frame {f}", f, POS, (1.0, 0.0, -1.0), (0, 0, 0), "not supported")
       for f in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED, M.MAV_FRAME_LOCAL_ENU, 200)),
@@ -44,7 +44,7 @@ SETPOINTS = [
      "FORCE_SET"),
     ("no position", M.MAV_FRAME_LOCAL_NED, POS | 0b111, (1.0, 0.0, -1.0), (0, 0, 0), "no position to track"),
     ("east", M.MAV_FRAME_LOCAL_NED, POS, (1.0, 0.5, -1.0), (0, 0, 0), "cannot move east"),
-    ("offset out of box", M.MAV_FRAME_LOCAL_OFFSET_NED, POS, (20.0, 0.0, 0.0), (0, 0, 0), "outside |x| <= 10 m"),
+    ("offset out of box", M.MAV_FRAME_LOCAL_OFFSET_NED, POS, (20.0, 0.0, 0.0), (0, 0, 0), "outside |x| <= 9.9 m"),
 ]
 UNKNOWN_COMMANDS = [31000, 65535, 12345, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND]
 HOME = frames.Home()
@@ -60,7 +60,7 @@ DENIED_COMMANDS = [
     (M.MAV_CMD_SET_MESSAGE_INTERVAL, (12345, 100000), "is not streamed here"),
     (M.MAV_CMD_DO_REPOSITION, (-1, 1, 0, NAN, HOME.lat_deg, HOME.lon_deg + 2e-4, HOME.alt_m + 2), "planar"),
     (M.MAV_CMD_DO_REPOSITION, (-1, 1, 0, NAN, NAN, HOME.lon_deg, HOME.alt_m + 2), "both be given"),
-    (M.MAV_CMD_DO_REPOSITION, (-1, 1, 0, NAN, NORTH_12_M, HOME.lon_deg, HOME.alt_m + 2), "outside |x| <= 10 m"),
+    (M.MAV_CMD_DO_REPOSITION, (-1, 1, 0, NAN, NORTH_12_M, HOME.lon_deg, HOME.alt_m + 2), "outside |x| <= 9.9 m"),
     (M.MAV_CMD_MISSION_START, (0, 0), "no mission uploaded"),
     (M.MAV_CMD_DO_SET_MODE, (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 4), "no mission uploaded"),
     (M.MAV_CMD_SET_MESSAGE_INTERVAL, (M.MAVLINK_MSG_ID_ATTITUDE, NAN), "is not streamed here"),

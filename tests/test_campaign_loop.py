@@ -122,7 +122,7 @@ def test_a_calm_step_arrives_and_settles_like_the_controller_benchmark() -> None
 def test_a_target_outside_the_box_is_refused_with_the_reason() -> None:
     row = fly(_spec(1.0, targets=[{"x_m": 12.0, "y_m": 0.0}]).flight(0))
     assert row["verdict"] == "refused"
-    assert "x = 12 m" in row["refusal"] and "10 m" in row["refusal"]
+    assert "x = 12 m" in row["refusal"] and "9.9 m" in row["refusal"]
     assert row["final_error_m"] > 11.0  # it held where it was
 
 

@@ -12,7 +12,7 @@ import pytest
 
 from autopilot.core.controller import Controller, ControllerError, Source, controller_design, new_design
 from autopilot.core.model import constraint_set, discretise, linearise
-from autopilot.core.mpc import MpcSolver
+from autopilot.core.mpc import STATE_TOLERANCE, MpcSolver
 from autopilot.core.targets import TargetSelector
 from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
@@ -149,8 +149,21 @@ def test_reference_refusals_keep_the_target() -> None:
     for ref in [(12.0, 0.0), (float("nan"), 0.0), (0.0, float("inf"))]:
         decision = ctl.set_reference(ref)
         assert not decision.accepted and decision.reference_m == (0.0, 0.0)
-    assert "outside |x| <= 10 m" in ctl.set_reference((12.0, 0.0)).reason
+    assert "outside |x| <= 9.9 m" in ctl.set_reference((12.0, 0.0)).reason
     np.testing.assert_array_equal(ctl.target[0], before[0])
+
+
+def test_the_position_margin_keeps_targets_and_plans_inside_the_box_less_it() -> None:
+    assert CFG.position_margin_m == pytest.approx(0.1) and CFG.state_limit == 10.0
+    ctl = Controller(TRUTH, CFG)
+    assert ctl.set_reference((9.85, 0.0)).accepted
+    assert ctl.set_reference((9.95, 0.0)).reason == "x = 9.95 m at the target is outside |x| <= 9.9 m"
+    x = np.zeros(8)
+    x[0], x[4] = 9.0, 1.5  # 0.9 m inside the margin, flying towards the wall at 1.5 m/s
+    result = ctl.step(x)
+    assert result.source in (Source.QP, Source.SOCP, Source.QP_RELAXED) and result.fallback is None
+    assert np.abs(result.x_plan[:, 0]).max() <= 9.9 + STATE_TOLERANCE  # the plan brakes short of 9.9 m
+    assert np.abs(result.x_plan[:, 0]).max() > 9.85  # and needs most of the room: the margin binds
 
 
 def test_zero_time_limit_falls_back_within_limits() -> None:

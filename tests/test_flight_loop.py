@@ -290,7 +290,7 @@ def test_a_parameter_change_the_active_reference_does_not_fit_is_refused_and_the
     _fly_scripted(clock, loop, sim, 0.35)
     reason = loop.set_param("MPC_LIM_STATE", 2.0)
     assert reason == ("MPC_LIM_STATE = 2: the active reference (5.0, 5.0) m would not be admissible: "
-                      "x = 5 m at the target is outside |x| <= 2 m")
+                      "x = 5 m at the target is outside |x| <= 1.9 m")
     assert loop.params() == loop.config == C
     _fly_scripted(clock, loop, sim, 0.8)
     assert loop.config == C and loop.controller.reference_m == (5.0, 5.0) and loop.report()["cycles"] == 9

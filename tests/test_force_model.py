@@ -169,6 +169,7 @@ def test_governor_distance_shrinks_with_the_tilt_left() -> None:
 def test_presets_and_their_validation(tmp_path) -> None:
     paper = ControllerConfig.preset("paper")
     assert (paper.disturbance_model, paper.governor_distance_m, paper.angle_margin_rad) == ("state", 0.0, 0.0)
+    assert paper.position_margin_m == 0.0  # the paper's box is the state limit itself
     assert ControllerConfig.preset("robust") == ControllerConfig()
     with pytest.raises(ParameterError, match="unknown controller preset 'fast'; known: paper, robust"):
         ControllerConfig.preset("fast")
@@ -178,6 +179,8 @@ def test_presets_and_their_validation(tmp_path) -> None:
         ControllerConfig(governor_distance_m=-1.0)
     with pytest.raises(ParameterError, match="angle_margin_rad = 0.6 must be >= 0 and below"):
         ControllerConfig(angle_margin_rad=0.6)
+    with pytest.raises(ParameterError, match="position_margin_m = 2 must be >= 0 and below state_limit = 2"):
+        ControllerConfig(state_limit=2.0, position_margin_m=2)
     path = tmp_path / "p.toml"
     path.write_text('[controller]\npreset = "paper"\nhorizon = 30\n')
     _, cfg = load_toml(path)

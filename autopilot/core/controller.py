@@ -230,7 +230,7 @@ def new_design(model_params: VehicleParams, config: ControllerConfig) -> Control
     """A design of its own for ``model_params`` and ``config`` (not shared). Only the limits and
     the target selector are made now (about a millisecond); the cells when first needed, or
     by :meth:`ControllerDesign.make_next` and :meth:`~ControllerDesign.prepare`."""
-    limits = constraint_set(config, config.angle_margin_rad)
+    limits = constraint_set(config, config.angle_margin_rad, config.position_margin_m)
     limits.h.flags.writeable = limits.h_limit.flags.writeable = False
     selector: TargetSelector | TrimTargetSelector
     if config.disturbance_model == "force":

@@ -146,13 +146,16 @@ def discretise(model: LinearModel, dt_s: float) -> DiscreteModel:
                          c_out=model.c_out.copy(), dt_s=float(dt_s))
 
 
-def constraint_set(config: ControllerConfig, angle_margin_rad: float = 0.0) -> ConstraintSet:
+def constraint_set(config: ControllerConfig, angle_margin_rad: float = 0.0,
+                   position_margin_m: float = 0.0) -> ConstraintSet:
     """The paper's constraints (section II-C) with the limits of ``config``, the two angle
-    limits less ``angle_margin_rad`` (the controller passes ``config.angle_margin_rad``) and
-    the tilt rate bounded by ``config.tilt_rate_limit_rad_s`` too."""
+    limits less ``angle_margin_rad`` and the two positions' less ``position_margin_m`` (the
+    controller passes ``config``'s margins), and the tilt rate bounded by
+    ``config.tilt_rate_limit_rad_s`` too."""
     h = np.vstack([np.eye(N_STATES), np.zeros((1, N_STATES))])
     h[8, 2], h[8, 3] = 1.0, -1.0
     h_limit = np.full(N_STATES + 1, config.state_limit)
+    h_limit[:2] = config.state_limit - position_margin_m
     h_limit[2] = config.psi_limit_rad - angle_margin_rad
     h_limit[6] = min(config.tilt_rate_limit_rad_s, config.state_limit)
     h_limit[8] = config.relative_angle_limit_rad - angle_margin_rad
