@@ -189,12 +189,12 @@ def _flight_ids(names: list[str], seed: int) -> list[tuple[int, int]]:
 def _feasible(args: argparse.Namespace) -> int:
     import json
 
-    from campaign.feasibility import least_angle, tolerated_hold
+    from campaign.feasibility import HORIZON_S, least_angle, tolerated_hold
 
     spec = load_spec(args.spec)
     ids = _flight_ids(args.flights, spec.seed if args.seed is None else args.seed)
-    if not (math.isfinite(args.longest_hold_s) and args.longest_hold_s >= 0.0):
-        raise SpecError(f"--longest-hold-s {args.longest_hold_s} must be >= 0")
+    if not (math.isfinite(args.longest_hold_s) and 0.0 <= args.longest_hold_s < HORIZON_S):
+        raise SpecError(f"--longest-hold-s {args.longest_hold_s} must lie in [0, {HORIZON_S:g}) s (the horizon)")
     rows = []
     for seed, index in ids:
         flight = spec.with_seed(seed).flight(index)

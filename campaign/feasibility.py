@@ -41,7 +41,9 @@ import numpy as np
 
 from campaign.spec import FlightSpec, SpecError
 
-__all__ = ["Feasibility", "least_angle", "tolerated_hold"]
+__all__ = ["HORIZON_S", "Feasibility", "least_angle", "tolerated_hold"]
+
+HORIZON_S = 6.0  # the default horizon: room to come to rest from a start in the envelope
 
 _ANGLE_PRICE = 1e3  # cost per radian of the largest angle; the smoothing terms below are far cheaper
 _SMOOTHING = 1e-4  # per (N per period)^2 of command change and per (rad/s)^2 of rate
@@ -97,7 +99,7 @@ def _failsafe(ca: Any, spec: FlightSpec, x: Any) -> Any:
                       ca.fmin(ca.fmax(p.hover_thrust_n + half_diff, -limit), limit))
 
 
-def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = 6.0, substeps: int = 2,
+def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HORIZON_S, substeps: int = 2,
                 margin: float = 0.02, settle_s: float = 2.0) -> Feasibility:
     """The least largest angle with which ``spec``'s start can be kept in the box, after ``hold_s``
     (rounded up to whole control periods) of failsafe flight; see the module docstring. The box,

@@ -84,9 +84,11 @@ def test_the_tolerated_hold_is_the_last_flyable_one_of_the_steps() -> None:
     assert best == pytest.approx(0.4) and len(solves) == 1  # the first hold is always tried
 
 
-def test_cli_rejects_a_bad_flight_name(capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_rejects_a_bad_flight_name_and_a_hold_past_the_horizon(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["feasible", "campaigns/envelope.toml", "1:x"]) == 2
     assert "flight '1:x' must be an index or SEED:INDEX" in capsys.readouterr().err
+    assert main(["feasible", "campaigns/envelope.toml", "3", "--longest-hold-s", "6"]) == 2
+    assert "--longest-hold-s 6.0 must lie in [0, 6) s (the horizon)" in capsys.readouterr().err
 
 
 def test_cli_prints_and_writes_each_flight(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
