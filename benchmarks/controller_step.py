@@ -53,7 +53,8 @@ def _baseline(ctl: Controller, x0: np.ndarray) -> float:
         cons += [x[k + 1] == m.ad @ x[k] + m.bd @ u[k] + m.cd + ctl.d_hat,
                  cp.abs(x[k + 1, 2]) <= cfg.psi_limit_rad - cfg.angle_margin_rad,
                  cp.abs(x[k + 1, 2] - x[k + 1, 3]) <= cfg.relative_angle_limit_rad - cfg.angle_margin_rad,
-                 cp.abs(x[k + 1, [0, 1, 3, 4, 5, 6, 7]]) <= cfg.state_limit,
+                 cp.abs(x[k + 1, [0, 1]]) <= cfg.state_limit - cfg.position_margin_m,
+                 cp.abs(x[k + 1, [3, 4, 5, 6, 7]]) <= cfg.state_limit,
                  cp.abs(u[k]) <= cfg.input_limit_n]
         cost += 0.5 * (cp.quad_form(x[k] - x_ref, q) + cp.quad_form(u[k] - u_ref, r))
     p = ctl.terminal.p
