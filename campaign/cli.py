@@ -11,11 +11,14 @@ import argparse
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from autopilot.ui.cli_edge import HelpFormatter
 from campaign.results import TIMING_COLUMNS, ResultsError, load_meta, read_rows
 from campaign.spec import SpecError, load_spec
+
+if TYPE_CHECKING:
+    from campaign.feasibility import Feasibility
 
 __all__ = ["build_parser", "main"]
 
@@ -215,7 +218,7 @@ def _feasible(args: argparse.Namespace) -> int:
     return 0
 
 
-def _solve_row(result: Any) -> dict[str, Any]:
+def _solve_row(result: Feasibility) -> dict[str, Any]:
     return {"hold_s": result.hold_s, "found": result.found, "status": result.status,
             "least_angle_deg": result.least_angle_deg, "flyable": result.flyable,
             "replay_max_psi_deg": result.replay["max_psi_deg"],
@@ -223,7 +226,7 @@ def _solve_row(result: Any) -> dict[str, Any]:
             "replay_verdict": result.replay["verdict"]}
 
 
-def _angle_text(result: Any) -> str:
+def _angle_text(result: Feasibility) -> str:
     if not result.found:
         return f"no trajectory found ({result.status})"
     worst = max(result.replay["max_psi_deg"], result.replay["max_psi_minus_theta_deg"])
