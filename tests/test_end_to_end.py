@@ -34,7 +34,7 @@ def test_console_scripts_fly_to_5_5_and_report(tmp_path: Path) -> None:
         refused = subprocess.run([_script("gcs"), "goto", "12", "0", "--instance", INSTANCE],
                                  cwd=tmp_path, capture_output=True, text=True, timeout=60)
         assert refused.returncode == 3, refused.stdout + refused.stderr
-        assert "x = 12 m at the target is outside |x| <= 10 m" in refused.stdout + refused.stderr
+        assert "x = 12 m at the target is outside |x| <= 9.9 m" in refused.stdout + refused.stderr
         autopilot = started[1]
         autopilot.send_signal(signal.SIGINT)
         out, err = autopilot.communicate(timeout=20)

@@ -97,7 +97,7 @@ def test_qgroundcontrol_uploads_and_flies_a_three_waypoint_mission(tmp_path: Pat
             bad = [qgc_item(gs, 0, 1.0, 1.0), qgc_item(gs, 1, 11.0, 1.0)]
             assert upload(gs, bad) == M.MAV_MISSION_INVALID
             text = statustext(gs, "item 1 refused")
-            assert text is not None and "10" in text and "unchanged" in text, text
+            assert text is not None and "|x| <= 9.9 m" in text and "unchanged" in text, text
             got = download(gs)
             assert [[getattr(g, f) for f in ITEM_FIELDS] for g in got] == \
                 [[getattr(s, f) for f in ITEM_FIELDS] for s in items]
@@ -176,7 +176,7 @@ def test_do_reposition_holds_at_the_point_and_an_east_offset_is_refused(tmp_path
             assert command(gs, M.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, far_lat, lon, alt) == \
                 M.MAV_RESULT_DENIED
             why = statustext(gs, "reposition refused: x = 12")
-            assert why is not None and "10 m" in why, why
+            assert why is not None and "|x| <= 9.9 m" in why, why
         finally:
             gs.close()
         assert ap.stop() == 0, ap.stderr()
@@ -216,7 +216,7 @@ def test_gcs_mission_upload_plan_file_and_start(tmp_path: Path) -> None:
         assert "mission of 3 items accepted" in up.stdout()
         refused = start("gcs-upload-bad", "gcs_cli", "mission", "upload", str(bad), *ports.gcs_args())
         assert refused.wait(timeout_s=30) == 3, refused.stderr()
-        assert "item 1 refused" in refused.stderr() and "10" in refused.stderr()
+        assert "item 1 refused" in refused.stderr() and "<= 9.9 m" in refused.stderr()
         go = start("gcs-start", "gcs_cli", "mission", "start", *ports.gcs_args())
         assert go.wait(timeout_s=30) == 0, go.stdout() + go.stderr()
         gs = GroundStation(ports.gcs)
