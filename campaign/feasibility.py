@@ -41,7 +41,7 @@ import numpy as np
 
 from campaign.spec import FlightSpec, SpecError
 
-__all__ = ["HORIZON_S", "Feasibility", "least_angle", "tolerated_hold"]
+__all__ = ["HORIZON_S", "Feasibility", "least_angle", "replay", "tolerated_hold"]
 
 HORIZON_S = 6.0  # the default horizon: room to come to rest from a start in the envelope
 
@@ -137,8 +137,8 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
 
     # One RK4 node each, as functions of symbols: the problem calls them (quick to build).
     sym_x, sym_u = ca.SX.sym("x", n_x), ca.SX.sym("u", 2)
-    commanded = ca.Function("commanded", [sym_x, sym_u], [rk4(sym_x, sym_u, False)])
-    failsafe = ca.Function("failsafe", [sym_x], [rk4(sym_x, sym_u, True)])
+    commanded_node = ca.Function("commanded", [sym_x, sym_u], [rk4(sym_x, sym_u, False)])
+    failsafe_node = ca.Function("failsafe", [sym_x], [rk4(sym_x, sym_u, True)])
     steady = ca.Function("steady", [sym_x, sym_u], [rhs(sym_x, sym_u, False)])
 
     start = list(spec.start) + ([truth.hover_thrust_n] * 2 if lag > 0.0 else [])
@@ -146,7 +146,7 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
     for k in range(periods):
         for j in range(substeps):
             i = k * substeps + j
-            node = failsafe(x[:, i]) if k < held else commanded(x[:, i], u[:, k])
+            node = failsafe_node(x[:, i]) if k < held else commanded_node(x[:, i], u[:, k])
             opti.subject_to(x[:, i + 1] == node)
     after = x[:, 1:]
     limit = cfg.state_limit - margin  # the box, the speeds and the rates share the state limit

@@ -11,7 +11,8 @@ it; ``"state"`` (preset ``"paper"``) is the paper's 8-dimensional estimate and l
 target. With ``config.governor_distance_m > 0`` the target is solved for the governed
 reference (:func:`~autopilot.core.governor.governed_reference`: at most that far from the
 vehicle, on the way to the accepted reference), and the MPC and the target keep both
-angle limits less ``config.angle_margin_rad``. A reference is accepted or refused on the
+angle limits less ``config.angle_margin_rad`` and |x|, |y| within the state limit less
+``config.position_margin_m``. A reference is accepted or refused on the
 accepted reference itself.
 
 The design is scheduled on the trim tilt (``config.tilt_schedule_step_rad``, the force model
