@@ -105,7 +105,7 @@ class ControllerConfig:
     input_limit_n: float = 20.0  # |u_i| <= input_limit_n
     # |psi_dot| <= min(this, state_limit); the paper bounds every rate by state_limit (its
     # preset keeps that). docs/robustness.md measures this limit on the envelope.
-    tilt_rate_limit_rad_s: float = 1.0
+    tilt_rate_limit_rad_s: float = 2.0
     filter_coefficient: float = 0.4  # the "state" estimate's filter alpha_d in [0, 1)
     # The "force" estimate's Kalman filter: velocity noise of the state units (the realistic
     # level, README) and the force's random-walk intensity, 2 sigma^2 / tau of the envelope's

@@ -80,7 +80,7 @@ def _sqrt_psd(a: np.ndarray) -> np.ndarray:
 
 
 def mpc_oracle(ad, bd, cd, d_hat, x0, x_ref, u_ref, q, r, p, gamma, horizon, *,
-               psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, rate_lim=1.0, u_lim=20.0,
+               psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, rate_lim=2.0, u_lim=20.0,
                terminal_constraint=True):
     """First input (N), cost and terminal value of the MPC, solved by Clarabel via cvxpy.
 
@@ -96,7 +96,7 @@ def mpc_oracle(ad, bd, cd, d_hat, x0, x_ref, u_ref, q, r, p, gamma, horizon, *,
 
 
 def ots_oracle(ad, bd, cd, c_out, d_hat, y_ref, *, psi_lim=np.pi / 6, rel_lim=np.pi / 6,
-               box=10.0, rate_lim=1.0, u_lim=20.0):
+               box=10.0, rate_lim=2.0, u_lim=20.0):
     """The paper's OTS QP (II-E) with the disturbance estimate; ``None`` if infeasible."""
     n, m = ad.shape[0], bd.shape[1]
     x = cp.Variable(n)
@@ -111,7 +111,7 @@ def ots_oracle(ad, bd, cd, c_out, d_hat, y_ref, *, psi_lim=np.pi / 6, rel_lim=np
 
 
 def terminal_reach_oracle(ad, bd, cd, d_hat, x0, x_ref, p, horizon, *, psi_lim=np.pi / 6,
-                          rel_lim=np.pi / 6, box=10.0, rate_lim=1.0, u_lim=20.0):
+                          rel_lim=np.pi / 6, box=10.0, rate_lim=2.0, u_lim=20.0):
     """``min (x_N - x_ref)'P (x_N - x_ref)`` over input sequences meeting every limit from
     ``x0``, solved by Clarabel via cvxpy; ``None`` when no sequence meets the limits."""
     n, m = ad.shape[0], bd.shape[1]
@@ -127,7 +127,7 @@ class SoftMpcOracle:
     are assembled once, each solve sets the start, the target and the disturbance)."""
 
     def __init__(self, ad, bd, cd, q, r, p, horizon, row_weight, row_quadratic, *,
-                 psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, rate_lim=1.0, u_lim=20.0):
+                 psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, rate_lim=2.0, u_lim=20.0):
         n, m = ad.shape[0], bd.shape[1]
         rows = np.zeros((9, n))
         rows[0, 2], rows[1, 2], rows[1, 3] = 1.0, 1.0, -1.0  # psi, psi - theta

@@ -235,17 +235,19 @@ def test_a_delayed_cycle_takes_the_loops_force_estimate_instead_of_comparing_sta
 
 
 def test_the_tilt_rate_limit_holds_the_plan_that_tilts_into_a_strong_wind() -> None:
-    """Level at rest in a 4 N wind: bounded only by the paper's 10 rad/s, the plan tilts into it
-    faster than 1 rad/s; with the default limit, and with 0.6 rad/s, every planned tilt rate is
-    within it (the row binds)."""
+    """At rest in a 4 N wind, tilted 0.3 rad away from it: bounded only by the paper's 10 rad/s,
+    the plan tilts into the wind faster than the default limit, and with the default every
+    planned tilt rate is within it (the row binds). Level at rest, 0.6 rad/s binds too."""
+    tilted_away = np.zeros(8)
+    tilted_away[2] = -0.3
     plans = {}
-    for rate in (10.0, CFG.tilt_rate_limit_rad_s, 0.6):
+    for rate, start in ((10.0, tilted_away), (CFG.tilt_rate_limit_rad_s, tilted_away), (0.6, np.zeros(8))):
         ctl = Controller(BELIEF, CFG.with_changes(tilt_rate_limit_rad_s=rate))
         assert ctl.set_reference((0.0, 0.0)).accepted
-        result = ctl.step(np.zeros(8), delayed=True, force_estimate_n=(4.0, 0.0))
+        result = ctl.step(start, delayed=True, force_estimate_n=(4.0, 0.0))
         assert result.fallback is None, result.status
         plans[rate] = float(np.abs(result.x_plan[1:, 6]).max())
-    assert plans[10.0] > 1.0, plans
+    assert plans[10.0] > CFG.tilt_rate_limit_rad_s + 0.1, plans
     assert plans[CFG.tilt_rate_limit_rad_s] == pytest.approx(CFG.tilt_rate_limit_rad_s, abs=1e-6), plans
     assert plans[0.6] == pytest.approx(0.6, abs=1e-6), plans
     assert constraint_set(CFG.with_changes(tilt_rate_limit_rad_s=0.6)).h_limit[6] == 0.6

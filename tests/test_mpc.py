@@ -78,13 +78,13 @@ def test_active_terminal_set_at_short_horizon() -> None:
     target = selector.solve((5.0, 5.0), np.zeros(8)).target
     gamma = terminal.gamma(target.x_ref, target.u_ref)
     active = 0
-    for x_start in ([0.0, 0.0], [1.0, 1.0], [1.2, 0.9], [2.0, 2.0]):
+    for x_start in ([-3.0, -3.0], [0.0, 0.0], [-1.0, -1.0], [0.0, 2.0], [2.0, 2.0]):
         x0 = np.zeros(8)
         x0[:2] = x_start
         sol = mpc.solve(x0, target, gamma)
         oracle = mpc_oracle(model.ad, model.bd, model.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
                             np.diag(cfg.q_diag), np.diag(cfg.r_diag), terminal.p, gamma, cfg.horizon)
-        if oracle is None:  # 25 periods at the tilt-rate limit do not reach the ellipsoid from (0, 0)
+        if oracle is None:  # 25 periods at the tilt-rate limit do not reach the ellipsoid from (-3, -3)
             assert sol.usable and sol.source == "qp_relaxed" and sol.relaxed == "terminal_set", sol.status
             continue
         assert sol.usable

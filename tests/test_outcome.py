@@ -45,12 +45,12 @@ def _unconstrained() -> StepResult:
 def _qp() -> StepResult:
     ctl = Controller(TRUTH, UNGOVERNED)
     ctl.set_reference((5.0, 5.0))
-    return ctl.step(_state(x=-5.0, y=-5.0))
+    return ctl.step(_state(x=-7.0, y=-7.0))
 
 
 def _socp() -> StepResult:
     ctl = Controller(TRUTH, UNGOVERNED)
-    ctl.set_reference((5.0, 5.0))
+    ctl.set_reference((9.0, 9.0))
     return ctl.step(_state(x=-9.0, y=-9.0))  # the QP's plan ends outside the ellipsoid
 
 
@@ -61,7 +61,7 @@ def _state_limits_relaxed() -> StepResult:
 def _terminal_set_relaxed() -> StepResult:
     ctl = Controller(TRUTH, UNGOVERNED)
     ctl.set_reference((9.0, -9.0))
-    return ctl.step(_state(x=-6.0, y=-1.0, vx=-1.0, vy=-1.0))
+    return ctl.step(_state(x=-7.0, y=-7.0, vx=-2.0, vy=-2.0))
 
 
 def _both_relaxed() -> StepResult:
