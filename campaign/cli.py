@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     feasible.add_argument("flights", nargs="+", help="flight indices, or SEED:INDEX for a flight of another seed")
     feasible.add_argument("--seed", type=int, help="campaign seed of bare indices (default: the file's)")
     feasible.add_argument("--longest-hold-s", type=float, default=1.5, help="the longest hold tried")
+    feasible.add_argument("--controller-tilt-rate", action="store_true",
+                          help="bound |psi_dot| by the scenario's controller.tilt_rate_limit_rad_s too (default: by "
+                               "the state limit only, as any controller may tilt)")
     feasible.add_argument("--json", type=Path, help="also write the figures as JSON here")
     return parser
 
@@ -202,11 +205,12 @@ def _feasible(args: argparse.Namespace) -> int:
     for seed, index in ids:
         flight = spec.with_seed(seed).flight(index)
         round_trip_s = flight.delay_up_s + flight.delay_down_s
-        instant = least_angle(flight)
-        hold_s, sweep = tolerated_hold(flight, from_s=round_trip_s, to_s=args.longest_hold_s)
+        rate = flight.controller.tilt_rate_limit_rad_s if args.controller_tilt_rate else None
+        instant = least_angle(flight, tilt_rate_rad_s=rate)
+        hold_s, sweep = tolerated_hold(flight, from_s=round_trip_s, to_s=args.longest_hold_s, tilt_rate_rad_s=rate)
         row = {"seed": seed, "flight": index, "wind_n": math.hypot(*flight.wind_n), "gust_std_n": flight.gust_std_n,
-               "round_trip_s": round_trip_s, "instant": _solve_row(instant), "tolerated_hold_s": hold_s,
-               "holds": [_solve_row(r) for r in sweep]}
+               "round_trip_s": round_trip_s, "tilt_rate_limit_rad_s": rate, "instant": _solve_row(instant),
+               "tolerated_hold_s": hold_s, "holds": [_solve_row(r) for r in sweep]}
         rows.append(row)
         at_round_trip = sweep[0]
         print(f"{seed}:{index}: wind {row['wind_n']:.2f} N; at once {_angle_text(instant)}; "
@@ -223,14 +227,22 @@ def _solve_row(result: Feasibility) -> dict[str, Any]:
             "least_angle_deg": result.least_angle_deg, "flyable": result.flyable,
             "replay_max_psi_deg": result.replay["max_psi_deg"],
             "replay_max_psi_minus_theta_deg": result.replay["max_psi_minus_theta_deg"],
+            "replay_max_tilt_rate_rad_s": result.replay["max_tilt_rate_rad_s"],
             "replay_verdict": result.replay["verdict"]}
 
 
 def _angle_text(result: Feasibility) -> str:
     if not result.found:
         return f"no trajectory found ({result.status})"
-    worst = max(result.replay["max_psi_deg"], result.replay["max_psi_minus_theta_deg"])
-    return f"{worst:.1f} degrees ({'flyable' if result.flyable else result.replay['verdict']})"
+    replayed = result.replay
+    worst = max(replayed["max_psi_deg"], replayed["max_psi_minus_theta_deg"])
+    if result.flyable:
+        judged = "flyable"
+    elif replayed["verdict"] in ("lost", "left_box", "limit_violated"):
+        judged = replayed["verdict"]
+    else:  # the replay kept the campaign's limits but not the solve's tilt-rate limit
+        judged = f"tilt rate {replayed['max_tilt_rate_rad_s']:.2f} rad/s over {result.tilt_rate_rad_s:g}"
+    return f"{worst:.1f} degrees ({judged})"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,6 +7,7 @@ optimal-control problem
     min  a
     s.t. |psi(t)| <= a,  |psi(t) - theta(t)| <= a   at every grid node after the start,
          |x|, |y|, |velocities|, |rates| <= the state limit less a margin,
+         |psi_dot| <= a tilt-rate limit less the margin, when one is given,
          |u_i| <= the thrust limit,  u held per control period (as the loop commands),
          the simulator's failsafe law flying for the first ``hold_s`` (no command yet),
          the last node a steady state of the last command (so holding it keeps every limit),
@@ -57,12 +58,15 @@ class Feasibility:
     found: bool  # IPOPT converged
     status: str  # IPOPT's return status
     least_angle_deg: float  # the optimum's largest |psi| or |psi - theta| on the grid (nan if not found)
-    replay: dict[str, Any]  # the campaign's outcome row of the replay (max angles, box, verdict)
+    replay: dict[str, Any]  # the campaign's outcome row of the replay (max angles, box, verdict, tilt rate)
+    tilt_rate_rad_s: float | None = None  # the tilt-rate limit the solve kept, if any
 
     @property
     def flyable(self) -> bool:
-        """Found, and the replay keeps every limit the campaign judges (angles within its tolerance)."""
-        return self.found and self.replay["verdict"] not in ("lost", "left_box", "limit_violated")
+        """Found, and the replay keeps every limit the campaign judges (angles within its tolerance)
+        and the tilt-rate limit of the solve, if it had one."""
+        rate_ok = self.tilt_rate_rad_s is None or self.replay["max_tilt_rate_rad_s"] <= self.tilt_rate_rad_s
+        return self.found and rate_ok and self.replay["verdict"] not in ("lost", "left_box", "limit_violated")
 
 
 def _casadi() -> Any:
@@ -100,11 +104,14 @@ def _failsafe(ca: Any, spec: FlightSpec, x: Any) -> Any:
 
 
 def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HORIZON_S, substeps: int = 2,
-                margin: float = 0.02, settle_s: float = 2.0) -> Feasibility:
+                margin: float = 0.02, settle_s: float = 2.0, tilt_rate_rad_s: float | None = None) -> Feasibility:
     """The least largest angle with which ``spec``'s start can be kept in the box, after ``hold_s``
     (rounded up to whole control periods) of failsafe flight; see the module docstring. The box,
     speed and rate limits are tightened by ``margin`` (m, m/s, rad/s) for the grid's error, so
-    that the replay, which flies the truth at its own step, is judged on the limits themselves."""
+    that the replay, which flies the truth at its own step, is judged on the limits themselves.
+    ``tilt_rate_rad_s`` bounds ``|psi_dot|`` too, after the hold (the failsafe is the
+    simulator's), as a controller that limits its own tilt rate does: the flight's
+    ``controller.tilt_rate_limit_rad_s`` asks whether that controller's limits allow it."""
     ca = _casadi()
     cfg, truth = spec.controller, spec.truth
     period = cfg.dt_s
@@ -112,6 +119,8 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
         raise SpecError(f"hold {hold_s!r} s must lie in [0, horizon {horizon_s} s)")
     if substeps < 1:
         raise SpecError(f"substeps {substeps} must be >= 1")
+    if tilt_rate_rad_s is not None and not (math.isfinite(tilt_rate_rad_s) and tilt_rate_rad_s > margin):
+        raise SpecError(f"tilt-rate limit {tilt_rate_rad_s!r} rad/s must be finite and above the margin {margin:g}")
     periods = int(round(horizon_s / period))
     held = int(math.ceil(hold_s / period - 1e-9))
     h = period / substeps
@@ -154,6 +163,9 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
     opti.subject_to(opti.bounded(-angle, after[2, :] - after[3, :], angle))
     for row in (0, 1, 4, 5, 6, 7):
         opti.subject_to(opti.bounded(-limit, after[row, :], limit))
+    if tilt_rate_rad_s is not None:
+        rate = min(limit, tilt_rate_rad_s - margin)
+        opti.subject_to(opti.bounded(-rate, x[6, held * substeps + 1:], rate))
     opti.subject_to(opti.bounded(-truth.thrust_limit_n, ca.vec(u[:, held:]), truth.thrust_limit_n))
     if held:
         opti.subject_to(ca.vec(u[:, :held]) == truth.hover_thrust_n)  # unused: the failsafe flies
@@ -176,12 +188,13 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
     commands = np.asarray(solution.value(u)).reshape(2, periods)
     least = math.degrees(float(solution.value(angle))) if found else math.nan
     return Feasibility(hold_s=held * period, found=found, status=status, least_angle_deg=least,
-                       replay=replay(spec, held, commands.T, settle_s))
+                       replay=replay(spec, held, commands.T, settle_s), tilt_rate_rad_s=tilt_rate_rad_s)
 
 
 def replay(spec: FlightSpec, held_periods: int, commands_n: np.ndarray, settle_s: float) -> dict[str, Any]:
     """Fly ``commands_n`` (periods, 2) on the campaign's simulator after ``held_periods`` of its
-    failsafe, hold the last for ``settle_s``; the campaign's outcome row of that truth."""
+    failsafe, hold the last for ``settle_s``; the campaign's outcome row of that truth, with the
+    largest ``|psi_dot|`` after the hold (``max_tilt_rate_rad_s``)."""
     from campaign.closed_loop import outcome
     from vehicle_sim.disturbances import Wind
     from vehicle_sim.sim import Simulator
@@ -195,7 +208,10 @@ def replay(spec: FlightSpec, held_periods: int, commands_n: np.ndarray, settle_s
         sim.advance(period)
     sim.advance(round(settle_s / spec.step_s) * spec.step_s)
     trace = np.frombuffer(sim.trace).reshape(-1, 8)
-    return outcome(spec, trace, [], 0, "")
+    row = outcome(spec, trace, [], 0, "")
+    after_hold = trace[int(round(held_periods * period / spec.step_s)) + 1:, 6]
+    row["max_tilt_rate_rad_s"] = float(np.max(np.abs(after_hold))) if after_hold.size else 0.0
+    return row
 
 
 def tolerated_hold(spec: FlightSpec, *, from_s: float = 0.0, to_s: float = 1.5,

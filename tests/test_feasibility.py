@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import tomllib
@@ -12,7 +13,7 @@ import scipy.optimize
 
 from campaign.cli import main
 from campaign.feasibility import least_angle, tolerated_hold
-from campaign.spec import parse_spec
+from campaign.spec import SpecError, parse_spec
 from vehicle_sim.disturbances import Wind
 from vehicle_sim.dynamics import derivative
 from vehicle_sim.sim import Simulator
@@ -84,6 +85,21 @@ def test_the_tolerated_hold_is_the_last_flyable_one_of_the_steps() -> None:
     assert best == pytest.approx(0.4) and len(solves) == 1  # the first hold is always tried
 
 
+def test_a_tilt_rate_limit_is_kept_by_the_trajectory_and_judged_on_the_replay() -> None:
+    """After a 0.4 s hold 1 m from the wall in 4.3 N, the fastest tilt-up of the unbounded
+    solve is over 2 rad/s on the simulator; bounded by 2 rad/s it is still flyable, within that
+    rate on the simulator too. A replay over the solve's rate limit is not flyable."""
+    flight = _flight(-9.0, 0.0, 180.0, 0.7)
+    free, bounded = (least_angle(flight, 0.4, tilt_rate_rad_s=rate, **SHORT) for rate in (None, 2.0))
+    assert free.flyable and free.replay["max_tilt_rate_rad_s"] > 2.0
+    assert bounded.flyable and bounded.replay["max_tilt_rate_rad_s"] <= 2.0
+    assert bounded.least_angle_deg == pytest.approx(free.least_angle_deg, abs=0.05)  # the trim tilt bounds both
+    too_fast = dataclasses.replace(bounded, tilt_rate_rad_s=0.9 * bounded.replay["max_tilt_rate_rad_s"])
+    assert bounded.replay["verdict"] == "timed_out" and not too_fast.flyable
+    with pytest.raises(SpecError, match="tilt-rate limit 0.01 rad/s must be finite and above the margin 0.02"):
+        least_angle(flight, tilt_rate_rad_s=0.01)
+
+
 def test_cli_rejects_a_bad_flight_name_and_a_hold_past_the_horizon(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["feasible", "campaigns/envelope.toml", "1:x"]) == 2
     assert "flight '1:x' must be an index or SEED:INDEX" in capsys.readouterr().err
@@ -96,12 +112,16 @@ def test_cli_prints_and_writes_each_flight(tmp_path, capsys: pytest.CaptureFixtu
     scenario.write_text('[campaign]\nseed = 3\nduration_s = 5.0\n[[targets]]\nx_m = 1.0\ny_m = 1.0\n'
                         '[wind]\nforce_n = [1.5, 0.0]\n')
     out = tmp_path / "feasibility.json"
-    assert main(["feasible", str(scenario), "0", "--longest-hold-s", "0", "--json", str(out)]) == 0
+    assert main(["feasible", str(scenario), "0", "--longest-hold-s", "0", "--controller-tilt-rate",
+                 "--json", str(out)]) == 0
     line = capsys.readouterr().out.strip()
     assert line.startswith("3:0: wind 1.50 N; at once ") and line.endswith("flyable after a hold of up to 0.0 s")
     written = json.loads(out.read_text())
     (flight,) = written["flights"]
     assert (flight["seed"], flight["flight"], flight["round_trip_s"]) == (3, 0, 0.0)
     assert [h["hold_s"] for h in flight["holds"]] == [0.0] and flight["tolerated_hold_s"] == 0.0
+    rate = flight["tilt_rate_limit_rad_s"]
+    assert rate == parse_spec(tomllib.loads(scenario.read_text())).flight(0).controller.tilt_rate_limit_rad_s
+    assert 0.0 < flight["instant"]["replay_max_tilt_rate_rad_s"] <= rate
     trim = _trim_tilt_deg(parse_spec(tomllib.loads(scenario.read_text())).with_seed(3).flight(0))
     assert flight["instant"]["least_angle_deg"] == pytest.approx(trim, abs=0.05)
