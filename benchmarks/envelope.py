@@ -1,6 +1,6 @@
 """The declared envelope, flown by this tree and a baseline checkout in the same run.
 
-Usage: ``python benchmarks/envelope.py [--flights N] [--seeds 0 1] [--baseline TREE] [--json PATH]``.
+Usage: ``python benchmarks/envelope.py [--flights N] [--seeds 0 1] [--baseline TREE] [--json PATH] [--out DIR]``.
 For each seed, ``campaign run campaigns/envelope.toml`` (this tree's scenario file, so both
 trees fly the same flights) runs as a subprocess with ``TREE`` first on ``sys.path``: first
 the baseline's, then this tree's, so that both see the machine at about the same load. A
@@ -14,6 +14,7 @@ controller thread's CPU time, the one figure here that depends on the machine.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -61,16 +62,19 @@ def _fly(tree: Path, seed: int, flights: int, out: Path) -> tuple[dict[str, Any]
     # over an angle limit whatever the verdict (an exit from the box hides it there), from the
     # rows, which every tree's campaign writes
     figures["over_angle_limit"] = int((table["limit"] != "").sum())
-    # which flights overran, so that a slow cycle can be flown again (the results directory is temporary)
+    # which flights overran, so that a slow cycle can be flown again (without --out the results are not kept)
     figures["overrun_flights"] = sorted(int(i) for i in table.loc[table["deadline_overruns"] > 0, "flight"])[:_LISTED]
     return figures, table[["flight", "verdict"]].to_dict("records")
 
 
-def measure(flights: int, seeds: list[int], baseline: Path | None) -> dict[str, Any]:
+def measure(flights: int, seeds: list[int], baseline: Path | None, out: Path | None = None) -> dict[str, Any]:
+    """Both trees' figures per seed; each campaign's results go to ``out/{baseline,ours}-SEED``
+    (kept) or, without ``out``, to a temporary directory."""
     figures: dict[str, Any] = {"flights": flights, "seeds": {}, "commit": tree_commit(ROOT)}
     if baseline is not None:
         figures["baseline_commit"] = tree_commit(baseline)
-    with tempfile.TemporaryDirectory() as tmp:
+    with contextlib.ExitStack() as stack:
+        tmp = str(out) if out is not None else stack.enter_context(tempfile.TemporaryDirectory())
         for seed in seeds:
             entry: dict[str, Any] = {}
             rows: dict[str, list[dict[str, Any]]] = {}
@@ -93,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="campaign seeds (default 0 1)")
     parser.add_argument("--baseline", type=Path, help="checkout to fly side by side (main)")
     parser.add_argument("--json", type=Path, help="write the figures here")
+    parser.add_argument("--out", type=Path, help="keep each campaign's results here, in baseline-SEED and ours-SEED "
+                                                 "(default: a temporary directory)")
     args = parser.parse_args(argv)
     if args.flights < 1:
         print(f"envelope: --flights {args.flights} must be >= 1", file=sys.stderr)
@@ -101,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"envelope: --baseline {args.baseline} has no campaign package", file=sys.stderr)
         return 2
     conditions = RunConditions()
-    figures = measure(args.flights, args.seeds, None if args.baseline is None else args.baseline.resolve())
+    figures = measure(args.flights, args.seeds, None if args.baseline is None else args.baseline.resolve(),
+                      None if args.out is None else args.out.resolve())
     figures["conditions"] = conditions.finish()
     if args.json is not None:
         args.json.write_text(json.dumps(figures, indent=2) + "\n")

@@ -88,7 +88,7 @@ def test_the_envelope_benchmark_names_the_flights_that_turned_bad_or_good() -> N
 def test_the_envelope_benchmark_flies_a_tree_against_itself_and_finds_no_change(tmp_path: Path) -> None:
     out = tmp_path / "envelope.json"
     proc = subprocess.Popen([sys.executable, "benchmarks/envelope.py", "--flights", "3", "--seeds", "4",
-                             "--baseline", str(ROOT), "--json", str(out)],
+                             "--baseline", str(ROOT), "--json", str(out), "--out", str(tmp_path / "runs")],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
         stdout, stderr = proc.communicate(timeout=240)
@@ -106,3 +106,6 @@ def test_the_envelope_benchmark_flies_a_tree_against_itself_and_finds_no_change(
     assert len(seed["ours"]["overrun_flights"]) == seed["ours"]["flights_with_overruns"]
     assert figures["commit"] == figures["baseline_commit"] and figures["conditions"]["cores"] >= 1
     assert b"seed 4 ours: flights 3" in stdout
+    for name in ("baseline", "ours"):  # --out keeps each campaign's results, the rows the figures came from
+        kept = json.loads((tmp_path / "runs" / f"{name}-4" / "summary.json").read_text())
+        assert kept["flights"] == 3 and kept["arrived"] == seed[name]["arrived"], kept
