@@ -36,13 +36,13 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from machine import RunConditions  # benchmarks/machine.py
+from machine import RunConditions, tree_commit  # benchmarks/machine.py
 
 CLASSES = ("inside", "just_outside", "far", "angles", "swinging")
 SEED = 14
 # The default's limits, fixed here rather than read from the tree measured, so that the
-# baseline checkout flies the same states (|psi_dot|: the tilt-rate limit, 1 rad/s).
-_LIMITS = np.array([10.0, 10.0, math.pi / 6, 10.0, 10.0, 10.0, 1.0, 10.0])
+# baseline checkout flies the same states (|psi_dot|: the tilt-rate limit, 2 rad/s).
+_LIMITS = np.array([10.0, 10.0, math.pi / 6, 10.0, 10.0, 10.0, 2.0, 10.0])
 _FALLBACKS = ("lqr_fallback", "previous_plan")
 
 
@@ -173,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
                       f"max {c['max_ms']:.3f} ms  {c['sources']}")
     if args.json is not None:
         if args.tree is None:
+            figures["commit"] = tree_commit(Path(__file__).resolve().parents[1])
+            if args.baseline is not None:
+                figures["baseline_commit"] = tree_commit(args.baseline.resolve())
             figures["conditions"] = conditions.finish()
         args.json.write_text(json.dumps(figures, indent=2))
     return 0

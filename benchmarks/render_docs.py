@@ -98,8 +98,10 @@ def _wcet() -> tuple[Row, ...]:
         Row("ours: over the deadline, non-finite, out of limits",
             lambda d: f"{d['ours']['over_deadline']}, {d['ours']['nonfinite']}, {d['ours']['out_of_limit']}",
             "0, 0, 0"),
-        Row("baseline (main): p50 / p99 / max", lambda d: times(d["baseline"])),
-        Row("baseline (main): over the deadline, non-finite",
+        Row("trees: this one, the baseline",
+            lambda d: f"{d.get('commit', '-')}, {d.get('baseline_commit', '-')}"),
+        Row("baseline: p50 / p99 / max", lambda d: times(d["baseline"])),
+        Row("baseline: over the deadline, non-finite",
             lambda d: f"{d['baseline']['over_deadline']}, {d['baseline']['nonfinite']}"),
     )
 
@@ -235,6 +237,13 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               "wind and gusts; the largest angle (degrees) of the least-angle trajectory with no reaction time; "
               "the same after the flight's loop round trip of failsafe flight; the longest such hold after which "
               "a flyable trajectory is still found (one period at a time)",
+              _feasibility),
+    Benchmark("feasibility_tilt_rate", "python -m campaign feasible campaigns/envelope.toml "
+              + " ".join(_FEASIBILITY_FLIGHTS + ("0:1276",))
+              + " --controller-tilt-rate --json docs/data/feasibility_tilt_rate.json",
+              "the same flights, and 0:1276 (over the tilt limit with the 2 rad/s tilt-rate limit), with "
+              "|psi_dot| bounded by the controller's own `tilt_rate_limit_rad_s` as well (the default's 2 rad/s), "
+              "on the trajectory and on its replay: a flyable answer is one that the controller's limits allow",
               _feasibility),
     Benchmark("soak", "python benchmarks/soak.py --minutes 10 --json docs/data/soak.json",
               "vehicle-sim and the autopilot in real time for 10 minutes, a new random target in |x|, |y| <= 5 m "

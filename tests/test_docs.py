@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -109,3 +111,19 @@ def test_the_envelope_benchmark_flies_a_tree_against_itself_and_finds_no_change(
     for name in ("baseline", "ours"):  # --out keeps each campaign's results, the rows the figures came from
         kept = json.loads((tmp_path / "runs" / f"{name}-4" / "summary.json").read_text())
         assert kept["flights"] == 3 and kept["arrived"] == seed[name]["arrived"], kept
+
+
+
+def test_the_wcet_benchmark_counts_every_class_and_the_page_names_both_trees(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # the script imports its sibling machine.py
+    wcet = _benchmark_module("controller_wcet")
+    run = wcet.measure(10)  # two cold cycles of each class
+    assert run["states"] == 10 == sum(c["count"] for c in run["classes"].values())
+    assert set(run["classes"]) == set(wcet.CLASSES)
+    assert run["p50_ms"] <= run["p99_ms"] <= run["max_ms"] and run["nonfinite"] == 0 == run["out_of_limit"]
+    assert 0 <= run["over_deadline"] <= 10
+    rows = {r.figure: r for r in _render_docs()._wcet()}
+    trees = rows["trees: this one, the baseline"]
+    assert trees.value({"ours": run, "baseline": run, "commit": "69b754c", "baseline_commit": "0b80418"}) == \
+        "69b754c, 0b80418"
+    assert trees.value({"ours": run, "baseline": run}) == "-, -"  # a file from before the commits were kept
