@@ -1,6 +1,6 @@
 """The paper's experiments (Figs. 2-5) in one run: PNGs and a JSON of the numbers beside the paper's.
 
-Usage: ``python benchmarks/paper_figures.py [--out DIR] [--json PATH] [--samples N] [--quick]``
+Usage: ``python benchmarks/paper_figures.py [--out DIR] [--json PATH] [--samples N] [--quick] [--workers N]``
 (``make figures``). Every closed loop is in-process: the controller with the paper's
 estimator, target and tuning (preset ``"paper"``) at 0.1 s on the nonlinear truth
 (``vehicle_sim.dynamics.simulate``, RK4 at 1 ms), from rest at (0, 0).
@@ -21,7 +21,7 @@ estimator, target and tuning (preset ``"paper"``) at 0.1 s on the nonlinear trut
   for the paper's N = 40 and for N = 20 (where the set is smaller than the state box),
   with the terminal ellipse's x-y section and projection. Speed against the paper's way:
   a cvxpy problem built per sample and solved by SCS, on a subset of the same samples;
-  both run on a ``multiprocessing.Pool`` of 2 workers.
+  both run on a ``multiprocessing.Pool`` of ``--workers`` (2; 1 runs them in this process).
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ from vehicle_sim.dynamics import simulate  # noqa: E402
 
 DT_S = 0.1
 SETTLE_TOLERANCE_M = 0.05
-POOL_WORKERS = 2
+POOL_WORKERS = 2  # the default of --workers
 SEED = 7
 MISMATCH_LOAD_MASS_KG = 0.15  # paper load 0.1 kg, +50 %
 MISMATCH_WIND_N = (1.0, 0.0)
@@ -351,12 +351,19 @@ def _baseline(xy: tuple[float, float]) -> bool:
 
 
 def _pool_map(init: Callable[[int], None], check: Callable[[tuple[float, float]], bool], horizon: int,
-              points: list[tuple[float, float]]) -> tuple[list[bool], float]:
-    """Answers and wall time (s) of ``check`` over ``points`` on a warmed pool of ``POOL_WORKERS``."""
-    with multiprocessing.Pool(POOL_WORKERS, initializer=init, initargs=(horizon,)) as pool:
-        pool.map(check, points[:POOL_WORKERS], chunksize=1)  # every worker built and warm
+              points: list[tuple[float, float]], workers: int) -> tuple[list[bool], float]:
+    """Answers and wall time (s) of ``check`` over ``points`` on a warmed pool of ``workers``
+    (``1``: in this process, no pool)."""
+    if workers == 1:
+        init(horizon)
+        check(points[0])  # built and warm, as the pool's workers are
         t0 = time.perf_counter()
-        answers = pool.map(check, points, chunksize=max(1, len(points) // (8 * POOL_WORKERS)))
+        answers = [check(xy) for xy in points]
+        return answers, time.perf_counter() - t0
+    with multiprocessing.Pool(workers, initializer=init, initargs=(horizon,)) as pool:
+        pool.map(check, points[:workers], chunksize=1)  # every worker built and warm
+        t0 = time.perf_counter()
+        answers = pool.map(check, points, chunksize=max(1, len(points) // (8 * workers)))
         return answers, time.perf_counter() - t0
 
 
@@ -367,16 +374,16 @@ def _ellipse(m2: np.ndarray, level: float) -> np.ndarray:
     return (vecs @ (np.sqrt(level / vals)[:, None] * np.vstack([np.cos(angle), np.sin(angle)]))).T
 
 
-def fig2(out: Path, samples: int, baseline_samples: int) -> dict:
+def fig2(out: Path, samples: int, baseline_samples: int, workers: int = POOL_WORKERS) -> dict:
     params, limit = VehicleParams(), ControllerConfig.preset("paper").state_limit
     rng = np.random.default_rng(SEED)
     points = [tuple(map(float, xy)) for xy in rng.uniform(-limit, limit, (samples, 2))]
     fig, axes = _figure(1, 2, (12.0, 6.0))
-    result: dict = {"target_m": (0.0, 0.0), "samples": samples, "pool_workers": POOL_WORKERS,
+    result: dict = {"target_m": (0.0, 0.0), "samples": samples, "pool_workers": workers,
                     "cpu_count": os.cpu_count(), "horizons": {}}
     for ax, horizon in zip(axes[0], (40, 20), strict=False):
         config = ControllerConfig.preset("paper", horizon=horizon)
-        answers, wall_s = _pool_map(_init_ours, _ours, horizon, points)
+        answers, wall_s = _pool_map(_init_ours, _ours, horizon, points, workers)
         ok = np.array(answers)
         xy = np.array(points)
         ctl = Controller(params, config)
@@ -388,7 +395,7 @@ def fig2(out: Path, samples: int, baseline_samples: int) -> dict:
                      sorted(float(v) for v in np.sqrt(ctl.gamma / np.linalg.eigvalsh(term.p[:2, :2])))}
         if horizon == 40:
             subset = points[:baseline_samples]
-            base_answers, base_wall_s = _pool_map(_init_baseline, _baseline, horizon, subset)
+            base_answers, base_wall_s = _pool_map(_init_baseline, _baseline, horizon, subset, workers)
             entry["baseline"] = {
                 "method": "cvxpy problem built per sample, solved by SCS",
                 "samples": len(subset), "samples_per_s": len(subset) / base_wall_s,
@@ -412,15 +419,15 @@ def fig2(out: Path, samples: int, baseline_samples: int) -> dict:
     return result
 
 
-def run(out: Path, samples: int, quick: bool) -> dict:
+def run(out: Path, samples: int, quick: bool, workers: int = POOL_WORKERS) -> dict:
     """Every figure into ``out``; returns the numbers (the JSON document)."""
     out.mkdir(parents=True, exist_ok=True)
-    baseline_samples = max(POOL_WORKERS, samples // 20)
+    baseline_samples = max(workers, samples // 20)
     report = {"quick": quick, "paper": PAPER,
               "fig4": fig4(out, 10.0 if quick else 20.0),
               "fig5": fig5(out, 20.0),
               "fig3": fig3(out, 8.0 if quick else 15.0, samples),
-              "fig2": fig2(out, samples, baseline_samples)}
+              "fig2": fig2(out, samples, baseline_samples, workers)}
     report["fig5_explanation"] = fig5_explanation(report["fig5"])
     return report
 
@@ -432,11 +439,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samples", type=int, default=None,
                         help="Fig. 2 samples (default 2000, 100 with --quick); the SCS baseline checks 1/20")
     parser.add_argument("--quick", action="store_true", help="fewer samples and shorter flights")
+    parser.add_argument("--workers", type=int, default=POOL_WORKERS,
+                        help=f"processes for Fig. 2's samples, ours and the baseline alike (default {POOL_WORKERS}; "
+                             "1: in this process)")
     args = parser.parse_args(argv)
     samples = args.samples if args.samples is not None else (100 if args.quick else 2000)
-    if samples < POOL_WORKERS:
-        parser.error(f"--samples must be >= {POOL_WORKERS}")
-    report = run(args.out, samples, args.quick)
+    if args.workers < 1:
+        parser.error(f"--workers must be >= 1, not {args.workers}")
+    if samples < args.workers:
+        parser.error(f"--samples must be >= --workers ({args.workers})")
+    report = run(args.out, samples, args.quick, args.workers)
     path = args.json or args.out / "paper_figures.json"
     path.write_text(json.dumps(report, indent=2))
     f4, f5, f3, f2 = report["fig4"], report["fig5"]["offsets_at_end_m"], report["fig3"], report["fig2"]
@@ -451,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
           f"nonlinear {f3['nonlinear_truth']['max_residual_inside']:.1e}   [paper: {PAPER['fig3']}]")
     print(f"Fig. 2  N=40 admissible {n40['admissible_fraction']:.0%}, N=20 "
           f"{f2['horizons']['20']['admissible_fraction']:.0%}; ours {n40['ours_samples_per_s']:.0f} samples/s, "
-          f"SCS baseline {n40['baseline']['samples_per_s']:.2f} samples/s (both on {POOL_WORKERS} workers), "
+          f"SCS baseline {n40['baseline']['samples_per_s']:.2f} samples/s (both on {f2['pool_workers']} workers), "
           f"x{n40['speedup']:.0f}, agreement {n40['baseline']['agreement']:.0%}")
     print()
     print(report["fig5_explanation"])

@@ -28,7 +28,8 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, str, Path]:
     out = tmp_path_factory.mktemp("figures")
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        assert paper_figures.main(["--quick", "--samples", "40", "--out", str(out)]) == 0
+        # In this process (no pool): the test tier shares the cores already.
+        assert paper_figures.main(["--quick", "--samples", "40", "--workers", "1", "--out", str(out)]) == 0
     return json.loads((out / "paper_figures.json").read_text()), printed.getvalue(), out
 
 
@@ -87,7 +88,7 @@ def test_fig2_admissible_set_contains_the_terminal_set_and_not_the_outside() -> 
 
 def test_fig2_rates_and_the_scs_baseline_agree(run: tuple[dict, str, Path]) -> None:
     f2 = run[0]["fig2"]
-    assert f2["pool_workers"] == 2
+    assert f2["pool_workers"] == 1
     n40, n20 = f2["horizons"]["40"], f2["horizons"]["20"]
     assert n40["admissible_fraction"] > n20["admissible_fraction"] > 0.0
     assert n40["baseline"]["agreement"] == 1.0 and n40["baseline"]["samples"] >= 2
