@@ -61,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     feasible.add_argument("flights", nargs="+", help="flight indices, or SEED:INDEX for a flight of another seed")
     feasible.add_argument("--seed", type=int, help="campaign seed of bare indices (default: the file's)")
     feasible.add_argument("--longest-hold-s", type=float, default=1.5, help="the longest hold tried")
+    feasible.add_argument("--horizon-s", type=float, default=None,
+                          help="the optimal-control horizon, time to come to rest (default 6 s; shorter solves faster)")
     feasible.add_argument("--controller-tilt-rate", action="store_true",
                           help="bound |psi_dot| by the scenario's controller.tilt_rate_limit_rad_s too (default: by "
                                "the state limit only, as any controller may tilt)")
@@ -199,15 +201,19 @@ def _feasible(args: argparse.Namespace) -> int:
 
     spec = load_spec(args.spec)
     ids = _flight_ids(args.flights, spec.seed if args.seed is None else args.seed)
-    if not (math.isfinite(args.longest_hold_s) and 0.0 <= args.longest_hold_s < HORIZON_S):
-        raise SpecError(f"--longest-hold-s {args.longest_hold_s} must lie in [0, {HORIZON_S:g}) s (the horizon)")
+    horizon_s = HORIZON_S if args.horizon_s is None else args.horizon_s
+    if not (math.isfinite(horizon_s) and horizon_s > 0.0):
+        raise SpecError(f"--horizon-s {horizon_s} must be a positive number of seconds")
+    if not (math.isfinite(args.longest_hold_s) and 0.0 <= args.longest_hold_s < horizon_s):
+        raise SpecError(f"--longest-hold-s {args.longest_hold_s} must lie in [0, {horizon_s:g}) s (the horizon)")
     rows = []
     for seed, index in ids:
         flight = spec.with_seed(seed).flight(index)
         round_trip_s = flight.delay_up_s + flight.delay_down_s
         rate = flight.controller.tilt_rate_limit_rad_s if args.controller_tilt_rate else None
-        instant = least_angle(flight, tilt_rate_rad_s=rate)
-        hold_s, sweep = tolerated_hold(flight, from_s=round_trip_s, to_s=args.longest_hold_s, tilt_rate_rad_s=rate)
+        instant = least_angle(flight, horizon_s=horizon_s, tilt_rate_rad_s=rate)
+        hold_s, sweep = tolerated_hold(flight, from_s=round_trip_s, to_s=args.longest_hold_s, horizon_s=horizon_s,
+                                       tilt_rate_rad_s=rate)
         row = {"seed": seed, "flight": index, "wind_n": math.hypot(*flight.wind_n), "gust_std_n": flight.gust_std_n,
                "round_trip_s": round_trip_s, "tilt_rate_limit_rad_s": rate, "instant": _solve_row(instant),
                "tolerated_hold_s": hold_s, "holds": [_solve_row(r) for r in sweep]}
@@ -218,7 +224,8 @@ def _feasible(args: argparse.Namespace) -> int:
               f"flyable after a hold of up to {'-' if hold_s is None else f'{hold_s:.1f} s'}", flush=True)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"spec": str(args.spec), "flights": rows}, indent=1) + "\n")
+        args.json.write_text(json.dumps({"spec": str(args.spec), "horizon_s": horizon_s, "flights": rows}, indent=1)
+                             + "\n")
     return 0
 
 

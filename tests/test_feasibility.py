@@ -105,6 +105,10 @@ def test_cli_rejects_a_bad_flight_name_and_a_hold_past_the_horizon(capsys: pytes
     assert "flight '1:x' must be an index or SEED:INDEX" in capsys.readouterr().err
     assert main(["feasible", "campaigns/envelope.toml", "3", "--longest-hold-s", "6"]) == 2
     assert "--longest-hold-s 6.0 must lie in [0, 6) s (the horizon)" in capsys.readouterr().err
+    assert main(["feasible", "campaigns/envelope.toml", "3", "--horizon-s", "2", "--longest-hold-s", "2"]) == 2
+    assert "--longest-hold-s 2.0 must lie in [0, 2) s (the horizon)" in capsys.readouterr().err
+    assert main(["feasible", "campaigns/envelope.toml", "3", "--horizon-s", "nan"]) == 2
+    assert "--horizon-s nan must be a positive number of seconds" in capsys.readouterr().err
 
 
 def test_cli_prints_and_writes_each_flight(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -113,10 +117,11 @@ def test_cli_prints_and_writes_each_flight(tmp_path, capsys: pytest.CaptureFixtu
                         '[wind]\nforce_n = [1.5, 0.0]\n')
     out = tmp_path / "feasibility.json"
     assert main(["feasible", str(scenario), "0", "--longest-hold-s", "0", "--controller-tilt-rate",
-                 "--json", str(out)]) == 0
+                 "--horizon-s", "3", "--json", str(out)]) == 0
     line = capsys.readouterr().out.strip()
     assert line.startswith("3:0: wind 1.50 N; at once ") and line.endswith("flyable after a hold of up to 0.0 s")
     written = json.loads(out.read_text())
+    assert written["horizon_s"] == 3.0
     (flight,) = written["flights"]
     assert (flight["seed"], flight["flight"], flight["round_trip_s"]) == (3, 0, 0.0)
     assert [h["hold_s"] for h in flight["holds"]] == [0.0] and flight["tolerated_hold_s"] == 0.0
