@@ -245,6 +245,14 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               "|psi_dot| bounded by the controller's own `tilt_rate_limit_rad_s` as well (the default's 2 rad/s), "
               "on the trajectory and on its replay: a flyable answer is one that the controller's limits allow",
               _feasibility),
+    Benchmark("feasibility_forward_thrust", "python -m campaign feasible campaigns/envelope.toml "
+              + " ".join(_FEASIBILITY_FLIGHTS + ("0:1276",))
+              + " --controller-tilt-rate --thrust-floor 0 --json docs/data/feasibility_forward_thrust.json",
+              "the flights of `feasibility_tilt_rate` with no reverse thrust as well (each thrust >= 0 N). With "
+              "reverse thrust a trajectory may flip its thrust's sign and dive to hold the tilt (flight 0:174's "
+              "from the controller's own state at 0.38 s: -16.8 N on one thruster, a 5 m dive at up to 10 m/s), "
+              "which a controller linearised about a trim does not find",
+              _feasibility),
     Benchmark("soak", "python benchmarks/soak.py --minutes 10 --json docs/data/soak.json",
               "vehicle-sim and the autopilot in real time for 10 minutes, a new random target in |x|, |y| <= 5 m "
               "every 10 s, while a busy loop spins on the last core (the autopilot under SCHED_FIFO, as it asks "

@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     feasible.add_argument("flights", nargs="+", help="flight indices, or SEED:INDEX for a flight of another seed")
     feasible.add_argument("--seed", type=int, help="campaign seed of bare indices (default: the file's)")
     feasible.add_argument("--longest-hold-s", type=float, default=1.5, help="the longest hold tried")
+    feasible.add_argument("--thrust-floor", type=float, default=None, metavar="N",
+                          help="bound each thrust from below too (N; 0 forbids reverse thrust; default: the thrust "
+                               "limit's negative)")
     feasible.add_argument("--horizon-s", type=float, default=None,
                           help="the optimal-control horizon, time to come to rest (default 6 s; shorter solves faster)")
     feasible.add_argument("--controller-tilt-rate", action="store_true",
@@ -211,11 +214,12 @@ def _feasible(args: argparse.Namespace) -> int:
         flight = spec.with_seed(seed).flight(index)
         round_trip_s = flight.delay_up_s + flight.delay_down_s
         rate = flight.controller.tilt_rate_limit_rad_s if args.controller_tilt_rate else None
-        instant = least_angle(flight, horizon_s=horizon_s, tilt_rate_rad_s=rate)
-        hold_s, sweep = tolerated_hold(flight, from_s=round_trip_s, to_s=args.longest_hold_s, horizon_s=horizon_s,
-                                       tilt_rate_rad_s=rate)
+        options = {"horizon_s": horizon_s, "tilt_rate_rad_s": rate, "thrust_floor_n": args.thrust_floor}
+        instant = least_angle(flight, **options)
+        hold_s, sweep = tolerated_hold(flight, from_s=round_trip_s, to_s=args.longest_hold_s, **options)
         row = {"seed": seed, "flight": index, "wind_n": math.hypot(*flight.wind_n), "gust_std_n": flight.gust_std_n,
-               "round_trip_s": round_trip_s, "tilt_rate_limit_rad_s": rate, "instant": _solve_row(instant),
+               "round_trip_s": round_trip_s, "tilt_rate_limit_rad_s": rate, "thrust_floor_n": args.thrust_floor,
+               "instant": _solve_row(instant),
                "tolerated_hold_s": hold_s, "holds": [_solve_row(r) for r in sweep]}
         rows.append(row)
         at_round_trip = sweep[0]
@@ -231,7 +235,8 @@ def _feasible(args: argparse.Namespace) -> int:
 
 def _solve_row(result: Feasibility) -> dict[str, Any]:
     return {"hold_s": result.hold_s, "found": result.found, "status": result.status,
-            "least_angle_deg": result.least_angle_deg, "flyable": result.flyable,
+            "least_angle_deg": result.least_angle_deg, "least_command_n": result.least_command_n,
+            "flyable": result.flyable,
             "replay_max_psi_deg": result.replay["max_psi_deg"],
             "replay_max_psi_minus_theta_deg": result.replay["max_psi_minus_theta_deg"],
             "replay_max_tilt_rate_rad_s": result.replay["max_tilt_rate_rad_s"],

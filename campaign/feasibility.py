@@ -8,7 +8,7 @@ optimal-control problem
     s.t. |psi(t)| <= a,  |psi(t) - theta(t)| <= a   at every grid node after the start,
          |x|, |y|, |velocities|, |rates| <= the state limit less a margin,
          |psi_dot| <= a tilt-rate limit less the margin, when one is given,
-         |u_i| <= the thrust limit,  u held per control period (as the loop commands),
+         |u_i| <= the thrust limit (u_i >= a floor, when one is given),  u held per control period,
          the simulator's failsafe law flying for the first ``hold_s`` (no command yet),
          the last node a steady state of the last command (so holding it keeps every limit),
 
@@ -60,6 +60,7 @@ class Feasibility:
     least_angle_deg: float  # the optimum's largest |psi| or |psi - theta| on the grid (nan if not found)
     replay: dict[str, Any]  # the campaign's outcome row of the replay (max angles, box, verdict, tilt rate)
     tilt_rate_rad_s: float | None = None  # the tilt-rate limit the solve kept, if any
+    least_command_n: float = math.nan  # the least thrust the solve commands after the hold (nan if not found)
 
     @property
     def flyable(self) -> bool:
@@ -104,14 +105,18 @@ def _failsafe(ca: Any, spec: FlightSpec, x: Any) -> Any:
 
 
 def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HORIZON_S, substeps: int = 2,
-                margin: float = 0.02, settle_s: float = 2.0, tilt_rate_rad_s: float | None = None) -> Feasibility:
+                margin: float = 0.02, settle_s: float = 2.0, tilt_rate_rad_s: float | None = None,
+                thrust_floor_n: float | None = None) -> Feasibility:
     """The least largest angle with which ``spec``'s start can be kept in the box, after ``hold_s``
     (rounded up to whole control periods) of failsafe flight; see the module docstring. The box,
     speed and rate limits are tightened by ``margin`` (m, m/s, rad/s) for the grid's error, so
     that the replay, which flies the truth at its own step, is judged on the limits themselves.
     ``tilt_rate_rad_s`` bounds ``|psi_dot|`` too, after the hold (the failsafe is the
     simulator's), as a controller that limits its own tilt rate does: the flight's
-    ``controller.tilt_rate_limit_rad_s`` asks whether that controller's limits allow it."""
+    ``controller.tilt_rate_limit_rad_s`` asks whether that controller's limits allow it.
+    ``thrust_floor_n`` bounds each commanded thrust from below (N, above ``-thrust_limit_n``):
+    ``0`` forbids the reverse thrust, with which a trajectory may dive and flip its thrust's
+    sign to hold the tilt, out of any trim-linearised controller's reach."""
     ca = _casadi()
     cfg, truth = spec.controller, spec.truth
     period = cfg.dt_s
@@ -121,6 +126,10 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
         raise SpecError(f"substeps {substeps} must be >= 1")
     if tilt_rate_rad_s is not None and not (math.isfinite(tilt_rate_rad_s) and tilt_rate_rad_s > margin):
         raise SpecError(f"tilt-rate limit {tilt_rate_rad_s!r} rad/s must be finite and above the margin {margin:g}")
+    floor = -truth.thrust_limit_n if thrust_floor_n is None else thrust_floor_n
+    if not (math.isfinite(floor) and -truth.thrust_limit_n <= floor < truth.thrust_limit_n):
+        raise SpecError(f"thrust floor {thrust_floor_n!r} N must lie in [-{truth.thrust_limit_n:g}, "
+                        f"{truth.thrust_limit_n:g}) N, the thrust limit")
     periods = int(round(horizon_s / period))
     held = int(math.ceil(hold_s / period - 1e-9))
     h = period / substeps
@@ -166,7 +175,7 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
     if tilt_rate_rad_s is not None:
         rate = min(limit, tilt_rate_rad_s - margin)
         opti.subject_to(opti.bounded(-rate, x[6, held * substeps + 1:], rate))
-    opti.subject_to(opti.bounded(-truth.thrust_limit_n, ca.vec(u[:, held:]), truth.thrust_limit_n))
+    opti.subject_to(opti.bounded(floor, ca.vec(u[:, held:]), truth.thrust_limit_n))
     if held:
         opti.subject_to(ca.vec(u[:, :held]) == truth.hover_thrust_n)  # unused: the failsafe flies
     end = x[:, -1]
@@ -187,8 +196,10 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
     status = str(opti.stats()["return_status"])
     commands = np.asarray(solution.value(u)).reshape(2, periods)
     least = math.degrees(float(solution.value(angle))) if found else math.nan
+    least_command = float(commands[:, held:].min()) if found and held < periods else math.nan
     return Feasibility(hold_s=held * period, found=found, status=status, least_angle_deg=least,
-                       replay=replay(spec, held, commands.T, settle_s), tilt_rate_rad_s=tilt_rate_rad_s)
+                       replay=replay(spec, held, commands.T, settle_s), tilt_rate_rad_s=tilt_rate_rad_s,
+                       least_command_n=least_command)
 
 
 def replay(spec: FlightSpec, held_periods: int, commands_n: np.ndarray, settle_s: float) -> dict[str, Any]:

@@ -85,19 +85,25 @@ def test_the_tolerated_hold_is_the_last_flyable_one_of_the_steps() -> None:
     assert best == pytest.approx(0.4) and len(solves) == 1  # the first hold is always tried
 
 
-def test_a_tilt_rate_limit_is_kept_by_the_trajectory_and_judged_on_the_replay() -> None:
-    """After a 0.4 s hold 1 m from the wall in 4.3 N, the fastest tilt-up of the unbounded
-    solve is over 2 rad/s on the simulator; bounded by 2 rad/s it is still flyable, within that
-    rate on the simulator too. A replay over the solve's rate limit is not flyable."""
+def test_a_tilt_rate_limit_and_a_thrust_floor_are_kept_and_cost_angle() -> None:
+    """After a 0.4 s hold 1 m from the wall in 4.3 N, the unbounded solve tilts at over 2 rad/s
+    on the simulator and commands reverse thrust. Bounded by 2 rad/s it is still flyable within
+    that rate, at the same least angle; a replay over the solve's rate limit is not flyable.
+    With no reverse thrust it needs more tilt, and every command is at or above the floor."""
     flight = _flight(-9.0, 0.0, 180.0, 0.7)
     free, bounded = (least_angle(flight, 0.4, tilt_rate_rad_s=rate, **SHORT) for rate in (None, 2.0))
-    assert free.flyable and free.replay["max_tilt_rate_rad_s"] > 2.0
+    assert free.flyable and free.replay["max_tilt_rate_rad_s"] > 2.0 and free.least_command_n < -1.0
     assert bounded.flyable and bounded.replay["max_tilt_rate_rad_s"] <= 2.0
     assert bounded.least_angle_deg == pytest.approx(free.least_angle_deg, abs=0.05)  # the trim tilt bounds both
     too_fast = dataclasses.replace(bounded, tilt_rate_rad_s=0.9 * bounded.replay["max_tilt_rate_rad_s"])
     assert bounded.replay["verdict"] == "timed_out" and not too_fast.flyable
+    forward = least_angle(flight, 0.4, thrust_floor_n=0.0, **SHORT)
+    assert forward.found and forward.least_command_n >= -1e-6
+    assert forward.least_angle_deg > free.least_angle_deg + 1.0
     with pytest.raises(SpecError, match="tilt-rate limit 0.01 rad/s must be finite and above the margin 0.02"):
         least_angle(flight, tilt_rate_rad_s=0.01)
+    with pytest.raises(SpecError, match=r"thrust floor 20.0 N must lie in \[-20, 20\) N, the thrust limit"):
+        least_angle(flight, thrust_floor_n=20.0)
 
 
 def test_cli_rejects_a_bad_flight_name_and_a_hold_past_the_horizon(capsys: pytest.CaptureFixture[str]) -> None:
@@ -128,5 +134,6 @@ def test_cli_prints_and_writes_each_flight(tmp_path, capsys: pytest.CaptureFixtu
     rate = flight["tilt_rate_limit_rad_s"]
     assert rate == parse_spec(tomllib.loads(scenario.read_text())).flight(0).controller.tilt_rate_limit_rad_s
     assert 0.0 < flight["instant"]["replay_max_tilt_rate_rad_s"] <= rate
+    assert flight["thrust_floor_n"] is None and -20.0 <= flight["instant"]["least_command_n"] <= 20.0
     trim = _trim_tilt_deg(parse_spec(tomllib.loads(scenario.read_text())).with_seed(3).flight(0))
     assert flight["instant"]["least_angle_deg"] == pytest.approx(trim, abs=0.05)
