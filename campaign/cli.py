@@ -250,10 +250,11 @@ def _angle_text(result: Feasibility) -> str:
     worst = max(replayed["max_psi_deg"], replayed["max_psi_minus_theta_deg"])
     if result.flyable:
         judged = "flyable"
-    elif replayed["verdict"] in ("lost", "left_box", "limit_violated"):
+    elif result.rate_kept:  # a limit the campaign judges
         judged = replayed["verdict"]
-    else:  # the replay kept the campaign's limits but not the solve's tilt-rate limit
-        judged = f"tilt rate {replayed['max_tilt_rate_rad_s']:.2f} rad/s over {result.tilt_rate_rad_s:g}"
+    else:
+        judged = (f"{replayed['verdict']}, tilt rate {replayed['max_tilt_rate_rad_s']:.2f} rad/s "
+                  f"over {result.tilt_rate_rad_s:g}")
     return f"{worst:.1f} degrees ({judged})"
 
 

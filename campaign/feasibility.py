@@ -63,11 +63,15 @@ class Feasibility:
     least_command_n: float = math.nan  # the least thrust the solve commands after the hold (nan if not found)
 
     @property
+    def rate_kept(self) -> bool:
+        """The replay keeps the tilt-rate limit of the solve (true when it had none)."""
+        return self.tilt_rate_rad_s is None or self.replay["max_tilt_rate_rad_s"] <= self.tilt_rate_rad_s
+
+    @property
     def flyable(self) -> bool:
         """Found, and the replay keeps every limit the campaign judges (angles within its tolerance)
         and the tilt-rate limit of the solve, if it had one."""
-        rate_ok = self.tilt_rate_rad_s is None or self.replay["max_tilt_rate_rad_s"] <= self.tilt_rate_rad_s
-        return self.found and rate_ok and self.replay["verdict"] not in ("lost", "left_box", "limit_violated")
+        return self.found and self.rate_kept and self.replay["verdict"] not in ("lost", "left_box", "limit_violated")
 
 
 def _casadi() -> Any:
@@ -196,7 +200,7 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
     status = str(opti.stats()["return_status"])
     commands = np.asarray(solution.value(u)).reshape(2, periods)
     least = math.degrees(float(solution.value(angle))) if found else math.nan
-    least_command = float(commands[:, held:].min()) if found and held < periods else math.nan
+    least_command = float(commands[:, held:].min()) if found else math.nan  # held < periods: checked above
     return Feasibility(hold_s=held * period, found=found, status=status, least_angle_deg=least,
                        replay=replay(spec, held, commands.T, settle_s), tilt_rate_rad_s=tilt_rate_rad_s,
                        least_command_n=least_command)
@@ -221,7 +225,7 @@ def replay(spec: FlightSpec, held_periods: int, commands_n: np.ndarray, settle_s
     trace = np.frombuffer(sim.trace).reshape(-1, 8)
     row = outcome(spec, trace, [], 0, "")
     after_hold = trace[int(round(held_periods * period / spec.step_s)) + 1:, 6]
-    row["max_tilt_rate_rad_s"] = float(np.max(np.abs(after_hold))) if after_hold.size else 0.0
+    row["max_tilt_rate_rad_s"] = float(np.max(np.abs(after_hold)))  # the settle alone is steps long
     return row
 
 

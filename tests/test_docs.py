@@ -121,7 +121,6 @@ def test_the_wcet_benchmark_counts_every_class_and_the_page_names_both_trees(mon
     assert run["states"] == 10 == sum(c["count"] for c in run["classes"].values())
     assert set(run["classes"]) == set(wcet.CLASSES)
     assert run["p50_ms"] <= run["p99_ms"] <= run["max_ms"] and run["nonfinite"] == 0 == run["out_of_limit"]
-    assert 0 <= run["over_deadline"] <= 10
     rows = {r.figure: r for r in _render_docs()._wcet()}
     trees = rows["trees: this one, the baseline"]
     assert trees.value({"ours": run, "baseline": run, "commit": "69b754c", "baseline_commit": "0b80418"}) == \

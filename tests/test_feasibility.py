@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from campaign.cli import main
+from campaign.cli import _angle_text, main
 from campaign.feasibility import least_angle, tolerated_hold
 from campaign.spec import SpecError, parse_spec
 from vehicle_sim.disturbances import Wind
@@ -96,7 +96,9 @@ def test_a_tilt_rate_limit_and_a_thrust_floor_are_kept_and_cost_angle() -> None:
     assert bounded.flyable and bounded.replay["max_tilt_rate_rad_s"] <= 2.0
     assert bounded.least_angle_deg == pytest.approx(free.least_angle_deg, abs=0.05)  # the trim tilt bounds both
     too_fast = dataclasses.replace(bounded, tilt_rate_rad_s=0.9 * bounded.replay["max_tilt_rate_rad_s"])
-    assert bounded.replay["verdict"] == "timed_out" and not too_fast.flyable
+    assert bounded.replay["verdict"] == "timed_out" and not too_fast.rate_kept and not too_fast.flyable
+    assert _angle_text(too_fast).endswith(f"(timed_out, tilt rate {bounded.replay['max_tilt_rate_rad_s']:.2f} rad/s "
+                                          f"over {too_fast.tilt_rate_rad_s:g})")
     forward = least_angle(flight, 0.4, thrust_floor_n=0.0, **SHORT)
     assert forward.found and forward.least_command_n >= -1e-6
     assert forward.least_angle_deg > free.least_angle_deg + 1.0
