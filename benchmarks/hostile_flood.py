@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import random
 import statistics
 import sys
 import tempfile
@@ -81,7 +82,7 @@ def _baseline(datagrams: list[bytes]) -> int:
 
 
 def parse_figures(per_kind: int = 2000, repeats: int = 5) -> dict[str, Any]:
-    rng, mav = np.random.default_rng(7), new_mav(200, 1)
+    rng, mav = random.Random(7), new_mav(200, 1)
     out: dict[str, Any] = {}
     for kind in KINDS:
         datagrams = [hostile_frame(kind, rng, mav) for _ in range(per_kind)]

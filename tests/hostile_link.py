@@ -15,7 +15,7 @@ datagrams to each of three targets, at ``--rate`` per target per second:
 It sniffs every HIL_ACTUATOR_CONTROLS the autopilot sends and counts non-finite controls,
 and counts the state units (ODOMETRY) it hands to the autopilot's socket.
 On SIGINT it writes the counts (sent by kind and target, commands seen) to ``--json``.
-Every hostile frame is drawn from a seeded ``numpy`` Generator (see :func:`hostile_frame`)
+Every hostile frame is drawn from a seeded :class:`random.Random` (see :func:`hostile_frame`)
 before ``ready`` is printed (``--pool`` per target, sent in turn; all distinct by default),
 so the flood itself costs one ``sendto`` per datagram: the relay shares a core with the
 simulator, and making frames on the fly at this rate would starve it.
@@ -26,13 +26,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import random
 import select
 import signal
 import socket
 import struct
 import time
-
-import numpy as np
 
 from autopilot.wire.mavlink import mavlink2 as M
 from autopilot.wire.mavlink import new_mav
@@ -47,9 +46,9 @@ _MSG_IDS = sorted(M.mavlink_map)
 _TARGETS = ("autopilot_sim", "sim", "autopilot_gcs")
 
 
-def _raw_v2(msg_id: int, payload: bytes, rng: np.random.Generator) -> bytes:
+def _raw_v2(msg_id: int, payload: bytes, rng: random.Random) -> bytes:
     """A MAVLink 2 frame with a valid CRC around ``payload`` (random seq and source ids)."""
-    seq, sysid, compid = (int(v) for v in rng.integers(0, 256, 3))
+    seq, sysid, compid = rng.randrange(256), rng.randrange(256), rng.randrange(256)
     header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16)
     extra = M.mavlink_map[msg_id].crc_extra if msg_id in M.mavlink_map else 0
     crc = M.x25crc(header[1:] + payload)
@@ -57,57 +56,53 @@ def _raw_v2(msg_id: int, payload: bytes, rng: np.random.Generator) -> bytes:
     return header + payload + struct.pack("<H", crc.crc)
 
 
-def _random_payload_frame(rng: np.random.Generator) -> bytes:
-    msg_id = _MSG_IDS[int(rng.integers(len(_MSG_IDS)))]
+def _random_payload_frame(rng: random.Random) -> bytes:
+    msg_id = rng.choice(_MSG_IDS)
     size = M.mavlink_map[msg_id].unpacker.size
-    return _raw_v2(msg_id, rng.bytes(size), rng)
+    return _raw_v2(msg_id, rng.randbytes(size), rng)
 
 
-def _pick(rng: np.random.Generator, values: tuple[float, ...]) -> float:
-    return values[int(rng.integers(len(values)))]
-
-
-def _extreme_message(mav: M.MAVLink, rng: np.random.Generator, target_system: int) -> M.MAVLink_message:
+def _extreme_message(mav: M.MAVLink, rng: random.Random, target_system: int) -> M.MAVLink_message:
     """A well-formed message for this project with non-finite or absurd field values."""
-    which = int(rng.integers(7))
-    nf = lambda: _pick(rng, _NON_FINITE)  # noqa: E731
-    ex = lambda: _pick(rng, _EXTREMES)  # noqa: E731
+    which = rng.randrange(7)
+    nf = lambda: rng.choice(_NON_FINITE)  # noqa: E731
+    ex = lambda: rng.choice(_EXTREMES)  # noqa: E731
     if which == 0:  # a state half that must be rejected: at least one non-finite field
         values = [ex() for _ in range(6)]
-        values[int(rng.integers(6))] = nf()
+        values[rng.randrange(6)] = nf()
         x, z, vx, vz, rate, qw = values
-        return mav.odometry_encode(int(rng.integers(0, 2**62)), M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_NED,
+        return mav.odometry_encode(rng.randrange(2**62), M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_NED,
                                    x, 0.0, z, [qw, 0.0, 0.0, 0.0], vx, 0.0, vz, 0.0, rate, 0.0,
                                    [math.nan] * 21, [math.nan] * 21, 0, 0, 0)
     if which == 1:
-        return mav.debug_vect_encode(LOAD_VECT_NAME.encode(), int(rng.integers(0, 2**62)), nf(), ex(), ex())
+        return mav.debug_vect_encode(LOAD_VECT_NAME.encode(), rng.randrange(2**62), nf(), ex(), ex())
     if which == 2:
         controls = [ex() for _ in range(16)]
-        return mav.hil_actuator_controls_encode(int(rng.integers(2**40, 2**62)), controls,
-                                                M.MAV_MODE_FLAG_SAFETY_ARMED, int(rng.integers(0, 2)))
+        return mav.hil_actuator_controls_encode(rng.randrange(2**40, 2**62), controls,
+                                                M.MAV_MODE_FLAG_SAFETY_ARMED, rng.randrange(2))
     if which == 3:
         return mav.set_position_target_local_ned_encode(0, target_system, 1, M.MAV_FRAME_LOCAL_NED,
                                                         POSITION_ONLY_MASK, nf(), ex(), nf(), ex(), ex(), ex(),
                                                         ex(), ex(), ex(), ex(), ex())
     if which == 4:
         command = (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_REQUEST_MESSAGE,
-                   M.MAV_CMD_SET_MESSAGE_INTERVAL, 65000)[int(rng.integers(5))]
+                   M.MAV_CMD_SET_MESSAGE_INTERVAL, 65000)[rng.randrange(5)]
         return mav.command_long_encode(target_system, 1, command, 0, *(ex() for _ in range(7)))
     if which == 5:
         return mav.command_int_encode(target_system, 1, M.MAV_FRAME_LOCAL_NED, M.MAV_CMD_DO_SET_MODE, 0, 0,
-                                      ex(), ex(), ex(), ex(), int(rng.integers(-2**31, 2**31)),
-                                      int(rng.integers(-2**31, 2**31)), ex())
+                                      ex(), ex(), ex(), ex(), rng.randrange(-2**31, 2**31),
+                                      rng.randrange(-2**31, 2**31), ex())
     return mav.param_set_encode(target_system, 1, b"MPC_Q_X", ex(), M.MAV_PARAM_TYPE_REAL32)
 
 
-def _wrong_target_message(mav: M.MAVLink, rng: np.random.Generator, system_id: int) -> M.MAVLink_message:
+def _wrong_target_message(mav: M.MAVLink, rng: random.Random, system_id: int) -> M.MAVLink_message:
     """A plausible command or setpoint addressed to another system or component."""
-    other = int(rng.choice([s for s in range(2, 256) if s != system_id]))
-    system, component = (other, 1) if rng.random() < 0.5 else (system_id, int(rng.integers(2, 256)))
-    which = int(rng.integers(3))
+    other = rng.choice([s for s in range(2, 256) if s != system_id])
+    system, component = (other, 1) if rng.random() < 0.5 else (system_id, rng.randrange(2, 256))
+    which = rng.randrange(3)
     if which == 0:
         return mav.set_position_target_local_ned_encode(0, system, component, M.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
-                                                        float(rng.uniform(-5, 5)), 0.0, float(rng.uniform(-5, 5)),
+                                                        rng.uniform(-5, 5), 0.0, rng.uniform(-5, 5),
                                                         0, 0, 0, 0, 0, 0, 0, 0)
     if which == 1:
         return mav.command_long_encode(system, component, M.MAV_CMD_DO_SET_MODE, 0,
@@ -115,27 +110,27 @@ def _wrong_target_message(mav: M.MAVLink, rng: np.random.Generator, system_id: i
     return mav.param_set_encode(system, component, b"MPC_HORIZON", 7.0, M.MAV_PARAM_TYPE_REAL32)
 
 
-def hostile_frame(kind: str, rng: np.random.Generator, mav: M.MAVLink, system_id: int = 1) -> bytes:
+def hostile_frame(kind: str, rng: random.Random, mav: M.MAVLink, system_id: int = 1) -> bytes:
     """One hostile datagram of ``kind`` (one of :data:`KINDS`)."""
     if kind == "random_bytes":
-        return rng.bytes(int(rng.integers(1, 300)))
+        return rng.randbytes(rng.randrange(1, 300))
     if kind == "truncated":
         frame = _random_payload_frame(rng)
-        return frame[:int(rng.integers(1, len(frame)))]
+        return frame[:rng.randrange(1, len(frame))]
     if kind == "oversized":  # a frame start claiming more than it has, or a valid frame plus junk
         if rng.random() < 0.5:
-            return bytes([0xFD, 255]) + rng.bytes(int(rng.integers(300, 4000)))
-        return _random_payload_frame(rng) + rng.bytes(int(rng.integers(300, 4000)))
+            return bytes([0xFD, 255]) + rng.randbytes(rng.randrange(300, 4000))
+        return _random_payload_frame(rng) + rng.randbytes(rng.randrange(300, 4000))
     if kind == "random_payload":
         return _random_payload_frame(rng)
     if kind == "mavlink1":
-        msg_id = int(rng.integers(256))
-        payload = rng.bytes(int(rng.integers(0, 256)))
-        seq, sysid, compid = (int(v) for v in rng.integers(0, 256, 3))
+        msg_id = rng.randrange(256)
+        payload = rng.randbytes(rng.randrange(256))
+        seq, sysid, compid = rng.randrange(256), rng.randrange(256), rng.randrange(256)
         header = struct.pack("<BBBBBB", 0xFE, len(payload), seq, sysid, compid, msg_id)
-        return header + payload + rng.bytes(2)
+        return header + payload + rng.randbytes(2)
     if kind == "unknown_id":
-        return _raw_v2(int(rng.integers(1 << 20, 1 << 24)), rng.bytes(int(rng.integers(0, 256))), rng)
+        return _raw_v2(rng.randrange(1 << 20, 1 << 24), rng.randbytes(rng.randrange(256)), rng)
     if kind == "extreme":
         return bytes(_extreme_message(mav, rng, system_id).pack(mav))
     return bytes(_wrong_target_message(mav, rng, system_id).pack(mav))
@@ -146,7 +141,7 @@ class Relay:
 
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
-        self.rng = np.random.default_rng(args.seed)
+        self.rng = random.Random(args.seed)
         self.mav = new_mav(200, 1)
         self.to_ap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.to_ap.bind(("127.0.0.1", args.listen))
@@ -172,7 +167,7 @@ class Relay:
                        "flood_s": 0.0, "rate_per_target_hz": args.rate}
 
     def _draw(self) -> tuple[str, bytes]:
-        kind = KINDS[int(self.rng.integers(len(KINDS)))]
+        kind = self.rng.choice(KINDS)
         return kind, hostile_frame(kind, self.rng, self.mav)
 
     def _sniff(self, data: bytes) -> None:
