@@ -7,13 +7,15 @@ measured states) and sends each command six times, 5 ms apart.
 
 Real time (the simulator's loss and delay act on the wall clock). The settle time is truth
 time from the first cycle flying the (5, 5) target to the last truth sample outside 0.1 m,
-from the simulator's trajectory log, next to the same flight on a clean link.
+from the simulator's trajectory log, next to the same flight on a clean link. The two flights
+fly at once, each with its own ports, so they share the host's conditions.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -67,8 +69,9 @@ def _fly(workdir: Path, faults: tuple[str, ...]) -> dict:
 
 @pytest.mark.timeout(120)
 def test_lossy_delayed_link_still_converges_to_5_5(tmp_path: Path) -> None:
-    clean = _fly(tmp_path / "clean", ())
-    lossy = _fly(tmp_path / "lossy", FAULTS)
+    with ThreadPoolExecutor(2) as pool:
+        flights = pool.submit(_fly, tmp_path / "clean", ()), pool.submit(_fly, tmp_path / "lossy", FAULTS)
+        clean, lossy = (f.result() for f in flights)
     print(f"\nlossy link ({' '.join(FAULTS)}): settle {lossy['settle_s']:.2f} s vs clean {clean['settle_s']:.2f} s; "
           f"final error {lossy['final_error_m'] * 100:.1f} cm vs {clean['final_error_m'] * 100:.1f} cm; "
           f"state units {lossy['state_units']} vs {clean['state_units']}; stale episodes "
