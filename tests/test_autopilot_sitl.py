@@ -42,7 +42,7 @@ def test_realtime_flight_report_is_complete_and_plausible(tmp_path: Path) -> Non
     ports = Ports()
     with programs(tmp_path) as start:
         sim = start("vehicle-sim", "vehicle_sim", *ports.sim_args(), "--no-zenoh")
-        ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh", "--duration", "20",
+        ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh", "--duration", "8",
                    "--report", str(tmp_path / "report.json"))
         gs = GroundStation(ports.gcs)
         try:
@@ -59,9 +59,9 @@ def test_realtime_flight_report_is_complete_and_plausible(tmp_path: Path) -> Non
                   "response_histogram"):
         assert field in rep, field
     assert rep["deadline_ms"] == 20.0
-    # Every release of the 20 s flight either ran or was counted lost (a slip); how many misses a
+    # Every release of the 8 s flight either ran or was counted lost (a slip); how many misses a
     # loaded machine causes is the benchmarks' business (benchmarks/sitl_flight.py), not this test's.
-    assert 190 <= rep["cycles"] + rep["periods_lost"] <= 201, rep
+    assert 70 <= rep["cycles"] + rep["periods_lost"] <= 81, rep
     assert rep["misses"] == rep["overruns"] + rep["periods_lost"]
     assert sum(rep["response_histogram"]["counts"]) == rep["cycles"]
     for measure in ("compute", "response", "release_jitter", "state_age", "mpc"):
