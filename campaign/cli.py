@@ -69,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     feasible.add_argument("--controller-tilt-rate", action="store_true",
                           help="bound |psi_dot| by the scenario's controller.tilt_rate_limit_rad_s too (default: by "
                                "the state limit only, as any controller may tilt)")
+    feasible.add_argument("--swing-limit-deg", type=float, default=None, metavar="DEG",
+                          help="bound the load's swing from the vertical, |theta|, too (degrees; default: none)")
     feasible.add_argument("--json", type=Path, help="also write the figures as JSON here")
     return parser
 
@@ -200,7 +202,7 @@ def _flight_ids(names: list[str], seed: int) -> list[tuple[int, int]]:
 def _feasible(args: argparse.Namespace) -> int:
     import json
 
-    from campaign.feasibility import HORIZON_S, least_angle, tolerated_hold
+    from campaign.feasibility import HORIZON_S, MARGIN, least_angle, tolerated_hold
 
     spec = load_spec(args.spec)
     ids = _flight_ids(args.flights, spec.seed if args.seed is None else args.seed)
@@ -209,16 +211,22 @@ def _feasible(args: argparse.Namespace) -> int:
         raise SpecError(f"--horizon-s {horizon_s} must be a positive number of seconds")
     if not (math.isfinite(args.longest_hold_s) and 0.0 <= args.longest_hold_s < horizon_s):
         raise SpecError(f"--longest-hold-s {args.longest_hold_s} must lie in [0, {horizon_s:g}) s (the horizon)")
+    swing = None if args.swing_limit_deg is None else math.radians(args.swing_limit_deg)
+    if swing is not None and not (math.isfinite(swing) and MARGIN < swing <= math.pi):
+        raise SpecError(f"--swing-limit-deg {args.swing_limit_deg} must lie in ({math.degrees(MARGIN):.2f}, 180] "
+                        "degrees (above the solve's margin)")
     rows = []
     for seed, index in ids:
         flight = spec.with_seed(seed).flight(index)
         round_trip_s = flight.delay_up_s + flight.delay_down_s
         rate = flight.controller.tilt_rate_limit_rad_s if args.controller_tilt_rate else None
-        options = {"horizon_s": horizon_s, "tilt_rate_rad_s": rate, "thrust_floor_n": args.thrust_floor}
+        options = {"horizon_s": horizon_s, "tilt_rate_rad_s": rate, "thrust_floor_n": args.thrust_floor,
+                   "swing_limit_rad": swing}
         instant = least_angle(flight, **options)
         hold_s, sweep = tolerated_hold(flight, from_s=round_trip_s, to_s=args.longest_hold_s, **options)
         row = {"seed": seed, "flight": index, "wind_n": math.hypot(*flight.wind_n), "gust_std_n": flight.gust_std_n,
                "round_trip_s": round_trip_s, "tilt_rate_limit_rad_s": rate, "thrust_floor_n": args.thrust_floor,
+               "swing_limit_deg": args.swing_limit_deg,
                "instant": _solve_row(instant),
                "tolerated_hold_s": hold_s, "holds": [_solve_row(r) for r in sweep]}
         rows.append(row)
@@ -240,6 +248,7 @@ def _solve_row(result: Feasibility) -> dict[str, Any]:
             "replay_max_psi_deg": result.replay["max_psi_deg"],
             "replay_max_psi_minus_theta_deg": result.replay["max_psi_minus_theta_deg"],
             "replay_max_tilt_rate_rad_s": result.replay["max_tilt_rate_rad_s"],
+            "replay_max_swing_deg": math.degrees(result.replay["max_swing_rad"]),
             "replay_verdict": result.replay["verdict"]}
 
 
@@ -249,13 +258,14 @@ def _angle_text(result: Feasibility) -> str:
     replayed = result.replay
     worst = max(replayed["max_psi_deg"], replayed["max_psi_minus_theta_deg"])
     if result.flyable:
-        judged = "flyable"
-    elif result.rate_kept:  # a limit the campaign judges
-        judged = replayed["verdict"]
-    else:
-        judged = (f"{replayed['verdict']}, tilt rate {replayed['max_tilt_rate_rad_s']:.2f} rad/s "
-                  f"over {result.tilt_rate_rad_s:g}")
-    return f"{worst:.1f} degrees ({judged})"
+        return f"{worst:.1f} degrees (flyable)"
+    judged = [replayed["verdict"]]  # the campaign's, then the solve's own limits the replay broke
+    if not result.rate_kept:
+        judged.append(f"tilt rate {replayed['max_tilt_rate_rad_s']:.2f} rad/s over {result.tilt_rate_rad_s:g}")
+    if not result.swing_kept:
+        judged.append(f"swing {math.degrees(replayed['max_swing_rad']):.1f} degrees over "
+                      f"{math.degrees(result.swing_limit_rad):g}")
+    return f"{worst:.1f} degrees ({', '.join(judged)})"
 
 
 def main(argv: list[str] | None = None) -> int:

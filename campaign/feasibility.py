@@ -8,6 +8,7 @@ optimal-control problem
     s.t. |psi(t)| <= a,  |psi(t) - theta(t)| <= a   at every grid node after the start,
          |x|, |y|, |velocities|, |rates| <= the state limit less a margin,
          |psi_dot| <= a tilt-rate limit less the margin, when one is given,
+         |theta| <= a swing limit less the margin, when one is given,
          |u_i| <= the thrust limit (u_i >= a floor, when one is given),  u held per control period,
          the simulator's failsafe law flying for the first ``hold_s`` (no command yet),
          the last node a steady state of the last command (so holding it keeps every limit),
@@ -42,9 +43,10 @@ import numpy as np
 
 from campaign.spec import FlightSpec, SpecError
 
-__all__ = ["HORIZON_S", "Feasibility", "least_angle", "replay", "tolerated_hold"]
+__all__ = ["HORIZON_S", "MARGIN", "Feasibility", "least_angle", "replay", "tolerated_hold"]
 
 HORIZON_S = 6.0  # the default horizon: room to come to rest from a start in the envelope
+MARGIN = 0.02  # the default tightening of the limits for the grid's error (m, m/s, rad, rad/s)
 
 _ANGLE_PRICE = 1e3  # cost per radian of the largest angle; the smoothing terms below are far cheaper
 _SMOOTHING = 1e-4  # per (N per period)^2 of command change and per (rad/s)^2 of rate
@@ -61,6 +63,7 @@ class Feasibility:
     replay: dict[str, Any]  # the campaign's outcome row of the replay (max angles, box, verdict, tilt rate)
     tilt_rate_rad_s: float | None = None  # the tilt-rate limit the solve kept, if any
     least_command_n: float = math.nan  # the least thrust the solve commands after the hold (nan if not found)
+    swing_limit_rad: float | None = None  # the bound on the load's |theta| the solve kept, if any
 
     @property
     def rate_kept(self) -> bool:
@@ -68,10 +71,16 @@ class Feasibility:
         return self.tilt_rate_rad_s is None or self.replay["max_tilt_rate_rad_s"] <= self.tilt_rate_rad_s
 
     @property
+    def swing_kept(self) -> bool:
+        """The replay keeps the swing limit of the solve (true when it had none)."""
+        return self.swing_limit_rad is None or self.replay["max_swing_rad"] <= self.swing_limit_rad
+
+    @property
     def flyable(self) -> bool:
         """Found, and the replay keeps every limit the campaign judges (angles within its tolerance)
-        and the tilt-rate limit of the solve, if it had one."""
-        return self.found and self.rate_kept and self.replay["verdict"] not in ("lost", "left_box", "limit_violated")
+        and the solve's own tilt-rate and swing limits, if it had them."""
+        return (self.found and self.rate_kept and self.swing_kept
+                and self.replay["verdict"] not in ("lost", "left_box", "limit_violated"))
 
 
 def _casadi() -> Any:
@@ -109,18 +118,20 @@ def _failsafe(ca: Any, spec: FlightSpec, x: Any) -> Any:
 
 
 def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HORIZON_S, substeps: int = 2,
-                margin: float = 0.02, settle_s: float = 2.0, tilt_rate_rad_s: float | None = None,
-                thrust_floor_n: float | None = None) -> Feasibility:
+                margin: float = MARGIN, settle_s: float = 2.0, tilt_rate_rad_s: float | None = None,
+                thrust_floor_n: float | None = None, swing_limit_rad: float | None = None) -> Feasibility:
     """The least largest angle with which ``spec``'s start can be kept in the box, after ``hold_s``
     (rounded up to whole control periods) of failsafe flight; see the module docstring. The box,
-    speed and rate limits are tightened by ``margin`` (m, m/s, rad/s) for the grid's error, so
+    speed, rate and swing limits are tightened by ``margin`` (m, m/s, rad/s, rad) for the grid's error, so
     that the replay, which flies the truth at its own step, is judged on the limits themselves.
     ``tilt_rate_rad_s`` bounds ``|psi_dot|`` too, after the hold (the failsafe is the
     simulator's), as a controller that limits its own tilt rate does: the flight's
     ``controller.tilt_rate_limit_rad_s`` asks whether that controller's limits allow it.
     ``thrust_floor_n`` bounds each commanded thrust from below (N, above ``-thrust_limit_n``):
     ``0`` forbids the reverse thrust, with which a trajectory may dive and flip its thrust's
-    sign to hold the tilt, out of any trim-linearised controller's reach."""
+    sign to hold the tilt, out of any trim-linearised controller's reach. ``swing_limit_rad``
+    bounds the load's angle from the vertical, ``|theta|``, after the start: how far from
+    hanging straight the load must swing for the flight to be kept."""
     ca = _casadi()
     cfg, truth = spec.controller, spec.truth
     period = cfg.dt_s
@@ -130,6 +141,8 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
         raise SpecError(f"substeps {substeps} must be >= 1")
     if tilt_rate_rad_s is not None and not (math.isfinite(tilt_rate_rad_s) and tilt_rate_rad_s > margin):
         raise SpecError(f"tilt-rate limit {tilt_rate_rad_s!r} rad/s must be finite and above the margin {margin:g}")
+    if swing_limit_rad is not None and not (math.isfinite(swing_limit_rad) and margin < swing_limit_rad <= math.pi):
+        raise SpecError(f"swing limit {swing_limit_rad!r} rad must lie in ({margin:g}, pi] (above the margin)")
     floor = -truth.thrust_limit_n if thrust_floor_n is None else thrust_floor_n
     if not (math.isfinite(floor) and -truth.thrust_limit_n <= floor < truth.thrust_limit_n):
         raise SpecError(f"thrust floor {thrust_floor_n!r} N must lie in [-{truth.thrust_limit_n:g}, "
@@ -179,6 +192,8 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
     if tilt_rate_rad_s is not None:
         rate = min(limit, tilt_rate_rad_s - margin)
         opti.subject_to(opti.bounded(-rate, x[6, held * substeps + 1:], rate))
+    if swing_limit_rad is not None:
+        opti.subject_to(opti.bounded(-(swing_limit_rad - margin), after[3, :], swing_limit_rad - margin))
     opti.subject_to(opti.bounded(floor, ca.vec(u[:, held:]), truth.thrust_limit_n))
     if held:
         opti.subject_to(ca.vec(u[:, :held]) == truth.hover_thrust_n)  # unused: the failsafe flies
@@ -203,13 +218,14 @@ def least_angle(spec: FlightSpec, hold_s: float = 0.0, *, horizon_s: float = HOR
     least_command = float(commands[:, held:].min()) if found else math.nan  # held < periods: checked above
     return Feasibility(hold_s=held * period, found=found, status=status, least_angle_deg=least,
                        replay=replay(spec, held, commands.T, settle_s), tilt_rate_rad_s=tilt_rate_rad_s,
-                       least_command_n=least_command)
+                       least_command_n=least_command, swing_limit_rad=swing_limit_rad)
 
 
 def replay(spec: FlightSpec, held_periods: int, commands_n: np.ndarray, settle_s: float) -> dict[str, Any]:
     """Fly ``commands_n`` (periods, 2) on the campaign's simulator after ``held_periods`` of its
     failsafe, hold the last for ``settle_s``; the campaign's outcome row of that truth, with the
-    largest ``|psi_dot|`` after the hold (``max_tilt_rate_rad_s``)."""
+    largest ``|psi_dot|`` after the hold (``max_tilt_rate_rad_s``) and the largest ``|theta|``
+    (``max_swing_rad``)."""
     from campaign.closed_loop import outcome
     from vehicle_sim.disturbances import Wind
     from vehicle_sim.sim import Simulator
@@ -226,6 +242,7 @@ def replay(spec: FlightSpec, held_periods: int, commands_n: np.ndarray, settle_s
     row = outcome(spec, trace, [], 0, "")
     after_hold = trace[int(round(held_periods * period / spec.step_s)) + 1:, 6]
     row["max_tilt_rate_rad_s"] = float(np.max(np.abs(after_hold)))  # the settle alone is steps long
+    row["max_swing_rad"] = float(np.max(np.abs(trace[:, 3])))
     return row
 
 

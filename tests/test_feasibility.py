@@ -85,14 +85,17 @@ def test_the_tolerated_hold_is_the_last_flyable_one_of_the_steps() -> None:
     assert best == pytest.approx(0.4) and len(solves) == 1  # the first hold is always tried
 
 
-def test_a_tilt_rate_limit_and_a_thrust_floor_are_kept_and_cost_angle() -> None:
+def test_a_tilt_rate_limit_a_thrust_floor_and_a_swing_limit_are_kept_and_cost_angle() -> None:
     """After a 0.4 s hold 1 m from the wall in 4.3 N, the unbounded solve tilts at over 2 rad/s
-    on the simulator and commands reverse thrust. Bounded by 2 rad/s it is still flyable within
-    that rate, at the same least angle; a replay over the solve's rate limit is not flyable.
-    With no reverse thrust it needs more tilt, and every command is at or above the floor."""
+    on the simulator, commands reverse thrust and swings the load past 40 degrees. Bounded by
+    2 rad/s it is still flyable within that rate, at the same least angle; a replay over the
+    solve's rate limit is not flyable. With no reverse thrust it needs more tilt, and every
+    command is at or above the floor. With the swing bounded at 30 degrees it needs more tilt,
+    and the replay keeps the bound; a replay over it is not flyable."""
     flight = _flight(-9.0, 0.0, 180.0, 0.7)
     free, bounded = (least_angle(flight, 0.4, tilt_rate_rad_s=rate, **SHORT) for rate in (None, 2.0))
     assert free.flyable and free.replay["max_tilt_rate_rad_s"] > 2.0 and free.least_command_n < -1.0
+    assert free.replay["max_swing_rad"] > math.radians(40.0)
     assert bounded.flyable and bounded.replay["max_tilt_rate_rad_s"] <= 2.0
     assert bounded.least_angle_deg == pytest.approx(free.least_angle_deg, abs=0.05)  # the trim tilt bounds both
     too_fast = dataclasses.replace(bounded, tilt_rate_rad_s=0.9 * bounded.replay["max_tilt_rate_rad_s"])
@@ -102,10 +105,20 @@ def test_a_tilt_rate_limit_and_a_thrust_floor_are_kept_and_cost_angle() -> None:
     forward = least_angle(flight, 0.4, thrust_floor_n=0.0, **SHORT)
     assert forward.found and forward.least_command_n >= -1e-6
     assert forward.least_angle_deg > free.least_angle_deg + 1.0
+    hanging = least_angle(flight, 0.4, swing_limit_rad=math.radians(30.0), **SHORT)
+    assert hanging.flyable and hanging.replay["max_swing_rad"] <= math.radians(30.0)
+    assert hanging.least_angle_deg > free.least_angle_deg + 1.0
+    swung = hanging.replay["max_swing_rad"]
+    too_far = dataclasses.replace(hanging, swing_limit_rad=0.9 * swung)
+    assert not too_far.swing_kept and not too_far.flyable
+    assert _angle_text(too_far).endswith(f"(timed_out, swing {math.degrees(swung):.1f} degrees "
+                                         f"over {math.degrees(0.9 * swung):g})")
     with pytest.raises(SpecError, match="tilt-rate limit 0.01 rad/s must be finite and above the margin 0.02"):
         least_angle(flight, tilt_rate_rad_s=0.01)
     with pytest.raises(SpecError, match=r"thrust floor 20.0 N must lie in \[-20, 20\) N, the thrust limit"):
         least_angle(flight, thrust_floor_n=20.0)
+    with pytest.raises(SpecError, match=r"swing limit 0.01 rad must lie in \(0.02, pi\] \(above the margin\)"):
+        least_angle(flight, swing_limit_rad=0.01)
 
 
 def test_cli_rejects_a_bad_flight_name_and_a_hold_past_the_horizon(capsys: pytest.CaptureFixture[str]) -> None:
@@ -117,6 +130,8 @@ def test_cli_rejects_a_bad_flight_name_and_a_hold_past_the_horizon(capsys: pytes
     assert "--longest-hold-s 2.0 must lie in [0, 2) s (the horizon)" in capsys.readouterr().err
     assert main(["feasible", "campaigns/envelope.toml", "3", "--horizon-s", "nan"]) == 2
     assert "--horizon-s nan must be a positive number of seconds" in capsys.readouterr().err
+    assert main(["feasible", "campaigns/envelope.toml", "3", "--swing-limit-deg", "1"]) == 2
+    assert "--swing-limit-deg 1.0 must lie in (1.15, 180] degrees (above the solve's margin)" in capsys.readouterr().err
 
 
 def test_cli_prints_and_writes_each_flight(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -125,7 +140,7 @@ def test_cli_prints_and_writes_each_flight(tmp_path, capsys: pytest.CaptureFixtu
                         '[wind]\nforce_n = [1.5, 0.0]\n')
     out = tmp_path / "feasibility.json"
     assert main(["feasible", str(scenario), "0", "--longest-hold-s", "0", "--controller-tilt-rate",
-                 "--horizon-s", "3", "--json", str(out)]) == 0
+                 "--swing-limit-deg", "30", "--horizon-s", "3", "--json", str(out)]) == 0
     line = capsys.readouterr().out.strip()
     assert line.startswith("3:0: wind 1.50 N; at once ") and line.endswith("flyable after a hold of up to 0.0 s")
     written = json.loads(out.read_text())
@@ -137,5 +152,6 @@ def test_cli_prints_and_writes_each_flight(tmp_path, capsys: pytest.CaptureFixtu
     assert rate == parse_spec(tomllib.loads(scenario.read_text())).flight(0).controller.tilt_rate_limit_rad_s
     assert 0.0 < flight["instant"]["replay_max_tilt_rate_rad_s"] <= rate
     assert flight["thrust_floor_n"] is None and -20.0 <= flight["instant"]["least_command_n"] <= 20.0
+    assert flight["swing_limit_deg"] == 30.0 and 0.0 < flight["instant"]["replay_max_swing_deg"] <= 30.0
     trim = _trim_tilt_deg(parse_spec(tomllib.loads(scenario.read_text())).with_seed(3).flight(0))
     assert flight["instant"]["least_angle_deg"] == pytest.approx(trim, abs=0.05)
