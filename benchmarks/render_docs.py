@@ -159,6 +159,8 @@ def _envelope() -> tuple[Row, ...]:
 _FEASIBILITY_FLIGHTS = ("0:174", "0:919", "0:1008", "1:252", "1:1139", "1:1637", "1:1739",
                         "0:714", "0:185", "0:681", "0:1380", "0:1485")
 
+_SWING_FLIGHTS = ("0:174", "0:919", "0:1276", "1:1139", "1:1637")  # the envelope's bad flights at 2 rad/s
+
 
 def _feasibility(d: Data) -> tuple[Row, ...]:
     """One row per flight of ``campaign feasible --json``."""
@@ -253,6 +255,13 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               "from the controller's own state at 0.38 s: -16.8 N on one thruster, a 5 m dive at up to 10 m/s), "
               "which a controller linearised about a trim does not find",
               _feasibility),
+    *(Benchmark(f"feasibility_swing_{deg}", "python -m campaign feasible campaigns/envelope.toml "
+                + " ".join(_SWING_FLIGHTS) + f" --controller-tilt-rate --thrust-floor 0 --swing-limit-deg {deg}"
+                + f" --json docs/data/feasibility_swing_{deg}.json",
+                f"the envelope's five bad flights of `feasibility_forward_thrust` with the load's swing from the "
+                f"vertical bounded as well, |theta| <= {deg} degrees, on the trajectory and on its replay (the "
+                "controller's own flights of them swing it to 56-64 degrees)",
+                _feasibility) for deg in (35, 30)),
     Benchmark("soak", "python benchmarks/soak.py --minutes 10 --json docs/data/soak.json",
               "vehicle-sim and the autopilot in real time for 10 minutes, a new random target in |x|, |y| <= 5 m "
               "every 10 s, while a busy loop spins on the last core (the autopilot under SCHED_FIFO, as it asks "
