@@ -60,7 +60,7 @@ class Feasibility:
     found: bool  # IPOPT converged
     status: str  # IPOPT's return status
     least_angle_deg: float  # the optimum's largest |psi| or |psi - theta| on the grid (nan if not found)
-    replay: dict[str, Any]  # the campaign's outcome row of the replay (max angles, box, verdict, tilt rate)
+    replay: dict[str, Any]  # the campaign's outcome row of the replay (max angles, box, verdict, tilt rate, swing)
     tilt_rate_rad_s: float | None = None  # the tilt-rate limit the solve kept, if any
     least_command_n: float = math.nan  # the least thrust the solve commands after the hold (nan if not found)
     swing_limit_rad: float | None = None  # the bound on the load's |theta| the solve kept, if any
