@@ -260,7 +260,7 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                 + f" --json docs/data/feasibility_swing_{deg}.json",
                 f"the envelope's five bad flights of `feasibility_forward_thrust` with the load's swing from the "
                 f"vertical bounded as well, |theta| <= {deg} degrees, on the trajectory and on its replay (the "
-                "controller's own flights of them swing it to 56-64 degrees)",
+                "controller's own swings on them are in `docs/robustness.md`)",
                 _feasibility) for deg in (35, 30)),
     Benchmark("soak", "python benchmarks/soak.py --minutes 10 --json docs/data/soak.json",
               "vehicle-sim and the autopilot in real time for 10 minutes, a new random target in |x|, |y| <= 5 m "
