@@ -202,7 +202,7 @@ def _flight_ids(names: list[str], seed: int) -> list[tuple[int, int]]:
 def _feasible(args: argparse.Namespace) -> int:
     import json
 
-    from campaign.feasibility import HORIZON_S, MARGIN, least_angle, tolerated_hold
+    from campaign.feasibility import HORIZON_S, MARGIN, controller_flight, least_angle, tolerated_hold
 
     spec = load_spec(args.spec)
     ids = _flight_ids(args.flights, spec.seed if args.seed is None else args.seed)
@@ -222,16 +222,24 @@ def _feasible(args: argparse.Namespace) -> int:
         rate = flight.controller.tilt_rate_limit_rad_s if args.controller_tilt_rate else None
         options = {"horizon_s": horizon_s, "tilt_rate_rad_s": rate, "thrust_floor_n": args.thrust_floor,
                    "swing_limit_rad": swing}
+        flown = controller_flight(flight)
         instant = least_angle(flight, **options)
         hold_s, sweep = tolerated_hold(flight, from_s=round_trip_s, to_s=args.longest_hold_s, **options)
         row = {"seed": seed, "flight": index, "wind_n": math.hypot(*flight.wind_n), "gust_std_n": flight.gust_std_n,
                "round_trip_s": round_trip_s, "tilt_rate_limit_rad_s": rate, "thrust_floor_n": args.thrust_floor,
                "swing_limit_deg": args.swing_limit_deg,
+               "controller": {"verdict": flown["verdict"], "limit": flown["limit"],
+                              "limit_excess_deg": flown["limit_excess"],
+                              "max_psi_deg": flown["max_psi_deg"],
+                              "max_psi_minus_theta_deg": flown["max_psi_minus_theta_deg"],
+                              "max_tilt_rate_rad_s": flown["max_tilt_rate_rad_s"],
+                              "max_swing_deg": math.degrees(flown["max_swing_rad"])},
                "instant": _solve_row(instant),
                "tolerated_hold_s": hold_s, "holds": [_solve_row(r) for r in sweep]}
         rows.append(row)
         at_round_trip = sweep[0]
-        print(f"{seed}:{index}: wind {row['wind_n']:.2f} N; at once {_angle_text(instant)}; "
+        print(f"{seed}:{index}: wind {row['wind_n']:.2f} N; the controller {_flown_text(flown)}; "
+              f"at once {_angle_text(instant)}; "
               f"after the round trip ({at_round_trip.hold_s:.1f} s) {_angle_text(at_round_trip)}; "
               f"flyable after a hold of up to {'-' if hold_s is None else f'{hold_s:.1f} s'}", flush=True)
     if args.json is not None:
@@ -250,6 +258,11 @@ def _solve_row(result: Feasibility) -> dict[str, Any]:
             "replay_max_tilt_rate_rad_s": result.replay["max_tilt_rate_rad_s"],
             "replay_max_swing_deg": math.degrees(result.replay["max_swing_rad"]),
             "replay_verdict": result.replay["verdict"]}
+
+
+def _flown_text(row: dict[str, Any]) -> str:
+    worst = max(row["max_psi_deg"], row["max_psi_minus_theta_deg"])
+    return f"{row['verdict']}, {worst:.1f} degrees, swing {math.degrees(row['max_swing_rad']):.1f}"
 
 
 def _angle_text(result: Feasibility) -> str:

@@ -43,7 +43,7 @@ import numpy as np
 
 from campaign.spec import FlightSpec, SpecError
 
-__all__ = ["HORIZON_S", "MARGIN", "Feasibility", "least_angle", "replay", "tolerated_hold"]
+__all__ = ["HORIZON_S", "MARGIN", "Feasibility", "controller_flight", "least_angle", "replay", "tolerated_hold"]
 
 HORIZON_S = 6.0  # the default horizon: room to come to rest from a start in the envelope
 MARGIN = 0.02  # the default tightening of the limits for the grid's error (m, m/s, rad, rad/s)
@@ -239,9 +239,23 @@ def replay(spec: FlightSpec, held_periods: int, commands_n: np.ndarray, settle_s
         sim.advance(period)
     sim.advance(round(settle_s / spec.step_s) * spec.step_s)
     trace = np.frombuffer(sim.trace).reshape(-1, 8)
-    row = outcome(spec, trace, [], 0, "")
-    after_hold = trace[int(round(held_periods * period / spec.step_s)) + 1:, 6]
-    row["max_tilt_rate_rad_s"] = float(np.max(np.abs(after_hold)))  # the settle alone is steps long
+    return _with_extremes(outcome(spec, trace, [], 0, ""), trace, int(round(held_periods * period / spec.step_s)) + 1)
+
+
+def controller_flight(spec: FlightSpec) -> dict[str, Any]:
+    """The flight as ``campaign run`` flies it, by the scenario's controller (the yardstick's
+    answer beside what the controller did): its row, with the largest ``|psi_dot|``
+    (``max_tilt_rate_rad_s``) and ``|theta|`` (``max_swing_rad``) of the truth."""
+    from campaign.closed_loop import Flight
+
+    flight = Flight(spec)
+    row = flight.run()
+    return _with_extremes(row, np.frombuffer(flight.sim.trace).reshape(-1, 8), 0)
+
+
+def _with_extremes(row: dict[str, Any], trace: np.ndarray, first_step: int) -> dict[str, Any]:
+    """``row`` with the largest ``|psi_dot|`` from integration step ``first_step`` on and the largest ``|theta|``."""
+    row["max_tilt_rate_rad_s"] = float(np.max(np.abs(trace[first_step:, 6])))
     row["max_swing_rad"] = float(np.max(np.abs(trace[:, 3])))
     return row
 

@@ -12,6 +12,7 @@ import pytest
 import scipy.optimize
 
 from campaign.cli import _angle_text, main
+from campaign.closed_loop import fly
 from campaign.feasibility import least_angle, tolerated_hold
 from campaign.spec import SpecError, parse_spec
 from vehicle_sim.disturbances import Wind
@@ -141,7 +142,11 @@ def test_cli_prints_and_writes_each_flight(tmp_path, capsys: pytest.CaptureFixtu
     assert main(["feasible", str(scenario), "0", "--longest-hold-s", "0", "--controller-tilt-rate",
                  "--swing-limit-deg", "30", "--horizon-s", "3", "--json", str(out)]) == 0
     line = capsys.readouterr().out.strip()
-    assert line.startswith("3:0: wind 1.50 N; at once ") and line.endswith("flyable after a hold of up to 0.0 s")
+    spec = parse_spec(tomllib.loads(scenario.read_text())).with_seed(3).flight(0)
+    flown = fly(spec)  # the flight as campaign run flies it
+    assert line.startswith(f"3:0: wind 1.50 N; the controller {flown['verdict']}, "
+                           f"{max(flown['max_psi_deg'], flown['max_psi_minus_theta_deg']):.1f} degrees, swing ")
+    assert "; at once " in line and line.endswith("flyable after a hold of up to 0.0 s")
     written = json.loads(out.read_text())
     assert written["horizon_s"] == 3.0
     (flight,) = written["flights"]
@@ -152,5 +157,11 @@ def test_cli_prints_and_writes_each_flight(tmp_path, capsys: pytest.CaptureFixtu
     assert 0.0 < flight["instant"]["replay_max_tilt_rate_rad_s"] <= rate
     assert flight["thrust_floor_n"] is None and -20.0 <= flight["instant"]["least_command_n"] <= 20.0
     assert flight["swing_limit_deg"] == 30.0 and 0.0 < flight["instant"]["replay_max_swing_deg"] <= 30.0
-    trim = _trim_tilt_deg(parse_spec(tomllib.loads(scenario.read_text())).with_seed(3).flight(0))
+    controller = flight["controller"]
+    assert (controller["verdict"], controller["limit"], controller["limit_excess_deg"]) == (
+        flown["verdict"], flown["limit"], flown["limit_excess"])
+    assert (controller["max_psi_deg"], controller["max_psi_minus_theta_deg"]) == (
+        flown["max_psi_deg"], flown["max_psi_minus_theta_deg"])
+    assert 0.0 < controller["max_swing_deg"] < 30.0 and 0.0 < controller["max_tilt_rate_rad_s"] <= rate + 0.1
+    trim = _trim_tilt_deg(spec)
     assert flight["instant"]["least_angle_deg"] == pytest.approx(trim, abs=0.05)
