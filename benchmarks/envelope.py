@@ -57,13 +57,18 @@ def _fly(tree: Path, seed: int, flights: int, out: Path) -> tuple[dict[str, Any]
                     "--seed", str(seed), "--out", str(out), "--no-figures"],
                    check=True, cwd=tree, env=env, stdout=subprocess.DEVNULL)
     summary = json.loads((out / "summary.json").read_text())
-    table = pd.read_parquet(out / "results.parquet", columns=["flight", "verdict", "limit", "deadline_overruns"])
+    table = pd.read_parquet(out / "results.parquet",
+                            columns=["flight", "verdict", "limit", "limit_excess", "deadline_overruns"])
     figures = {k: summary[k] for k in _SUMMARY_KEYS}
     # over an angle limit whatever the verdict (an exit from the box hides it there), from the
     # rows, which every tree's campaign writes
     figures["over_angle_limit"] = int((table["limit"] != "").sum())
     # which flights overran, so that a slow cycle can be flown again (without --out the results are not kept)
     figures["overrun_flights"] = sorted(int(i) for i in table.loc[table["deadline_overruns"] > 0, "flight"])[:_LISTED]
+    # the bad flights themselves, so that the yardstick's files can be checked to follow them all
+    bad = table[table["verdict"].isin(BAD)].sort_values("flight")
+    figures["bad_flights"] = [{"flight": int(r.flight), "verdict": str(r.verdict), "limit": str(r.limit),
+                               "limit_excess_deg": float(r.limit_excess)} for r in bad.itertuples()]
     return figures, table[["flight", "verdict"]].to_dict("records")
 
 

@@ -1,10 +1,11 @@
-"""Render ``docs/benchmarks.md`` from the benchmarks' own JSON in ``docs/data/``.
+"""Render ``docs/benchmarks.md``, and the README's "Where it stands", from the benchmarks' own JSON in ``docs/data/``.
 
 Usage: ``python benchmarks/render_docs.py [--check]``. Each benchmark writes its figures with
 ``--json docs/data/NAME.json`` (the command is in :data:`BENCHMARKS`); this script turns them into
-the one table readers see, so a figure is written down in exactly one place and cannot drift
-from its measurement. ``--check`` exits 1 when ``docs/benchmarks.md`` is not what the data
-renders to (the test suite runs it).
+the one table readers see, and the README's summary of the envelope into the text between its
+:data:`README_BLOCK` markers, so a figure is written down in exactly one place and cannot drift
+from its measurement. ``--check`` exits 1 when either is not what the data renders to (the
+test suite checks both).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +22,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "docs" / "data"
 OUT = ROOT / "docs" / "benchmarks.md"
+README = ROOT / "README.md"
 
 Data = dict[str, Any]
 
@@ -171,10 +174,19 @@ def _feasibility(d: Data) -> tuple[Row, ...]:
             worst = max(r["replay_max_psi_deg"], r["replay_max_psi_minus_theta_deg"])
             return f"{worst:.1f}" + ("" if r["flyable"] else f" ({r['replay_verdict']})")
         hold = f["tolerated_hold_s"]
-        return (f"{f['wind_n']:.2f} N, gusts {f['gust_std_n']:.2f} N; {angle(f['instant'])}; "
+        flown = f"the controller {_flown(f['controller'])}; " if "controller" in f else ""  # since 2026-12-25
+        return (f"{f['wind_n']:.2f} N, gusts {f['gust_std_n']:.2f} N; {flown}{angle(f['instant'])}; "
                 f"{f['round_trip_s'] * 1e3:.0f} ms: {angle(f['holds'][0])}; "
                 + ("-" if hold is None else f"{hold:.1f} s"))
     return tuple(Row(f"flight {f['seed']}:{f['flight']}", lambda _d, f=f: text(f)) for f in d["flights"])
+
+
+def _flown(c: Data) -> str:
+    """The controller's own flight of a yardstick row: its verdict, the limit it broke and by how
+    much, its largest angle and the load's largest swing (degrees)."""
+    broke = f" ({c['limit']} +{c['limit_excess_deg']:.1f})" if c["limit"] else ""
+    worst = max(c["max_psi_deg"], c["max_psi_minus_theta_deg"])
+    return f"{c['verdict']}{broke}, {worst:.1f}, swing {c['max_swing_deg']:.1f}"
 
 
 BENCHMARKS: tuple[Benchmark, ...] = (
@@ -232,11 +244,15 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               "could any controller have kept these envelope flights within every limit? Optimal control on the "
               "truth with its mean wind known (IPOPT through CasADi; the module docstring of "
               "`campaign/feasibility.py` states the problem), each trajectory found flown again on the simulator "
-              "and judged by the campaign's verdict. The first seven are the envelope's bad flights (out of the "
-              "box or over an angle limit); the last five are flights of seed 0 with 4 N or more of wind that the "
+              "and judged by the campaign's verdict. The first seven were the envelope's bad flights (out of the "
+              "box or over an angle limit) when this benchmark was first run, with an earlier controller (the "
+              "controller column says what this tree's controller makes of them); the last five are flights of "
+              "seed 0 with 4 N or more of wind that the "
               "controller flew within every limit, the five that start nearest a wall on the downwind side of "
               "either axis. Per flight: "
-              "wind and gusts; the largest angle (degrees) of the least-angle trajectory with no reaction time; "
+              "wind and gusts; the controller's own flight (`campaign run`'s verdict, the limit it broke and by "
+              "how many degrees, its largest angle and the load's largest swing from the vertical, degrees); "
+              "the largest angle (degrees) of the least-angle trajectory with no reaction time; "
               "the same after the flight's loop round trip of failsafe flight; the longest such hold after which "
               "a flyable trajectory is still found (one period at a time)",
               _feasibility),
@@ -259,8 +275,7 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                 + " ".join(_SWING_FLIGHTS) + f" --controller-tilt-rate --thrust-floor 0 --swing-limit-deg {deg}"
                 + f" --json docs/data/feasibility_swing_{deg}.json",
                 f"the envelope's five bad flights of `feasibility_forward_thrust` with the load's swing from the "
-                f"vertical bounded as well, |theta| <= {deg} degrees, on the trajectory and on its replay (the "
-                "controller's own swings on them are in `docs/robustness.md`)",
+                f"vertical bounded as well, |theta| <= {deg} degrees, on the trajectory and on its replay",
                 _feasibility) for deg in (35, 30)),
     Benchmark("soak", "python benchmarks/soak.py --minutes 10 --json docs/data/soak.json",
               "vehicle-sim and the autopilot in real time for 10 minutes, a new random target in |x|, |y| <= 5 m "
@@ -312,6 +327,99 @@ def conditions(c: Data) -> str:
             f"{c['loadavg_1min'][1]:.1f} after.")
 
 
+_BAD = ("limit_violated", "left_box", "lost")
+README_BLOCK = ("<!-- where-it-stands: generated by benchmarks/render_docs.py from docs/data; do not edit -->",
+                "<!-- /where-it-stands -->")
+
+
+def _span(values: list[float], unit: str, digits: int = 1) -> str:
+    lo, hi = min(values), max(values)
+    return f"{lo:.{digits}f}{unit}" if f"{lo:.{digits}f}" == f"{hi:.{digits}f}" else \
+        f"{lo:.{digits}f} to {hi:.{digits}f}{unit}"
+
+
+def _holds(flights: list[Data]) -> str:
+    """The tolerated holds of yardstick rows: their span, and the flights with none."""
+    found = [f["tolerated_hold_s"] for f in flights if f["tolerated_hold_s"] is not None]
+    none = [f"{f['seed']}:{f['flight']}" for f in flights if f["tolerated_hold_s"] is None]
+    text = f"after a hold of {_span(found, ' s')}" if found else ""
+    if none:
+        text += ("; " if text else "") + f"none found for {', '.join(none)} after its loop round trip"
+    return text
+
+
+def _broken(c: Data) -> str:
+    """What the controller's flight of a yardstick row broke, in words."""
+    if c["verdict"] == "limit_violated":
+        return f"{c['limit']}, by {c['limit_excess_deg']:.1f} degrees"
+    return {"left_box": "out of the box", "lost": "lost"}[c["verdict"]]
+
+
+def where_it_stands(data_dir: Path = DATA) -> str:
+    """The README's paragraph on where the declared envelope stands, from ``envelope.json`` and
+    the yardstick's files (``feasibility_forward_thrust.json``, ``feasibility_swing_*.json``)."""
+    def load(name: str) -> Data | None:
+        path = data_dir / f"{name}.json"
+        return json.loads(path.read_text()) if path.exists() else None
+
+    envelope = load("envelope")
+    if envelope is None:
+        return "**Where it stands.** The envelope benchmark has not been run in this revision."
+    runs = [entry["ours"] for entry in envelope["seeds"].values()]
+    total = sum(r["flights"] for r in runs)
+    admissible = total - sum(r["refused"] for r in runs)
+    arrived = sum(r["arrived"] for r in runs)
+    seeds = " and ".join(envelope["seeds"])
+    text = (f"**Where it stands.** On the declared envelope (seeds {seeds}, {total} flights; run of "
+            f"{envelope['conditions']['date'][:10]}, tree {envelope['commit']}) {sum(r['lost'] for r in runs)} "
+            f"flights are lost and {sum(r['left_box'] for r in runs)} leave the box, and "
+            f"{sum(r['over_angle_limit'] for r in runs)} break an angle limit by more than its 1 degree. "
+            f"{arrived} of the {admissible} flights with an admissible target arrive "
+            f"({arrived / admissible:.0%}).")
+    forward = load("feasibility_forward_thrust")
+    if forward is None or not all("controller" in f for f in forward["flights"]):
+        return text
+    bad = [f for f in forward["flights"] if f["controller"]["verdict"] in _BAD]
+    if all("bad_flights" in r for r in runs):  # recorded since 2026-12-25
+        in_run = [(int(seed), b["flight"]) for seed, entry in envelope["seeds"].items()
+                  for b in entry["ours"]["bad_flights"]]
+        followed = {(f["seed"], f["flight"]) for f in forward["flights"]}
+        missing = [f"{seed}:{flight}" for seed, flight in in_run if (seed, flight) not in followed]
+        text += (f" The yardstick follows {len(in_run) - len(missing)} of the run's {len(in_run)} bad flights"
+                 + (f", not {', '.join(missing)}." if missing else "."))
+    if not bad:
+        return text + " The controller flies every flight the yardstick follows within its limits."
+    names = ", ".join(f"{f['seed']}:{f['flight']} ({_broken(f['controller'])})" for f in bad)
+    text += (f" Of the flights the yardstick follows, the controller breaks a limit on {len(bad)}: {names}, "
+             f"in {_span([f['wind_n'] for f in bad], ' N', 2)} of wind with "
+             f"{_span([1e3 * f['round_trip_s'] for f in bad], ' ms', 0)} of link delay both ways together; its "
+             f"flights of them swing the load to {_span([f['controller']['max_swing_deg'] for f in bad], ' degrees')} "
+             "from the vertical. `campaign feasible` finds each flyable on the truth within every limit, with the "
+             "controller's tilt rate and no reverse thrust (`--controller-tilt-rate --thrust-floor 0`): "
+             f"{_holds(bad)}.")
+    wanted = {(f["seed"], f["flight"]) for f in bad}
+    for deg in (35, 30):
+        swing = load(f"feasibility_swing_{deg}")
+        if swing is None:
+            continue
+        rows = [f for f in swing["flights"] if (f["seed"], f["flight"]) in wanted]
+        if rows:
+            text += f" With the load kept within {deg} degrees of the vertical as well: {_holds(rows)}."
+    return text
+
+
+def readme_with_block(readme: str, block: str) -> str:
+    """``readme`` with the text between the :data:`README_BLOCK` markers replaced by ``block``,
+    wrapped as the README is."""
+    start, end = README_BLOCK
+    block = textwrap.fill(block, width=92, break_long_words=False, break_on_hyphens=False)
+    head, found, rest = readme.partition(start + "\n")
+    middle, found_end, tail = rest.partition(end)
+    if not found or not found_end:
+        raise ValueError(f"README.md lacks the markers {start!r} and {end!r}")
+    return head + start + "\n" + block + "\n" + end + tail
+
+
 def render(data_dir: Path = DATA) -> str:
     """The Markdown of every benchmark whose data file exists, and the commands of those that do not."""
     lines = ["# Benchmark figures", "",
@@ -343,15 +451,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="exit 1 if docs/benchmarks.md is out of date")
     args = parser.parse_args(argv)
-    text = render()
+    pages = {OUT: render(), README: readme_with_block(README.read_text(), where_it_stands())}
     if args.check:
-        if not OUT.exists() or OUT.read_text() != text:
-            print(f"{OUT.relative_to(ROOT)} is out of date: run python benchmarks/render_docs.py", file=sys.stderr)
-            return 1
-        return 0
+        stale = [path for path, text in pages.items() if not path.exists() or path.read_text() != text]
+        for path in stale:
+            print(f"{path.relative_to(ROOT)} is out of date: run python benchmarks/render_docs.py", file=sys.stderr)
+        return 1 if stale else 0
     OUT.parent.mkdir(exist_ok=True)
-    OUT.write_text(text)
-    print(f"wrote {OUT.relative_to(ROOT)}")
+    for path, text in pages.items():
+        if not path.exists() or path.read_text() != text:
+            path.write_text(text)
+            print(f"wrote {path.relative_to(ROOT)}")
     return 0
 
 

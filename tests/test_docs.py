@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -33,6 +34,58 @@ def test_the_benchmark_page_is_rendered_from_its_data() -> None:
     docs = _render_docs()
     assert (ROOT / "docs" / "benchmarks.md").read_text() == docs.render(), \
         "docs/benchmarks.md is out of date: run python benchmarks/render_docs.py"
+
+
+def test_the_readme_says_where_the_envelope_stands_as_its_data_do() -> None:
+    docs = _render_docs()
+    readme = (ROOT / "README.md").read_text()
+    assert readme == docs.readme_with_block(readme, docs.where_it_stands()), \
+        "README.md is out of date: run python benchmarks/render_docs.py"
+
+
+def _yardstick_row(seed: int, flight: int, verdict: str, hold_s: float | None, **controller: Any) -> dict[str, Any]:
+    return {"seed": seed, "flight": flight, "wind_n": 4.0 + flight / 1000, "round_trip_s": 0.1 + flight / 10_000,
+            "tolerated_hold_s": hold_s,
+            "controller": {"verdict": verdict, "limit": "psi" if verdict == "limit_violated" else "",
+                           "limit_excess_deg": 0.0, "max_psi_deg": 25.0, "max_psi_minus_theta_deg": 20.0,
+                           "max_swing_deg": 40.0, **controller}}
+
+
+def test_where_it_stands_counts_the_runs_and_names_the_bad_flights(tmp_path: Path) -> None:
+    docs = _render_docs()
+    run = {"flights": 2000, "arrived": 700, "refused": 2, "lost": 0, "left_box": 1, "over_angle_limit": 3}
+    (tmp_path / "envelope.json").write_text(json.dumps({
+        "commit": "abc1234", "conditions": {"date": "2026-12-24 20:15 UTC"},
+        "seeds": {"0": {"ours": run, "baseline": {**run, "lost": 9}}, "1": {"ours": {**run, "arrived": 720}}}}))
+    assert docs.where_it_stands(tmp_path) == (
+        "**Where it stands.** On the declared envelope (seeds 0 and 1, 4000 flights; run of 2026-12-24, tree "
+        "abc1234) 0 flights are lost and 2 leave the box, and 6 break an angle limit by more than its 1 degree. "
+        "1420 of the 3996 flights with an admissible target arrive (36%).")  # the baseline's counts are not ours
+    rows = [_yardstick_row(0, 174, "limit_violated", 0.3, limit_excess_deg=7.3, max_swing_deg=64.1),
+            _yardstick_row(0, 3, "arrived", 1.5),
+            _yardstick_row(1, 919, "left_box", None, limit="", max_swing_deg=59.2)]
+    (tmp_path / "feasibility_forward_thrust.json").write_text(json.dumps({"flights": rows}))
+    (tmp_path / "feasibility_swing_35.json").write_text(json.dumps({"flights": [
+        {**rows[0], "tolerated_hold_s": 0.2}, {**rows[2], "tolerated_hold_s": 0.4}]}))
+    text = docs.where_it_stands(tmp_path)
+    assert "yardstick" not in text.split(" Of the flights")[0]  # the run lists no bad flights: nothing to check
+    assert "the controller breaks a limit on 2: 0:174 (psi, by 7.3 degrees), 1:919 (out of the box)," in text
+    assert "in 4.17 to 4.92 N of wind with 117 to 192 ms of link delay" in text
+    assert "swing the load to 59.2 to 64.1 degrees" in text
+    assert text.endswith("after a hold of 0.3 s; none found for 1:919 after its loop round trip. With the load "
+                         "kept within 35 degrees of the vertical as well: after a hold of 0.2 to 0.4 s.")
+    listed = {**run, "bad_flights": [{"flight": 174, "verdict": "limit_violated", "limit": "psi",
+                                      "limit_excess_deg": 7.3}, {"flight": 5, "verdict": "lost", "limit": "",
+                                                                 "limit_excess_deg": 0.0}]}
+    (tmp_path / "envelope.json").write_text(json.dumps({
+        "commit": "abc1234", "conditions": {"date": "2026-12-24 20:15 UTC"},
+        "seeds": {"0": {"ours": listed}, "1": {"ours": {**run, "bad_flights": [
+            {"flight": 919, "verdict": "left_box", "limit": "", "limit_excess_deg": 0.0}]}}}}))
+    assert "The yardstick follows 2 of the run's 3 bad flights, not 0:5." in docs.where_it_stands(tmp_path)
+    with pytest.raises(ValueError, match="README.md lacks the markers"):
+        docs.readme_with_block("no markers here\n", text)
+    start, end = docs.README_BLOCK
+    assert docs.readme_with_block(f"a\n{start}\nold\n{end}\nb\n", "new") == f"a\n{start}\nnew\n{end}\nb\n"
 
 
 def test_every_figure_names_a_benchmark_that_writes_its_data_file(tmp_path: Path) -> None:
@@ -106,6 +159,7 @@ def test_the_envelope_benchmark_flies_a_tree_against_itself_and_finds_no_change(
     assert [seed["ours"][k] for k in counts] == [seed["baseline"][k] for k in counts]
     assert seed["changes"]["shared"] == 3 and seed["changes"]["changed"] == 0, seed["changes"]
     assert len(seed["ours"]["overrun_flights"]) == seed["ours"]["flights_with_overruns"]
+    assert len(seed["ours"]["bad_flights"]) == sum(seed["ours"][k] for k in ("limit_violations", "left_box", "lost"))
     assert figures["commit"] == figures["baseline_commit"] and figures["conditions"]["cores"] >= 1
     assert b"seed 4 ours: flights 3" in stdout
     for name in ("baseline", "ours"):  # --out keeps each campaign's results, the rows the figures came from
