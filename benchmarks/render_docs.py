@@ -414,7 +414,7 @@ def readme_with_block(readme: str, block: str) -> str:
     start, end = README_BLOCK
     block = textwrap.fill(block, width=92, break_long_words=False, break_on_hyphens=False)
     head, found, rest = readme.partition(start + "\n")
-    middle, found_end, tail = rest.partition(end)
+    _old, found_end, tail = rest.partition(end)
     if not found or not found_end:
         raise ValueError(f"README.md lacks the markers {start!r} and {end!r}")
     return head + start + "\n" + block + "\n" + end + tail
@@ -449,7 +449,8 @@ def render(data_dir: Path = DATA) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--check", action="store_true", help="exit 1 if docs/benchmarks.md is out of date")
+    parser.add_argument("--check", action="store_true",
+                        help="exit 1 if docs/benchmarks.md or the README's block is out of date")
     args = parser.parse_args(argv)
     pages = {OUT: render(), README: readme_with_block(README.read_text(), where_it_stands())}
     if args.check:

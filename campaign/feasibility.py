@@ -29,6 +29,9 @@ at the start) after which a flyable trajectory is still found. A flight that is 
 a hold of the loop's round trip and more is one a better controller could fly; one that needs
 a reaction faster than the estimate can converge is at the edge of what any controller can.
 
+:func:`controller_flight` flies the same flight with the scenario's controller, as ``campaign run``
+does, so that the yardstick's answer is reported beside what the controller did.
+
 CasADi is an optional dependency (``pip install -e '.[study]'``): the rest of the campaign
 does not need it.
 """
