@@ -342,7 +342,7 @@ def _holds(flights: list[Data]) -> str:
     """The tolerated holds of yardstick rows: their span, and the flights with none."""
     found = [f["tolerated_hold_s"] for f in flights if f["tolerated_hold_s"] is not None]
     none = [f"{f['seed']}:{f['flight']}" for f in flights if f["tolerated_hold_s"] is None]
-    text = f"after a hold of {_span(found, ' s')}" if found else ""
+    text = f"tolerating {_span(found, ' s')} of failsafe flight at the start" if found else ""
     if none:
         text += ("; " if text else "") + f"none found for {', '.join(none)} after its loop round trip"
     return text
@@ -373,7 +373,7 @@ def where_it_stands(data_dir: Path = DATA) -> str:
     text = (f"**Where it stands.** On the declared envelope (seeds {seeds}, {total} flights; run of "
             f"{envelope['conditions']['date'][:10]}, tree {envelope['commit']}) {sum(r['lost'] for r in runs)} "
             f"flights are lost and {sum(r['left_box'] for r in runs)} leave the box, and "
-            f"{sum(r['over_angle_limit'] for r in runs)} break an angle limit by more than its 1 degree. "
+            f"{sum(r['over_angle_limit'] for r in runs)} break an angle limit by more than the verdict's 1 degree. "
             f"{arrived} of the {admissible} flights with an admissible target arrive "
             f"({arrived / admissible:.0%}).")
     forward = load("feasibility_forward_thrust")
@@ -394,8 +394,8 @@ def where_it_stands(data_dir: Path = DATA) -> str:
              f"in {_span([f['wind_n'] for f in bad], ' N', 2)} of wind with "
              f"{_span([1e3 * f['round_trip_s'] for f in bad], ' ms', 0)} of link delay both ways together; its "
              f"flights of them swing the load to {_span([f['controller']['max_swing_deg'] for f in bad], ' degrees')} "
-             "from the vertical. `campaign feasible` finds each flyable on the truth within every limit, with the "
-             "controller's tilt rate and no reverse thrust (`--controller-tilt-rate --thrust-floor 0`): "
+             "from the vertical. With the controller's tilt rate and no reverse thrust (`--controller-tilt-rate "
+             "--thrust-floor 0`), `campaign feasible` finds trajectories on the truth within every limit, "
              f"{_holds(bad)}.")
     wanted = {(f["seed"], f["flight"]) for f in bad}
     for deg in (35, 30):
@@ -404,7 +404,7 @@ def where_it_stands(data_dir: Path = DATA) -> str:
             continue
         rows = [f for f in swing["flights"] if (f["seed"], f["flight"]) in wanted]
         if rows:
-            text += f" With the load kept within {deg} degrees of the vertical as well: {_holds(rows)}."
+            text += f" With the load kept within {deg} degrees of the vertical as well, it finds them {_holds(rows)}."
     return text
 
 

@@ -59,7 +59,8 @@ def test_where_it_stands_counts_the_runs_and_names_the_bad_flights(tmp_path: Pat
         "seeds": {"0": {"ours": run, "baseline": {**run, "lost": 9}}, "1": {"ours": {**run, "arrived": 720}}}}))
     assert docs.where_it_stands(tmp_path) == (
         "**Where it stands.** On the declared envelope (seeds 0 and 1, 4000 flights; run of 2026-12-24, tree "
-        "abc1234) 0 flights are lost and 2 leave the box, and 6 break an angle limit by more than its 1 degree. "
+        "abc1234) 0 flights are lost and 2 leave the box, and 6 break an angle limit by more than the verdict's "
+        "1 degree. "
         "1420 of the 3996 flights with an admissible target arrive (36%).")  # the baseline's counts are not ours
     rows = [_yardstick_row(0, 174, "limit_violated", 0.3, limit_excess_deg=7.3, max_swing_deg=64.1),
             _yardstick_row(0, 3, "arrived", 1.5),
@@ -72,8 +73,9 @@ def test_where_it_stands_counts_the_runs_and_names_the_bad_flights(tmp_path: Pat
     assert "the controller breaks a limit on 2: 0:174 (psi, by 7.3 degrees), 1:919 (out of the box)," in text
     assert "in 4.17 to 4.92 N of wind with 117 to 192 ms of link delay" in text
     assert "swing the load to 59.2 to 64.1 degrees" in text
-    assert text.endswith("after a hold of 0.3 s; none found for 1:919 after its loop round trip. With the load "
-                         "kept within 35 degrees of the vertical as well: after a hold of 0.2 to 0.4 s.")
+    assert text.endswith("within every limit, tolerating 0.3 s of failsafe flight at the start; none found for "
+                         "1:919 after its loop round trip. With the load kept within 35 degrees of the vertical as "
+                         "well, it finds them tolerating 0.2 to 0.4 s of failsafe flight at the start.")
     listed = {**run, "bad_flights": [{"flight": 174, "verdict": "limit_violated", "limit": "psi",
                                       "limit_excess_deg": 7.3}, {"flight": 5, "verdict": "lost", "limit": "",
                                                                  "limit_excess_deg": 0.0}]}
