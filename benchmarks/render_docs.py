@@ -163,6 +163,7 @@ _FEASIBILITY_FLIGHTS = ("0:174", "0:919", "0:1008", "1:252", "1:1139", "1:1637",
                         "0:714", "0:185", "0:681", "0:1380", "0:1485")
 
 _SWING_FLIGHTS = ("0:174", "0:919", "0:1276", "1:1139", "1:1637")  # the envelope's bad flights at 2 rad/s
+_SWING_DEGREES = (35, 30)  # the swing bounds of the feasibility_swing_DEG files
 
 
 def _feasibility(d: Data) -> tuple[Row, ...]:
@@ -276,7 +277,7 @@ BENCHMARKS: tuple[Benchmark, ...] = (
                 + f" --json docs/data/feasibility_swing_{deg}.json",
                 f"the envelope's five bad flights of `feasibility_forward_thrust` with the load's swing from the "
                 f"vertical bounded as well, |theta| <= {deg} degrees, on the trajectory and on its replay",
-                _feasibility) for deg in (35, 30)),
+                _feasibility) for deg in _SWING_DEGREES),
     Benchmark("soak", "python benchmarks/soak.py --minutes 10 --json docs/data/soak.json",
               "vehicle-sim and the autopilot in real time for 10 minutes, a new random target in |x|, |y| <= 5 m "
               "every 10 s, while a busy loop spins on the last core (the autopilot under SCHED_FIFO, as it asks "
@@ -398,7 +399,7 @@ def where_it_stands(data_dir: Path = DATA) -> str:
              "--thrust-floor 0`), `campaign feasible` finds trajectories on the truth within every limit, "
              f"{_holds(bad)}.")
     wanted = {(f["seed"], f["flight"]) for f in bad}
-    for deg in (35, 30):
+    for deg in _SWING_DEGREES:
         swing = load(f"feasibility_swing_{deg}")
         if swing is None:
             continue
