@@ -74,9 +74,13 @@ class TargetDecision:
     reference_m: tuple[float, float]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False)
 class StepResult:
-    """Everything one cycle decided, with compute times (s) from the injected timer."""
+    """Everything one cycle decided, with compute times (s) from the injected timer.
+
+    Read-only by convention, not frozen: a frozen dataclass sets each field through
+    ``object.__setattr__``, which every cycle would pay for once per field.
+    """
 
     u_n: np.ndarray  # (2,) thrusts to apply, N
     source: Source

@@ -234,9 +234,10 @@ class _Checked(NamedTuple):
     terminal_ok: bool  # e_N inside the terminal set (with its tolerances)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False)
 class MpcSolution:
-    """One MPC solve. ``usable`` is False when no path gave a verified solution.
+    """One MPC solve (read-only; not frozen, as :class:`~autopilot.core.controller.StepResult`).
+    ``usable`` is False when no path gave a verified solution.
 
     Plans are absolute (state units, N); when unusable they hold the LQR rollout, for
     inspection only.
