@@ -123,6 +123,9 @@ class ControllerConfig:
     # every this much tilt within the tilt limit, and each cycle flies the one nearest its target's
     # tilt (the controller's docstring); 0: the hover linearisation only, as the paper.
     tilt_schedule_step_rad: float = math.radians(2.0)
+    # With "force": a plan the MPC relaxes is made again on the belief's nonlinear model,
+    # linearised along it (one sequential-QP step, autopilot/core/replan.py); False: applied as it is.
+    nonlinear_replan: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 500):
@@ -152,6 +155,8 @@ class ControllerConfig:
                 and 0.0 <= self.tilt_schedule_step_rad <= self.psi_limit_rad):
             raise ParameterError(f"tilt_schedule_step_rad = {self.tilt_schedule_step_rad!r} must be >= 0 (0: hover "
                                  f"only) and at most the tilt limit {self.psi_limit_rad:g} rad")
+        if not isinstance(self.nonlinear_replan, bool):
+            raise ParameterError(f"nonlinear_replan = {self.nonlinear_replan!r} must be true or false")
         if self.disturbance_model not in DISTURBANCE_MODELS:
             raise ParameterError(f"disturbance_model = {self.disturbance_model!r} must be one of "
                                  f"{', '.join(DISTURBANCE_MODELS)}")
@@ -187,7 +192,7 @@ DISTURBANCE_MODELS = ("force", "state")
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"disturbance_model": "state", "filter_coefficient": 0.4, "governor_distance_m": 0.0,
               "angle_margin_rad": 0.0, "position_margin_m": 0.0, "r_diag": (0.1, 0.1), "tilt_rate_limit_rad_s": 10.0,
-              "tilt_schedule_step_rad": 0.0},
+              "tilt_schedule_step_rad": 0.0, "nonlinear_replan": False},
     "robust": {},
 }
 

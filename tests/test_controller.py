@@ -85,7 +85,7 @@ def test_controllers_sharing_one_design_fly_as_a_controller_built_alone() -> Non
 
         out: list[bytes] = []
         _fly(step, start, 4.0)
-        assert {Source.QP_RELAXED, Source.LQR_UNCONSTRAINED} <= sources
+        assert {Source.QP_NONLINEAR, Source.LQR_UNCONSTRAINED} <= sources  # each has its own replanner
         return out
 
     alone = commands(Controller(TRUTH, cfg, design=new_design(TRUTH, cfg)))  # unshared
@@ -98,12 +98,14 @@ def test_controllers_sharing_one_design_fly_as_a_controller_built_alone() -> Non
         design.hover.terminal.k[0, 0] = 1.0  # shared pieces cannot be changed by one controller
 
 
-def test_swung_load_is_flown_back_with_the_relaxed_qp() -> None:
-    ctl = Controller(TRUTH, CFG)
+@pytest.mark.parametrize(("replan", "source"), [(False, Source.QP_RELAXED), (True, Source.QP_NONLINEAR)])
+def test_swung_load_is_flown_back_with_the_relaxed_qp(replan: bool, source: Source) -> None:
+    config = CFG.with_changes(nonlinear_replan=replan)
+    ctl = Controller(TRUTH, config)
     x = np.zeros(8)
     x[3] = -0.9  # psi - theta = 0.9 rad, over the pi/6 limit
     result = ctl.step(x)
-    assert result.source is Source.QP_RELAXED and result.fallback == "relaxed_state_limits"
+    assert result.source is source and result.fallback == "relaxed_state_limits"
     assert np.all(np.isfinite(result.u_n)) and np.all(np.abs(result.u_n) <= CFG.input_limit_n)
     samples, _, _ = _fly(lambda s: ctl.step(s).u_n, x, 10.0)
     assert np.all(np.abs(samples[-20:, 2] - samples[-20:, 3]) <= math.pi / 6)

@@ -31,6 +31,8 @@ from autopilot.wire.zenoh_keys import to_json
 TRUTH = VehicleParams()
 CFG = ControllerConfig()
 UNGOVERNED = CFG.with_changes(governor_distance_m=0.0)  # steps the LQR law cannot fly
+MPC_ONLY = CFG.with_changes(nonlinear_replan=False)  # the MPC's own relaxed plans, flown as they are
+UNGOVERNED_MPC_ONLY = UNGOVERNED.with_changes(nonlinear_replan=False)
 
 
 def _state(**values: float) -> np.ndarray:
@@ -55,17 +57,21 @@ def _socp() -> StepResult:
 
 
 def _state_limits_relaxed() -> StepResult:
-    return Controller(TRUTH, CFG).step(_state(theta=-0.9))  # psi - theta = 0.9 rad > pi/6
+    return Controller(TRUTH, MPC_ONLY).step(_state(theta=-0.9))  # psi - theta = 0.9 rad > pi/6
+
+
+def _replanned() -> StepResult:
+    return Controller(TRUTH, CFG).step(_state(theta=-0.9))  # the same, made again on the nonlinear model
 
 
 def _terminal_set_relaxed() -> StepResult:
-    ctl = Controller(TRUTH, UNGOVERNED)
+    ctl = Controller(TRUTH, UNGOVERNED_MPC_ONLY)
     ctl.set_reference((9.0, -9.0))
     return ctl.step(_state(x=-7.0, y=-7.0, vx=-2.0, vy=-2.0))
 
 
 def _both_relaxed() -> StepResult:
-    ctl = Controller(TRUTH, UNGOVERNED)
+    ctl = Controller(TRUTH, UNGOVERNED_MPC_ONLY)
     ctl.set_reference((3.3, 2.7))
     return ctl.step(np.array([-9.0, -7.0, 0.2, 0.2, 1.4, -1.4, 2.0, 2.0]))
 
@@ -100,6 +106,8 @@ PATHS: dict[str, tuple[Callable[[], StepResult], Source, MpcStatus, Fallback | M
     "state_limits_relaxed": (_state_limits_relaxed, Source.QP_RELAXED, MpcStatus.STATE_LIMITS_RELAXED,
                              Fallback.RELAXED_STATE_LIMITS, "infeasible: state limits relaxed",
                              "relaxed_state_limits"),
+    "replanned": (_replanned, Source.QP_NONLINEAR, MpcStatus.STATE_LIMITS_RELAXED, Fallback.RELAXED_STATE_LIMITS,
+                  "infeasible: state limits relaxed", "relaxed_state_limits"),
     "terminal_set_relaxed": (_terminal_set_relaxed, Source.QP_RELAXED, MpcStatus.TERMINAL_SET_RELAXED,
                              Fallback.RELAXED_TERMINAL_SET, "infeasible: terminal set relaxed",
                              "relaxed_terminal_set"),

@@ -176,7 +176,7 @@ def test_every_path_is_abandoned_when_the_budget_is_spent(kind: str) -> None:
 
 def test_the_budget_counts_from_the_start_of_the_cycle_and_none_means_no_limit() -> None:
     timer = _SteppingTimer(CFG.deadline_s - SOLVER_OVERRUN_S, 0)  # one read spends the rest
-    ctl = Controller(VehicleParams(), CFG, timer=timer)
+    ctl = Controller(VehicleParams(), CFG.with_changes(nonlinear_replan=False), timer=timer)  # the MPC's paths
     x = np.zeros(8)
     x[3] = -0.9
     result = ctl.step(x, time_limit_s=CFG.deadline_s)

@@ -56,6 +56,7 @@ from autopilot.core.governor import governed_reference, governor_distance
 from autopilot.core.model import N_STATES, ConstraintSet, DiscreteModel, constraint_set, discretise, linearise
 from autopilot.core.mpc import MpcMatrices, MpcSolution, MpcSolver, mpc_matrices
 from autopilot.core.outcome import Fallback, FallbackKind, MpcStatus, Source
+from autopilot.core.replan import NonlinearReplanner
 from autopilot.core.targets import Target, TargetSelector, TrimTargetSelector
 from autopilot.core.terminal_set import TerminalSet, terminal_set
 from autopilot.errors import ControllerError
@@ -269,6 +270,8 @@ class Controller:
         self._selector = design.selector
         self._checker: tuple[DesignCell, MpcSolver] | None = None  # own solver, so checks never disturb step()
         self._estimator = self._new_estimator(None)
+        self._replanner = (NonlinearReplanner(model_params, config, self._limits, timer)
+                           if config.nonlinear_replan and config.disturbance_model == "force" else None)
         self._u_limit_n = config.input_limit_n
         self._tilt_limit_rad = float(self._limits.h_limit[2])  # the psi row
         self._reference_m = (0.0, 0.0)
@@ -281,6 +284,7 @@ class Controller:
         self._plan_x: np.ndarray | None = None  # last applied plan, absolute
         self._plan_u: np.ndarray | None = None
         self._plan_index = 0  # periods since that plan was made
+        self._replanning = False  # the last cycle flew a re-made plan that gave something up
 
     # --- properties -------------------------------------------------------------------
     @property
@@ -421,8 +425,7 @@ class Controller:
         if self._fault_plan is not None and cycle in self._fault_plan.cycles:
             mpc = self._injected_fault(x0)
         else:
-            mpc = self._mpc.solve(x0, self._target, self._gamma,
-                                  None if math.isinf(budget_s) else budget_s, start_s=t0, timer=self._timer)
+            mpc = self._solve(x0, None if math.isinf(budget_s) else budget_s, t0)
         t3 = self._timer()
 
         fallback: FallbackKind | None
@@ -443,6 +446,7 @@ class Controller:
             source, fallback = Source.LQR_FALLBACK, Fallback.NON_FINITE_COMMAND
             u_plan = np.tile(u_n, (self._config.horizon, 1))
         self._estimator.remember(x0, u_n)
+        self._replanning = source is Source.QP_NONLINEAR and mpc.relaxed is not None
         t4 = self._timer()
         return StepResult(
             u_n=u_n, source=source, status=mpc.status, fallback=fallback, x_plan=x_plan,
@@ -452,6 +456,35 @@ class Controller:
             iterations=mpc.iterations, cost=mpc.cost, estimator_s=t1 - t0, ots_s=t2 - t1,
             mpc_s=t3 - t2, total_s=t4 - t0,
         )
+
+    def _solve(self, x0: np.ndarray, time_limit_s: float | None, t0: float) -> MpcSolution:
+        """The MPC's solution, or the replanner's (:mod:`autopilot.core.replan`).
+
+        A relaxed plan of the MPC is made again on the nonlinear model, linearised along it.
+        After a cycle that flew such a plan and still gave something up (a row or the
+        ellipsoid on its own prediction), the MPC tries its closed form only, and the plan is
+        made again along the last one shifted; the full MPC runs again once a re-made plan
+        gives nothing up, or when the replanner does not answer.
+        """
+        replanner, estimator = self._replanner, self._estimator
+        if replanner is None or not isinstance(estimator, ForceEstimator):
+            return self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=t0, timer=self._timer)
+        shifted = self._peek_shifted_plan() if self._replanning else None
+        mpc = self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=t0, timer=self._timer,
+                              closed_form_only=shifted is not None)
+        if mpc.status is MpcStatus.DEFERRED and shifted is not None:
+            along = shifted[2]
+        elif mpc.usable and mpc.source is Source.QP_RELAXED:
+            along = mpc.u_plan_n
+        else:
+            return mpc
+        replanned = replanner.solve(x0, along, self._target, self._gamma, estimator.force_n,
+                                    self._terminal.p_sqrt_t, time_limit_s, t0)
+        if replanned is not None:
+            return replanned
+        if mpc.status is MpcStatus.DEFERRED:  # the MPC's own paths after all
+            return self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=t0, timer=self._timer)
+        return mpc
 
     def rehearse(self, state: np.ndarray, time_limit_s: float) -> None:
         """The work of :meth:`step` on ``state`` (finite, (8,)), keeping nothing: target selection
@@ -630,6 +663,7 @@ class Controller:
             u_plan = np.tile(u_n, (self._config.horizon, 1))
             x_plan = np.tile(self._target.x_ref, (self._config.horizon + 1, 1))  # steady state
             source = Source.COAST_TRIM
+        self._replanning = False
         total_s = self._timer() - t0
         return StepResult(
             u_n=u_n, source=source, status=status, fallback=status, x_plan=x_plan, u_plan=u_plan,

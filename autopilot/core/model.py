@@ -23,8 +23,9 @@ over a period its effect is exactly the linear :func:`force_response`.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -184,6 +185,24 @@ def predict_floats(params: VehicleParams, x: Sequence[float], u1_n: float, u2_n:
     ``psi_dot`` are exact; only the load angle is integrated, and the velocities and
     positions accumulate its stages.
     """
+    return _predict(params, x, u1_n, u2_n, duration_s, steps, fx_n, fy_n, math.sin, math.cos)
+
+
+def predict_batch(params: VehicleParams, x: np.ndarray, u_n: np.ndarray, duration_s: float, steps: int,
+                  force_n: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """:func:`predict_floats` of many states at once: ``x`` (8, K) under the thrusts ``u_n``
+    (2, K), each column held for ``duration_s`` (s); the states (8, K) at its end. The same
+    arithmetic on arrays, so each column agrees with :func:`predict_floats` to rounding."""
+    rows = tuple(np.array(x, dtype=float))  # copies: the steps add to them in place
+    out = _predict(params, rows, u_n[0], u_n[1], duration_s, steps, float(force_n[0]), float(force_n[1]),
+                   np.sin, np.cos)
+    return np.array(out)
+
+
+def _predict(params: VehicleParams, x: Sequence[Any], u1_n: Any, u2_n: Any, duration_s: float, steps: int,
+             fx_n: float, fy_n: float, sin: Callable[[Any], Any], cos: Callable[[Any], Any]) -> tuple[Any, ...]:
+    """The RK4 steps of :func:`predict_floats` on floats or on arrays, whichever ``x``, the
+    thrusts and ``sin``, ``cos`` are."""
     md, ml = params.drone_mass_kg, params.load_mass_kg
     m, lr = md + ml, params.tether_length_m
     ft = u1_n + u2_n
@@ -192,11 +211,10 @@ def predict_floats(params: VehicleParams, x: Sequence[float], u1_n: float, u2_n:
     fx, fy = fx_n / m, fy_n / m
     ap = (u2_n - u1_n) * params.arm_length_m / params.inertia_kg_m2
     px, py, psi, th, vx, vy, pd, td = x
-    sin, cos = math.sin, math.cos
     h = duration_s / steps
     half = 0.5 * h
 
-    def accel(sp: float, cp: float, th_s: float, td_s: float) -> tuple[float, float, float]:
+    def accel(sp: Any, cp: Any, th_s: Any, td_s: Any) -> tuple[Any, Any, Any]:
         """(ax, ay, theta_ddot) of the drone and the load at one stage; ``sp``, ``cp``: sin and cos of psi."""
         st, ct = sin(th_s), cos(th_s)
         rel, q = sp * ct - cp * st, td_s * td_s

@@ -473,7 +473,7 @@ class MpcSolver:
     def solve(self, x0: np.ndarray, target: Target, gamma: float,
               time_limit_s: float | None = None, closed_form: bool = True,
               relaxed: bool = False, start_s: float | None = None,
-              timer: Callable[[], float] | None = None) -> MpcSolution:
+              timer: Callable[[], float] | None = None, closed_form_only: bool = False) -> MpcSolution:
         """The optimal plan from the finite state ``x0`` towards ``target``.
 
         Parameters
@@ -490,6 +490,8 @@ class MpcSolver:
         start_s : the injected timer's reading the budget counts from; ``None`` for now.
         timer : the clock of the budget from this call on (``None``: the one it had); the
             controllers sharing one solver each pass their own.
+        closed_form_only : path 1 only; where it does not hold, answer ``deferred`` (unusable)
+            without a QP (the controller then re-plans on the nonlinear model).
         """
         if timer is not None:
             self._timer = timer
@@ -509,6 +511,8 @@ class MpcSolver:
                 and self._terminal_value(e_all[-n:]) <= terminal_bound):
             cost = 0.5 * float(e0 @ self._terminal.p @ e0)
             return self._accept_lqr(e_all, v_all, target, cost)
+        if closed_form_only:
+            return self._unusable(MpcStatus.DEFERRED, e_all, v_all, target, 0)
 
         self._set_qp_vectors(e0)
         iterations = 0

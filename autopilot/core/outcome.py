@@ -22,6 +22,7 @@ class Source(StrEnum):
     QP = "qp"
     SOCP = "socp"
     QP_RELAXED = "qp_relaxed"
+    QP_NONLINEAR = "qp_nonlinear"  # a qp_relaxed plan made again on the nonlinear model (core/replan.py)
     PREVIOUS_PLAN = "previous_plan"
     LQR_FALLBACK = "lqr_fallback"
     COAST_PLAN = "coast_plan"
@@ -92,6 +93,9 @@ class MpcStatus(StrEnum):
     SOCP_NON_FINITE_SOLUTION = "socp_non_finite_solution"
     SOCP_STATE_LIMIT_VIOLATED = "socp_state_limit_violated"
     SOCP_OUTSIDE_TERMINAL_SET = "socp_outside_terminal_set"
+    # The closed form did not hold and the caller asked for nothing more (it re-plans on the
+    # nonlinear model, autopilot/core/replan.py).
+    DEFERRED = "deferred"
     # The controller's, when the MPC did not run or was made to fail.
     INJECTED_FAULT = "injected_fault"
     NO_STATE = "no_state"
