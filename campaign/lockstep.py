@@ -65,8 +65,12 @@ def _port() -> int:
 def _toml(table: str, values: dict[str, Any]) -> str:
     lines = [f"[{table}]"]
     for name, value in values.items():
-        lines.append(f"{name} = [{', '.join(repr(float(v)) for v in value)}]" if isinstance(value, tuple)
-                     else f"{name} = {value!r}")
+        if isinstance(value, tuple):
+            lines.append(f"{name} = [{', '.join(repr(float(v)) for v in value)}]")
+        elif isinstance(value, bool):
+            lines.append(f"{name} = {'true' if value else 'false'}")
+        else:
+            lines.append(f"{name} = {value!r}")
     return "\n".join(lines) + "\n"
 
 
