@@ -54,9 +54,9 @@ from autopilot.params import ControllerConfig, VehicleParams
 
 __all__ = ["REPLAN_MIN_S", "RK4_STEPS", "NonlinearReplanner", "linearise_along"]
 
-# Time the rollout, the linearisation and the condensing take before DAQP starts (measured
-# 3-4 ms on the development machine), plus DAQP's SOLVER_OVERRUN_S: with less left of the
-# cycle's budget the replanner does not start.
+# The rollout, the linearisation and the condensing before DAQP starts (a few milliseconds,
+# docs/mpc-solver.md), and DAQP's own SOLVER_OVERRUN_S: with less left of the cycle's budget
+# the replanner does not start.
 REPLAN_MIN_S = 0.008
 # RK4 steps a period of the rollout and its linearisation: one is within 2e-4 (state units) of
 # the force estimator's two on tilted, swinging states (tests/test_replan.py), at half the cost.
