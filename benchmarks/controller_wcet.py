@@ -35,8 +35,13 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
-from machine import RunConditions, tree_commit  # benchmarks/machine.py
+# One BLAS thread, as the autopilot program runs the controller (autopilot/ui/one_blas_thread.py);
+# set before numpy loads OpenBLAS, and passed on to the baseline's subprocess.
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
+import numpy as np  # noqa: E402
+from machine import RunConditions, tree_commit  # noqa: E402 - benchmarks/machine.py
 
 CLASSES = ("inside", "just_outside", "far", "angles", "swinging")
 SEED = 14

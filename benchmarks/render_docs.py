@@ -386,8 +386,9 @@ def where_it_stands(data_dir: Path = DATA) -> str:
                   for b in entry["ours"]["bad_flights"]]
         followed = {(f["seed"], f["flight"]) for f in forward["flights"]}
         missing = [f"{seed}:{flight}" for seed, flight in in_run if (seed, flight) not in followed]
-        text += (f" The yardstick follows {len(in_run) - len(missing)} of the run's {len(in_run)} bad flights"
-                 + (f", not {', '.join(missing)}." if missing else "."))
+        if in_run:
+            text += (f" The yardstick follows {len(in_run) - len(missing)} of the run's {len(in_run)} bad flights"
+                     + (f", not {', '.join(missing)}." if missing else "."))
     if not bad:
         return text + " The controller flies every flight the yardstick follows within its limits."
     names = ", ".join(f"{f['seed']}:{f['flight']} ({_broken(f['controller'])})" for f in bad)

@@ -84,6 +84,13 @@ def test_where_it_stands_counts_the_runs_and_names_the_bad_flights(tmp_path: Pat
         "seeds": {"0": {"ours": listed}, "1": {"ours": {**run, "bad_flights": [
             {"flight": 919, "verdict": "left_box", "limit": "", "limit_excess_deg": 0.0}]}}}}))
     assert "The yardstick follows 2 of the run's 3 bad flights, not 0:5." in docs.where_it_stands(tmp_path)
+    clean = {**run, "left_box": 0, "over_angle_limit": 0, "bad_flights": []}
+    (tmp_path / "envelope.json").write_text(json.dumps({
+        "commit": "abc1234", "conditions": {"date": "2026-12-24 20:15 UTC"},
+        "seeds": {"0": {"ours": clean}, "1": {"ours": clean}}}))
+    (tmp_path / "feasibility_forward_thrust.json").write_text(json.dumps({"flights": [rows[1]]}))
+    assert docs.where_it_stands(tmp_path).endswith(
+        "arrive (35%). The controller flies every flight the yardstick follows within its limits.")
     with pytest.raises(ValueError, match="README.md lacks the markers"):
         docs.readme_with_block("no markers here\n", text)
     start, end = docs.README_BLOCK

@@ -446,7 +446,10 @@ class Controller:
             source, fallback = Source.LQR_FALLBACK, Fallback.NON_FINITE_COMMAND
             u_plan = np.tile(u_n, (self._config.horizon, 1))
         self._estimator.remember(x0, u_n)
-        self._replanning = source is Source.QP_NONLINEAR and mpc.relaxed is not None
+        # Re-plan next cycle along this plan shifted: it gave something up (a re-made plan that
+        # still does, or the MPC's relaxed plan when the budget left the replanner no time).
+        self._replanning = self._replanner is not None and (
+            (source is Source.QP_NONLINEAR and mpc.relaxed is not None) or source is Source.QP_RELAXED)
         t4 = self._timer()
         return StepResult(
             u_n=u_n, source=source, status=mpc.status, fallback=fallback, x_plan=x_plan,
@@ -462,9 +465,10 @@ class Controller:
 
         A relaxed plan of the MPC is made again on the nonlinear model, linearised along it.
         After a cycle that flew such a plan and still gave something up (a row or the
-        ellipsoid on its own prediction), the MPC tries its closed form only, and the plan is
-        made again along the last one shifted; the full MPC runs again once a re-made plan
-        gives nothing up, or when the replanner does not answer.
+        ellipsoid on its own prediction), or flew the MPC's relaxed plan because the budget was
+        short, the MPC tries its closed form only, and the plan is made again along the last
+        one shifted; the full MPC runs again once a re-made plan gives nothing up, or when the
+        replanner does not answer.
         """
         replanner, estimator = self._replanner, self._estimator
         if replanner is None or not isinstance(estimator, ForceEstimator):

@@ -52,12 +52,15 @@ from autopilot.core.outcome import MpcStatus, Relaxed, Source
 from autopilot.core.targets import Target
 from autopilot.params import ControllerConfig, VehicleParams
 
-__all__ = ["REPLAN_MIN_S", "RK4_STEPS", "NonlinearReplanner", "linearise_along"]
+__all__ = ["REPLAN_KEEP_S", "REPLAN_MIN_S", "RK4_STEPS", "NonlinearReplanner", "linearise_along"]
 
-# The rollout, the linearisation and the condensing before DAQP starts (a few milliseconds,
-# docs/mpc-solver.md), and DAQP's own SOLVER_OVERRUN_S: with less left of the cycle's budget
-# the replanner does not start.
-REPLAN_MIN_S = 0.008
+# What DAQP leaves of the cycle's budget: its update (the factors of a new Hessian and rows) is
+# not timed, and it reads its clock every 32 iterations, which take up to a quarter of a
+# millisecond each from states far outside the box (docs/mpc-solver.md).
+REPLAN_KEEP_S = 3 * SOLVER_OVERRUN_S
+# With less left of the cycle's budget the replanner does not start: the rollout, the
+# linearisation and the condensing, REPLAN_KEEP_S, and a millisecond or more for DAQP.
+REPLAN_MIN_S = REPLAN_KEEP_S + 0.004
 # RK4 steps a period of the rollout and its linearisation: one is within 2e-4 (state units) of
 # the force estimator's two on tilted, swinging states (tests/test_replan.py), at half the cost.
 RK4_STEPS = 1
@@ -191,7 +194,7 @@ class NonlinearReplanner:
 
     def _solve_qp(self, hessian: np.ndarray, f: np.ndarray, rows: np.ndarray, upper: np.ndarray,
                   lower: np.ndarray, time_limit_s: float | None, start_s: float) -> tuple[int, np.ndarray, int]:
-        limit_s = 0.0 if time_limit_s is None else time_limit_s - (self._timer() - start_s) - SOLVER_OVERRUN_S
+        limit_s = 0.0 if time_limit_s is None else time_limit_s - (self._timer() - start_s) - REPLAN_KEEP_S
         if time_limit_s is not None and limit_s <= 0.0:
             return 0, f, 0
         sense = self._sense.copy()  # cold: the relaxed plan's working set measured no better
