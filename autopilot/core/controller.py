@@ -284,7 +284,7 @@ class Controller:
         self._plan_x: np.ndarray | None = None  # last applied plan, absolute
         self._plan_u: np.ndarray | None = None
         self._plan_index = 0  # periods since that plan was made
-        self._replanning = False  # the last cycle flew a re-made plan that gave something up
+        self._replanning = False  # the next cycle re-plans along the last plan (see _solve)
 
     # --- properties -------------------------------------------------------------------
     @property
