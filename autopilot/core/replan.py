@@ -123,6 +123,7 @@ class NonlinearReplanner:
         self._dt_s = float(config.dt_s)
         self._horizon = horizon = int(config.horizon)
         self._h, self._h_limit = limits.h, limits.h_limit
+        self._limit_stages = np.tile(limits.h_limit, horizon)
         self._u_limit_n = float(limits.u_limit_n)
         self._timer = timer
         self._n_h = n_h = limits.h.shape[0]
@@ -165,9 +166,8 @@ class NonlinearReplanner:
         f = (weighted_t @ e[:-1].ravel() + terminal.T @ (p_sqrt_t @ e[-1]) + self._r_weights * v.ravel())
         rows = np.matmul(self._h, s).reshape(horizon * n_h, n_v)  # H dx_{k+1}
         at_rollout = (xs[1:] @ self._h.T).ravel()
-        limit = np.tile(self._h_limit, horizon)
-        upper = np.concatenate(((self._u_limit_n - u_plan_n).ravel(), limit - at_rollout))
-        lower = np.concatenate(((-self._u_limit_n - u_plan_n).ravel(), -limit - at_rollout))
+        upper = np.concatenate(((self._u_limit_n - u_plan_n).ravel(), self._limit_stages - at_rollout))
+        lower = np.concatenate(((-self._u_limit_n - u_plan_n).ravel(), -self._limit_stages - at_rollout))
         flag, du, iterations = self._solve_qp(0.5 * (hessian + hessian.T), f, rows, upper, lower,
                                               time_limit_s, start_s)
         if flag not in (_DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL) or not np.all(np.isfinite(du)):
@@ -177,9 +177,11 @@ class NonlinearReplanner:
         x_plan = np.empty((horizon + 1, n))
         x_plan[0] = x0
         x_plan[1:] = xs[1:] + (s @ du)
-        rows_met = self._violation(x_plan).max() <= STATE_TOLERANCE
+        violation = np.maximum(np.abs(x_plan[1:] @ self._h.T) - self._h_limit, 0.0)
+        rows_met = violation.max() <= STATE_TOLERANCE
         r = p_sqrt_t @ (x_plan[-1] - target.x_ref)
-        inside = float(r @ r) <= gamma * (1.0 + TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR
+        terminal_value = float(r @ r)
+        inside = terminal_value <= gamma * (1.0 + TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR
         status: MpcStatus
         relaxed: Relaxed | None
         if rows_met:
@@ -190,7 +192,7 @@ class NonlinearReplanner:
                       else MpcStatus.STATE_LIMITS_AND_TERMINAL_SET_RELAXED)
             relaxed = Relaxed.STATE_LIMITS
         return MpcSolution(True, Source.QP_NONLINEAR, status, relaxed, x_plan, u_new, False, iterations,
-                           self._cost(x_plan, u_new, target, p_sqrt_t))
+                           self._cost(x_plan, u_new, target, terminal_value, violation))
 
     def _solve_qp(self, hessian: np.ndarray, f: np.ndarray, rows: np.ndarray, upper: np.ndarray,
                   lower: np.ndarray, time_limit_s: float | None, start_s: float) -> tuple[int, np.ndarray, int]:
@@ -212,14 +214,11 @@ class NonlinearReplanner:
         du, _, flag, info = self._qp.solve()
         return int(flag), du, int(info["iterations"])
 
-    def _violation(self, x_plan: np.ndarray) -> np.ndarray:
-        violation: np.ndarray = np.maximum(np.abs(x_plan[1:] @ self._h.T) - self._h_limit, 0.0)
-        return violation
-
-    def _cost(self, x_plan: np.ndarray, u_plan_n: np.ndarray, target: Target, p_sqrt_t: np.ndarray) -> float:
-        """The soft problem's objective of the plan on its own prediction."""
+    def _cost(self, x_plan: np.ndarray, u_plan_n: np.ndarray, target: Target, terminal_value: float,
+              violation: np.ndarray) -> float:
+        """The soft problem's objective of the plan on its own prediction (``terminal_value``
+        ``e_N'P e_N``, ``violation`` of each state row at stages 1..N)."""
         e = x_plan - target.x_ref
         v = (u_plan_n - target.u_ref).ravel()
-        terminal = p_sqrt_t @ e[-1]
         return (0.5 * (float(np.sum(self._q * e[:-1] * e[:-1])) + float(self._r_weights @ (v * v))
-                       + float(terminal @ terminal)) + soft_penalty(self._violation(x_plan)))
+                       + terminal_value) + soft_penalty(violation))
