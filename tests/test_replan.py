@@ -153,7 +153,7 @@ def test_the_replanned_plan_is_optimal_for_the_soft_problem_on_the_linearised_mo
     assert 0 < violated < 12  # both kinds of plan were checked
 
 
-def test_the_replanner_starts_only_with_enough_of_the_budget_left() -> None:
+def test_the_replanner_starts_only_with_enough_of_the_budget_left_and_a_finite_rollout() -> None:
     clock = FakeClock()
     ctl = Controller(PARAMS, CFG)
     replanner = NonlinearReplanner(PARAMS, CFG, LIMITS, clock)
@@ -161,6 +161,9 @@ def test_the_replanner_starts_only_with_enough_of_the_budget_left() -> None:
     u_plan = np.full((CFG.horizon, 2), 6.0)
     target = TrimTargetSelector(PARAMS, LIMITS).solve((0.0, 0.0), np.zeros(2)).target
     args = (x0, u_plan, target, 0.0, (0.0, 0.0), ctl.design.hover.terminal.p_sqrt_t)
+    absurd = np.array([1e300, 0.0, 0.0, 0.0, 1e300, 0.0, 0.0, 0.0])  # finite, but its rollout overflows
+    with np.errstate(all="raise"):  # and no warning either
+        assert replanner.solve(absurd, *args[1:], time_limit_s=None, start_s=0.0) is None
     clock.now = 1.0
     assert replanner.solve(*args, time_limit_s=0.020, start_s=1.0 - 0.020 + REPLAN_MIN_S / 2) is None
     assert replanner.solve(*args, time_limit_s=0.020, start_s=1.0) is not None

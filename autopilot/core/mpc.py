@@ -166,6 +166,7 @@ __all__ = [
     "MpcSolution",
     "MpcSolver",
     "mpc_matrices",
+    "price_soft_rows",
     "soft_penalty",
 ]
 
@@ -424,10 +425,7 @@ class MpcSolver:
             qp.setup(matrices.hessian.copy(), self._qp_f, matrices.rows.copy(), np.ones(self._qp_upper.size),
                      -np.ones(self._qp_upper.size), sense)
             qp.settings = {"iter_limit": _QP_ITER_LIMIT, "time_limit": 0.0}
-        weight = np.full(self._qp_upper.size, RELAXED_ROW_WEIGHT)
-        inverse_quadratic = np.full(self._qp_upper.size, 1.0 / RELAXED_ROW_QUADRATIC)
-        self._qp_soft.soft_weights(w_l=weight, w_u=weight, rho_l=inverse_quadratic,
-                                   rho_u=inverse_quadratic)
+        price_soft_rows(self._qp_soft, self._qp_upper.size)
 
         self._reach_r0, self._reach_m, self._reach_f = matrices.reach_r0, matrices.reach_m, matrices.reach_f
         self._rows_t = matrices.rows_t
@@ -938,6 +936,14 @@ class MpcSolver:
             self._socp_settings.time_limit = limit_s
             self._socp.update(settings=self._socp_settings)
         return self._socp.solve()
+
+
+def price_soft_rows(qp: daqp.Model, size: int) -> None:
+    """Give DAQP's ``qp`` (``size`` bounds) the soft rows' prices: linear ``RELAXED_ROW_WEIGHT``
+    and quadratic ``RELAXED_ROW_QUADRATIC``, on both sides of every row."""
+    weight = np.full(size, RELAXED_ROW_WEIGHT)
+    inverse_quadratic = np.full(size, 1.0 / RELAXED_ROW_QUADRATIC)
+    qp.soft_weights(w_l=weight, w_u=weight, rho_l=inverse_quadratic, rho_u=inverse_quadratic)
 
 
 def soft_penalty(violation: np.ndarray) -> float:

@@ -38,14 +38,17 @@ import daqp
 import numpy as np
 
 from autopilot.core.model import N_INPUTS, N_STATES, ConstraintSet, predict_batch, predict_floats
-from autopilot.core.mpc import (
-    RELAXED_ROW_QUADRATIC,
-    RELAXED_ROW_WEIGHT,
+from autopilot.core.mpc import (  # DAQP's codes and the iteration guard: the MPC's own
+    _DAQP_OPTIMAL,
+    _DAQP_SOFT,
+    _DAQP_SOFT_OPTIMAL,
+    _QP_ITER_LIMIT,
     SOLVER_OVERRUN_S,
     STATE_TOLERANCE,
     TERMINAL_ABS_FLOOR,
     TERMINAL_REL_TOLERANCE,
     MpcSolution,
+    price_soft_rows,
     soft_penalty,
 )
 from autopilot.core.outcome import MpcStatus, Relaxed, Source
@@ -65,8 +68,6 @@ REPLAN_MIN_S = REPLAN_KEEP_S + 0.004
 # the force estimator's two on tilted, swinging states (tests/test_replan.py), at half the cost.
 RK4_STEPS = 1
 _STEP_REL = 1e-5  # central-difference step, relative to the magnitude of the coordinate (at least 1)
-_DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL = 1, 2
-_DAQP_SOFT = 8
 
 
 def linearise_along(params: VehicleParams, x0: np.ndarray, u_plan_n: np.ndarray, dt_s: float,
@@ -149,7 +150,10 @@ class NonlinearReplanner:
             return None
         horizon, n, m, n_h = self._horizon, N_STATES, N_INPUTS, self._n_h
         n_v = horizon * m
-        xs, a, b = linearise_along(self._params, x0, u_plan_n, self._dt_s, force_n)
+        with np.errstate(over="ignore", invalid="ignore"):  # an absurd state overflows: nothing to solve
+            xs, a, b = linearise_along(self._params, x0, u_plan_n, self._dt_s, force_n)
+        if not (np.isfinite(xs).all() and np.isfinite(a).all() and np.isfinite(b).all()):
+            return None
         # dx_{k+1} = A_k dx_k + B_k du_k, dx_0 = 0: s[k] maps du to dx_{k+1}.
         s = np.zeros((horizon, n, n_v))  # block lower-triangular: stage k depends on du_0..du_k
         s[0, :, :m] = b[0]
@@ -203,13 +207,11 @@ class NonlinearReplanner:
         if self._qp is None:
             self._qp = daqp.Model()
             self._qp.setup(hessian, f, rows, upper, lower, sense)
-            weight = np.full(upper.size, RELAXED_ROW_WEIGHT)
-            inverse_quadratic = np.full(upper.size, 1.0 / RELAXED_ROW_QUADRATIC)
-            self._qp.soft_weights(w_l=weight, w_u=weight, rho_l=inverse_quadratic, rho_u=inverse_quadratic)
+            price_soft_rows(self._qp, upper.size)
         else:
             self._qp.update(H=hessian, f=f, A=rows, bupper=upper, blower=lower, sense=sense)
         if limit_s != self._time_limit_s:
-            self._qp.settings = {"time_limit": limit_s, "iter_limit": 100_000}
+            self._qp.settings = {"time_limit": limit_s, "iter_limit": _QP_ITER_LIMIT}
             self._time_limit_s = limit_s
         du, _, flag, info = self._qp.solve()
         return int(flag), du, int(info["iterations"])
