@@ -18,14 +18,17 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import cvxpy as cp
-import numpy as np
-from rich.console import Console
-from rich.table import Table
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# One BLAS thread, as the autopilot program runs the controller; before numpy loads OpenBLAS.
+# isort: off
+import autopilot.ui.one_blas_thread  # noqa: E402, F401
+# isort: on
 
+import cvxpy as cp  # noqa: E402
+import numpy as np  # noqa: E402
 from machine import RunConditions  # noqa: E402 - benchmarks/machine.py
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
 
 from autopilot.core.controller import Controller  # noqa: E402
 from autopilot.params import ControllerConfig, VehicleParams  # noqa: E402
