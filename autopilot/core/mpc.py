@@ -173,8 +173,10 @@ __all__ = [
 STATE_TOLERANCE = 1e-4  # largest accepted violation of a state row, in the row's unit
 TERMINAL_REL_TOLERANCE = 1e-6  # accepted relative excess of e_N'P e_N over gamma
 TERMINAL_ABS_FLOOR = 1e-9  # absolute slack, so that gamma = 0 stays checkable
-SOLVER_OVERRUN_S = 0.004  # kept back from each stage's limit: DAQP reads its clock every 32
-# iterations, Clarabel every iteration; measured overruns up to 2.8 ms on a loaded 2-core machine
+# Kept back from each stage's limit. DAQP reads its clock every 32 iterations and Clarabel every
+# iteration; an iteration costs more as the working set grows, and 32 of them took 4.4 ms, 704
+# iterations into a soft QP from a state far outside the box (docs/mpc-solver.md).
+SOLVER_OVERRUN_S = 0.008
 RELAXED_ROW_WEIGHT = 1e5  # L1 price of a state-row violation, cost units per row unit
 RELAXED_ROW_QUADRATIC = 1e6  # quadratic price 0.5 q t^2 of a violation t, per row unit^2
 _ACTIVE_REL = 1e-4  # a terminal point this close to the boundary counts as active

@@ -43,7 +43,6 @@ from autopilot.core.mpc import (  # DAQP's codes and the iteration guard: the MP
     _DAQP_SOFT,
     _DAQP_SOFT_OPTIMAL,
     _QP_ITER_LIMIT,
-    SOLVER_OVERRUN_S,
     STATE_TOLERANCE,
     TERMINAL_ABS_FLOOR,
     TERMINAL_REL_TOLERANCE,
@@ -60,7 +59,7 @@ __all__ = ["REPLAN_KEEP_S", "REPLAN_MIN_S", "RK4_STEPS", "NonlinearReplanner", "
 # What DAQP leaves of the cycle's budget: its update (the factors of a new Hessian and rows) is
 # not timed, and it reads its clock every 32 iterations, which take up to a quarter of a
 # millisecond each from states far outside the box (docs/mpc-solver.md).
-REPLAN_KEEP_S = 3 * SOLVER_OVERRUN_S
+REPLAN_KEEP_S = 0.012
 # With less left of the cycle's budget the replanner does not start: the rollout, the
 # linearisation and the condensing, REPLAN_KEEP_S, and a millisecond or more for DAQP.
 REPLAN_MIN_S = REPLAN_KEEP_S + 0.004
