@@ -173,9 +173,9 @@ __all__ = [
 STATE_TOLERANCE = 1e-4  # largest accepted violation of a state row, in the row's unit
 TERMINAL_REL_TOLERANCE = 1e-6  # accepted relative excess of e_N'P e_N over gamma
 TERMINAL_ABS_FLOOR = 1e-9  # absolute slack, so that gamma = 0 stays checkable
-# Kept back from each stage's limit. DAQP reads its clock every 32 iterations and Clarabel every
-# iteration; an iteration costs more as the working set grows, and 32 of them took 4.4 ms, 704
-# iterations into a soft QP from a state far outside the box (docs/mpc-solver.md).
+# Kept back from each stage's limit for what a stage runs past it: DAQP reads its clock every 32
+# iterations and Clarabel every iteration, and an iteration costs more as the working set grows,
+# most far outside the box (docs/mpc-solver.md measures it and this keep against 4 ms).
 SOLVER_OVERRUN_S = 0.008
 RELAXED_ROW_WEIGHT = 1e5  # L1 price of a state-row violation, cost units per row unit
 RELAXED_ROW_QUADRATIC = 1e6  # quadratic price 0.5 q t^2 of a violation t, per row unit^2

@@ -56,9 +56,9 @@ from autopilot.params import ControllerConfig, VehicleParams
 
 __all__ = ["REPLAN_KEEP_S", "REPLAN_MIN_S", "RK4_STEPS", "NonlinearReplanner", "linearise_along"]
 
-# What DAQP leaves of the cycle's budget: its update (the factors of a new Hessian and rows) is
-# not timed, and it reads its clock every 32 iterations, which take up to a quarter of a
-# millisecond each from states far outside the box (docs/mpc-solver.md).
+# What DAQP leaves of the cycle's budget: more than the MPC's SOLVER_OVERRUN_S, as its update (the
+# factors of a new Hessian and rows) is not timed, on top of the 32 iterations between readings
+# of its clock (docs/mpc-solver.md measures both keeps).
 REPLAN_KEEP_S = 0.012
 # With less left of the cycle's budget the replanner does not start: the rollout, the
 # linearisation and the condensing, REPLAN_KEEP_S, and a millisecond or more for DAQP.
