@@ -28,7 +28,6 @@ from typing import Any
 
 from autopilot.links.flight_log import read_flight_log
 from autopilot.wire.mavlink import mavlink2 as M
-from autopilot.wire.setpoints import encode_position_setpoint
 from tests.procs import GroundStation, Ports, Program, free_port, programs
 
 
@@ -96,15 +95,6 @@ def _wait_counting_drops(ap: Program, timeout_s: float, gcs_port: int, sim_port:
                 raise
 
 
-def _goto(gs: GroundStation, x_m: float, y_m: float) -> M.MAVLink_message | None:
-    setpoint = encode_position_setpoint(gs.mav, x_m, y_m)
-    offboard = gs.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                          6, 0, 0, 0, 0, 0)
-    rec = gs.wait_for(lambda r: r.msg.get_type() == "COMMAND_ACK" and r.msg.command == M.MAV_CMD_DO_SET_MODE,
-                      5.0, tick=lambda: (gs.send(setpoint), gs.send(offboard)))
-    return None if rec is None else rec.msg
-
-
 def fly(workdir: Path, *, flood: bool, flight_s: float, count: int, rate_hz: float, pool: int | None = None,
         target_m: tuple[float, float] = (2.0, 3.0), flight_log: bool = False) -> dict[str, Any]:
     """Fly to ``target_m`` for ``flight_s`` seconds; with ``flood``, ``count`` hostile datagrams per
@@ -135,11 +125,9 @@ def fly(workdir: Path, *, flood: bool, flight_s: float, count: int, rate_hz: flo
         _pin(ap, 0)
         gs = GroundStation(ports.gcs)
         try:
-            hb = gs.wait_for(lambda r: r.msg.get_type() == "HEARTBEAT" and r.msg.get_srcSystem() == 1, 10.0,
-                             tick=lambda: gs.send(gs.mav.heartbeat_encode(6, 8, 0, 0, 0)), tick_s=0.5)
-            assert hb is not None, ap.stderr()
-            ack = _goto(gs, *target_m)
-            assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, ap.stderr()
+            assert gs.heartbeat() is not None, ap.stderr()
+            ack = gs.goto(*target_m)
+            assert ack is not None and ack.msg.result == M.MAV_RESULT_ACCEPTED, ap.stderr()
             if flood:
                 relay.signal(signal.SIGUSR1)
             code, kernel_drops = _wait_counting_drops(ap, flight_s + 30.0, ports.gcs, relay_port)

@@ -23,7 +23,6 @@ import pytest
 
 from autopilot.links.flight_log import read_flight_log
 from autopilot.wire.mavlink import mavlink2 as M
-from autopilot.wire.setpoints import encode_position_setpoint
 from tests.procs import GroundStation, Ports, programs
 
 FLIGHT_S = 16.0
@@ -40,12 +39,11 @@ def _fly(workdir: Path, faults: tuple[str, ...]) -> dict:
         ap = start("autopilot", "autopilot", *ports.autopilot_args(), "--no-zenoh", "--duration", str(FLIGHT_S),
                    "--flight-log", str(flight), "--report", str(report))
         gs = GroundStation(ports.gcs)
-        setpoint = encode_position_setpoint(gs.mav, 5.0, 5.0)
-        offboard = gs.mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                              6, 0, 0, 0, 0, 0)
         try:
-            ack = gs.wait_for(lambda r: r.msg.get_type() == "COMMAND_ACK", 10.0,
-                              tick=lambda: (gs.send(setpoint), gs.send(offboard)))
+            # The autopilot opens its ground link after the design is made; a setpoint sent before
+            # that is lost, and an OFFBOARD request that then arrives alone is refused (rightly).
+            assert gs.heartbeat() is not None, ap.stderr()
+            ack = gs.goto(5.0, 5.0)
             assert ack is not None and ack.msg.result == M.MAV_RESULT_ACCEPTED, ap.stderr()
             assert ap.wait(FLIGHT_S + 20.0) == 0, ap.stderr()
         finally:
