@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 import tempfile
@@ -38,8 +37,9 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 # One BLAS thread, as Dask's nanny gives its workers: part (c) times flights in this process.
-for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_name, "1")
+# isort: off
+import autopilot.ui.one_blas_thread  # noqa: E402, F401
+# isort: on
 
 from machine import RunConditions  # noqa: E402 - benchmarks/machine.py
 from rich.console import Console  # noqa: E402
