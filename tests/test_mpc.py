@@ -227,3 +227,61 @@ def test_reach_bound_verdict_agrees_with_cvxpy() -> None:
         if compared >= 15 and far >= 5:
             break
     assert compared >= 15 and far >= 5
+
+
+def test_the_limit_of_infinite_terminal_weight_bounds_the_reach_and_proves_a_set_just_out_of_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The limit bound is a dual bound, so it can never exceed the true minimum of e_N'P e_N,
+    whatever the working set: checked on the heaviest weighted QP's, with random rows added and
+    signs flipped (most of those give a weaker bound, or none). With
+    gamma 1 % and 0.1 % under the minimum, where the finite weights' bounds can fall short,
+    the multiplier search proves the set out of reach with it (to 1e-6 of the minimum, here)
+    and Clarabel is not asked; where the working set's rows are dependent, Clarabel still is."""
+    limit_bounds: list[float] = []
+    plain_limit_bound = MpcSolver._limit_bound
+
+    def recorded(self: MpcSolver, lam: np.ndarray, r0: np.ndarray) -> float:
+        limit_bounds.append(plain_limit_bound(self, lam, r0))
+        return limit_bounds[-1]
+
+    plain_socp = MpcSolver._solve_socp
+    clarabel_asked: list[float] = []
+
+    def counted(self: MpcSolver, e0: np.ndarray, gamma: float, time_limit_s: float | None) -> object:
+        clarabel_asked.append(gamma)
+        return plain_socp(self, e0, gamma, time_limit_s)
+
+    monkeypatch.setattr(MpcSolver, "_limit_bound", recorded)
+    monkeypatch.setattr(MpcSolver, "_solve_socp", counted)
+    rng = np.random.default_rng(29)
+    scale = np.array([9.5, 9.5, 0.5, 0.5, 6.0, 6.0, 2.0, 2.0])
+    n_rows = MPC._qp_upper.size
+    proven = random_positive = 0
+    for _ in range(60):
+        x0 = rng.uniform(-1, 1, 8) * scale
+        target = SELECTOR.solve(tuple(rng.uniform(-9, 9, 2)), np.zeros(8)).target
+        reach_min = terminal_reach_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0,
+                                          target.x_ref, TERMINAL.p, CFG.horizon)
+        if reach_min is None or reach_min < 1e-3:
+            continue
+        for factor in (0.99, 0.999):
+            limit_bounds.clear()
+            asked = len(clarabel_asked)
+            gamma = factor * reach_min
+            sol = MPC.solve(x0, target, gamma)
+            assert sol.usable and sol.source == "qp_relaxed" and sol.relaxed == "terminal_set"
+            if limit_bounds and limit_bounds[-1] > gamma * (1 + TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR:
+                assert len(clarabel_asked) == asked  # the limit proved it: Clarabel is not asked
+                proven += 1
+        r0 = MPC._reach_r0 @ (x0 - target.x_ref)
+        flag, _, _, heavy = MPC._solve_weighted(1e7, r0, np.zeros(n_rows), 0.0, None)
+        assert flag == 1
+        for _ in range(20):  # the heaviest weight's working set, with rows added and signs flipped
+            lam = heavy.copy()
+            lam[rng.choice(n_rows, size=int(rng.integers(0, 6)), replace=False)] = rng.choice((-1.0, 1.0))
+            flipped = rng.choice(np.flatnonzero(lam), size=int(rng.integers(0, 3)))
+            lam[flipped] = -lam[flipped]
+            bound = plain_limit_bound(MPC, lam, r0)
+            assert 0.0 <= bound <= reach_min * (1 + 1e-6) + 1e-7
+            random_positive += bound > 0.0
+    assert proven >= 5 and random_positive >= 20

@@ -187,6 +187,7 @@ _TERMINAL_ROUNDS = 6  # working sets the multiplier search tries before Clarabel
 _MAX_WEIGHT = 1e7  # largest weight of the multiplier search (DAQP fails at 1e8 here; the bound is tight)
 _KKT_TOLERANCE = 1e-8  # accepted violation of a constraint (its unit) or wrong-signed multiplier share
 _SECULAR_REL = 1e-12  # relative width at which the bracket of the terminal multiplier is final
+_NULL_REL = 1e-12  # an eigenvalue of G this small against the largest: a direction no terminal weight moves
 _PRIMAL_STEPS = 6  # KKT solves the multiplier search may spend on one of its later working sets
 _ON_SET_REL = 1e-9  # a weighted QP's optimum this close inside the ellipsoid's boundary is path 3's
 
@@ -676,9 +677,31 @@ class MpcSolver:
     def _bound(self, r0: np.ndarray, v: np.ndarray, lam: np.ndarray, weight: float) -> float:
         """The lower bound of :meth:`_reach_bound` from the solution ``v`` and multipliers
         ``lam`` of the hard QP with ``weight 0.5 |L'e_N|^2`` added, ``r0 = L'A^N e0``."""
+        return self._dual_bound(r0, 2.0 * (r0 + self._reach_m @ v), (2.0 / weight) * lam[self._n_v:])
+
+    def _limit_bound(self, lam: np.ndarray, r0: np.ndarray) -> float:
+        """The lower bound of :meth:`_reach_bound` where the weighted QP on the working set of
+        ``lam`` goes as its weight grows without end; 0.0 when the working set's rows are dependent.
+
+        On the working set, ``L'e_N`` tends to ``r``, its part in the directions of ``G``'s null
+        space (what no weight moves), and the rows' multipliers scaled by ``2 / weight`` (as
+        :meth:`_bound` scales them) tend to ``2 Lambda_1 r``, ``Lambda_1`` their slope in ``w``.
+        Where the search has pushed the weight as far as DAQP goes and ``e_N`` still leaves the
+        ellipsoid, this limit is the dual point the finite weights only approach.
+        """
+        active = np.flatnonzero(lam)
+        pieces = self._working_set_terminal(active, lam[active] > 0.0, r0)
+        if pieces is None:
+            return 0.0
+        _, multipliers, g, basis, coords = pieces
+        r = basis @ np.where(g <= _NULL_REL * g.max(initial=0.0), coords, 0.0)
+        rows = np.zeros(lam.size)
+        rows[active] = 2.0 * (multipliers[:, 1:] @ r)
+        return self._dual_bound(r0, 2.0 * r, rows[self._n_v:])
+
+    def _dual_bound(self, r0: np.ndarray, y: np.ndarray, mu: np.ndarray) -> float:
+        """The lower bound of :meth:`_reach_bound` at ``(y, mu)``, ``mu`` one per state row."""
         n_v = self._n_v
-        y = 2.0 * (r0 + self._reach_m @ v)
-        mu = (2.0 / weight) * lam[n_v:]
         mu_hi, mu_lo = np.maximum(mu, 0.0), np.maximum(-mu, 0.0)
         hi_h, lo_h = self._qp_upper[n_v:], self._qp_lower[n_v:]
         hi_v, lo_v = self._qp_upper[:n_v], self._qp_lower[:n_v]
@@ -707,7 +730,8 @@ class MpcSolver:
         (first at ``_REACH_WEIGHT``, whose multipliers also give :meth:`_bound`; then at the
         candidate ``mu``) and its working set is tried next; any of those solves whose bound
         exceeds ``gamma`` proves the terminal set out of reach. After ``_TERMINAL_ROUNDS``
-        working sets, Clarabel decides.
+        working sets, or at the largest weight, the last working set's limit of infinite weight
+        (:meth:`_limit_bound`) may still prove it; otherwise Clarabel decides.
         """
         r0 = self._reach_r0 @ e0
         mu_low, mu_high = 0.0, math.inf  # bracket of the multiplier: the hard QP leaves the set
@@ -753,6 +777,8 @@ class MpcSolver:
             else:
                 mu_high = weight
             lam = lam_next
+        if self._limit_bound(lam, r0) > terminal_bound:
+            return _SocpEnd.PRIMAL_INFEASIBLE, iterations
         return _SocpEnd.UNDECIDED, iterations
 
     def _solve_weighted(self, weight: float, r0: np.ndarray, lam: np.ndarray, start_s: float,
@@ -809,6 +835,23 @@ class MpcSolver:
         """Multiplier, plan and working-set multipliers of the weighted QP with the constraints
         ``active`` held at their bounds (upper where ``side``), at the multiplier that puts
         ``e_N`` on the ellipsoid; ``None`` when none does or the rows are dependent."""
+        pieces = self._working_set_terminal(active, side, r0)
+        if pieces is None:
+            return None
+        plan, multipliers, g, basis, coords = pieces
+        mu = _secular_root(g, coords * coords, gamma)
+        if mu is None:
+            return None
+        w = mu * (basis @ (coords / (1.0 + mu * g)))
+        return mu, plan[:, 0] + plan[:, 1:] @ w, multipliers[:, 0] + multipliers[:, 1:] @ w
+
+    def _working_set_terminal(self, active: np.ndarray, side: np.ndarray, r0: np.ndarray
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """The weighted QP on the working set ``active`` (upper bounds where ``side``), affine in
+        ``w = mu L'e_N``: plan ``[v_0, V_1]`` and multipliers ``[Lambda_0, Lambda_1]`` (``v_0 + V_1 w``,
+        ``Lambda_0 + Lambda_1 w``), and ``G = -M V_1`` as eigenvalues ``g`` (clipped at 0), its
+        eigenvectors and the coordinates of ``r_W = r0 + M v_0`` in them; ``None`` when the
+        rows are dependent."""
         free = self._free  # the solution with no constraint active: H^-1 [-f, -M']
         free[:, 0] = self._hinv @ -self._qp_f
         if active.size:
@@ -826,13 +869,7 @@ class MpcSolver:
         r_w = r0 + self._reach_m @ plan[:, 0]
         g_mat = -self._reach_m @ plan[:, 1:]
         g, basis = np.linalg.eigh(0.5 * (g_mat + g_mat.T))
-        g = np.maximum(g, 0.0)
-        coords = basis.T @ r_w
-        mu = _secular_root(g, coords * coords, gamma)
-        if mu is None:
-            return None
-        w = mu * (basis @ (coords / (1.0 + mu * g)))
-        return mu, plan[:, 0] + plan[:, 1:] @ w, multipliers[:, 0] + multipliers[:, 1:] @ w
+        return plan, multipliers, np.maximum(g, 0.0), basis, basis.T @ r_w
 
     def _terminal_socp(self, e0: np.ndarray, gamma: float, terminal_bound: float, target: Target,
                        start_s: float, time_limit_s: float | None, iterations: int,
@@ -975,7 +1012,7 @@ def _secular_root(g: np.ndarray, a2: np.ndarray, gamma: float) -> float | None:
     if sum(a for _, a in pairs) <= gamma * (1.0 + _SECULAR_REL):
         return 0.0  # on the ellipsoid already, to rounding
     g_max = max(gi for gi, _ in pairs)
-    if sum(a for gi, a in pairs if gi <= 1e-12 * g_max) >= gamma * (1.0 - _SECULAR_REL):
+    if sum(a for gi, a in pairs if gi <= _NULL_REL * g_max) >= gamma * (1.0 - _SECULAR_REL):
         return None  # (to rounding: the root would be at infinity)
     target = gamma ** -0.5
     low, high, mu = 0.0, math.inf, 0.0
