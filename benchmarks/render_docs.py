@@ -376,7 +376,8 @@ def where_it_stands(data_dir: Path = DATA) -> str:
             f"flights are lost and {sum(r['left_box'] for r in runs)} leave the box, and "
             f"{sum(r['over_angle_limit'] for r in runs)} break an angle limit by more than the verdict's 1 degree. "
             f"{arrived} of the {admissible} flights with an admissible target arrive "
-            f"({arrived / admissible:.0%}).")
+            f"({arrived / admissible:.0%}). {sum(r['deadline_overruns'] for r in runs)} cycles run past the "
+            f"deadline on that run's host; the slowest takes {max(r['compute_max_ms'] for r in runs):.1f} ms.")
     forward = load("feasibility_forward_thrust")
     if forward is None or not all("controller" in f for f in forward["flights"]):
         return text

@@ -53,15 +53,18 @@ def _yardstick_row(seed: int, flight: int, verdict: str, hold_s: float | None, *
 
 def test_where_it_stands_counts_the_runs_and_names_the_bad_flights(tmp_path: Path) -> None:
     docs = _render_docs()
-    run = {"flights": 2000, "arrived": 700, "refused": 2, "lost": 0, "left_box": 1, "over_angle_limit": 3}
+    run = {"flights": 2000, "arrived": 700, "refused": 2, "lost": 0, "left_box": 1, "over_angle_limit": 3,
+           "deadline_overruns": 2, "compute_max_ms": 21.04}
     (tmp_path / "envelope.json").write_text(json.dumps({
         "commit": "abc1234", "conditions": {"date": "2026-12-24 20:15 UTC"},
-        "seeds": {"0": {"ours": run, "baseline": {**run, "lost": 9}}, "1": {"ours": {**run, "arrived": 720}}}}))
+        "seeds": {"0": {"ours": run, "baseline": {**run, "lost": 9, "compute_max_ms": 80.0}},
+                  "1": {"ours": {**run, "arrived": 720, "deadline_overruns": 3, "compute_max_ms": 24.96}}}}))
     assert docs.where_it_stands(tmp_path) == (
         "**Where it stands.** On the declared envelope (seeds 0 and 1, 4000 flights; run of 2026-12-24, tree "
         "abc1234) 0 flights are lost and 2 leave the box, and 6 break an angle limit by more than the verdict's "
         "1 degree. "
-        "1420 of the 3996 flights with an admissible target arrive (36%).")  # the baseline's counts are not ours
+        "1420 of the 3996 flights with an admissible target arrive (36%). 5 cycles run past the deadline on that "
+        "run's host; the slowest takes 25.0 ms.")  # the baseline's counts are not ours
     rows = [_yardstick_row(0, 174, "limit_violated", 0.3, limit_excess_deg=7.3, max_swing_deg=64.1),
             _yardstick_row(0, 3, "arrived", 1.5),
             _yardstick_row(1, 919, "left_box", None, limit="", max_swing_deg=59.2)]
@@ -90,7 +93,7 @@ def test_where_it_stands_counts_the_runs_and_names_the_bad_flights(tmp_path: Pat
         "seeds": {"0": {"ours": clean}, "1": {"ours": clean}}}))
     (tmp_path / "feasibility_forward_thrust.json").write_text(json.dumps({"flights": [rows[1]]}))
     assert docs.where_it_stands(tmp_path).endswith(
-        "arrive (35%). The controller flies every flight the yardstick follows within its limits.")
+        "the slowest takes 21.0 ms. The controller flies every flight the yardstick follows within its limits.")
     with pytest.raises(ValueError, match="README.md lacks the markers"):
         docs.readme_with_block("no markers here\n", text)
     start, end = docs.README_BLOCK
