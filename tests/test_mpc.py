@@ -236,7 +236,7 @@ def test_the_limit_of_infinite_terminal_weight_bounds_the_reach_and_proves_a_set
     signs flipped (most of those give a weaker bound, or none). With
     gamma 1 % and 0.1 % under the minimum, where the finite weights' bounds can fall short,
     the multiplier search proves the set out of reach with it (to 1e-6 of the minimum, here)
-    and Clarabel is not asked; where the working set's rows are dependent, Clarabel still is."""
+    and Clarabel is not asked; where the last working set is not the limit's, Clarabel still is."""
     limit_bounds: list[float] = []
     plain_limit_bound = MpcSolver._limit_bound
 
