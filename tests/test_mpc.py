@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 from hypothesis import example, given, settings
@@ -10,7 +12,7 @@ from oracles import mpc_oracle, terminal_reach_oracle
 
 from autopilot.core.model import constraint_set, discretise, linearise
 from autopilot.core.mpc import TERMINAL_ABS_FLOOR, TERMINAL_REL_TOLERANCE, MpcSolver, _secular_root
-from autopilot.core.targets import TargetSelector
+from autopilot.core.targets import Target, TargetSelector
 from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
 
@@ -47,6 +49,20 @@ def _state_rows_active(x_plan: np.ndarray) -> bool:
 def _random_states(rng: np.random.Generator, count: int) -> list[np.ndarray]:
     scale = np.array([9.0, 9.0, 0.4, 0.4, 3.0, 3.0, 1.0, 1.0])
     return [rng.uniform(-1, 1, 8) * scale for _ in range(count)]
+
+
+def _reach_cases(seed: int, draws: int) -> Iterator[tuple[np.ndarray, Target, float]]:
+    """Random states across the box with a random admissible target, and the oracle's minimum
+    of e_N'P e_N from each (those it solves)."""
+    rng = np.random.default_rng(seed)
+    scale = np.array([9.5, 9.5, 0.5, 0.5, 6.0, 6.0, 2.0, 2.0])
+    for _ in range(draws):
+        x0 = rng.uniform(-1, 1, 8) * scale
+        target = SELECTOR.solve(tuple(rng.uniform(-9, 9, 2)), np.zeros(8)).target
+        reach_min = terminal_reach_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0,
+                                          target.x_ref, TERMINAL.p, CFG.horizon)
+        if reach_min is not None:
+            yield x0, target, reach_min
 
 
 def test_agrees_with_cvxpy_on_random_states() -> None:
@@ -199,16 +215,8 @@ def test_reach_bound_verdict_agrees_with_cvxpy() -> None:
     """The bound never exceeds the true minimum, so "unreachable" is never claimed for a
     reachable set; far from the boundary (true minimum >= 10, gamma at half of it) it proves
     unreachability and the MPC then applies the hard QP without the cone."""
-    rng = np.random.default_rng(23)
-    scale = np.array([9.5, 9.5, 0.5, 0.5, 6.0, 6.0, 2.0, 2.0])
     compared = far = 0
-    for _ in range(80):
-        x0 = rng.uniform(-1, 1, 8) * scale
-        target = SELECTOR.solve(tuple(rng.uniform(-9, 9, 2)), np.zeros(8)).target
-        reach_min = terminal_reach_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0,
-                                          target.x_ref, TERMINAL.p, CFG.horizon)
-        if reach_min is None:
-            continue
+    for x0, target, reach_min in _reach_cases(23, 80):
         bound = MPC.reach_bound(x0, target)
         assert 0.0 <= bound <= reach_min * (1 + 1e-6) + 1e-7
         for factor in (0.5, 0.9, 0.99, 1.0, 1.01, 1.1, 2.0):
@@ -253,16 +261,11 @@ def test_the_limit_of_infinite_terminal_weight_bounds_the_reach_and_proves_a_set
 
     monkeypatch.setattr(MpcSolver, "_limit_bound", recorded)
     monkeypatch.setattr(MpcSolver, "_solve_socp", counted)
-    rng = np.random.default_rng(29)
-    scale = np.array([9.5, 9.5, 0.5, 0.5, 6.0, 6.0, 2.0, 2.0])
+    rng = np.random.default_rng(29)  # the working sets' changes
     n_rows = MPC._qp_upper.size
     proven = random_positive = 0
-    for _ in range(60):
-        x0 = rng.uniform(-1, 1, 8) * scale
-        target = SELECTOR.solve(tuple(rng.uniform(-9, 9, 2)), np.zeros(8)).target
-        reach_min = terminal_reach_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0,
-                                          target.x_ref, TERMINAL.p, CFG.horizon)
-        if reach_min is None or reach_min < 1e-3:
+    for x0, target, reach_min in _reach_cases(29, 120):
+        if reach_min < 1e-3:
             continue
         for factor in (0.99, 0.999):
             limit_bounds.clear()
