@@ -11,7 +11,14 @@ from hypothesis import strategies as st
 from oracles import mpc_oracle, terminal_reach_oracle
 
 from autopilot.core.model import constraint_set, discretise, linearise
-from autopilot.core.mpc import TERMINAL_ABS_FLOOR, TERMINAL_REL_TOLERANCE, MpcSolver, _secular_root
+from autopilot.core.mpc import (
+    _DAQP_OPTIMAL,
+    _MAX_WEIGHT,
+    TERMINAL_ABS_FLOOR,
+    TERMINAL_REL_TOLERANCE,
+    MpcSolver,
+    _secular_root,
+)
 from autopilot.core.targets import Target, TargetSelector
 from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
@@ -241,10 +248,10 @@ def test_the_limit_of_infinite_terminal_weight_bounds_the_reach_and_proves_a_set
         monkeypatch: pytest.MonkeyPatch) -> None:
     """The limit bound is a dual bound, so it can never exceed the true minimum of e_N'P e_N,
     whatever the working set: checked on the heaviest weighted QP's, with random rows added and
-    signs flipped (most of those give a weaker bound, or none). With
-    gamma 1 % and 0.1 % under the minimum, where the finite weights' bounds can fall short,
-    the multiplier search proves the set out of reach with it (to 1e-6 of the minimum, here)
-    and Clarabel is not asked; where the last working set is not the limit's, Clarabel still is."""
+    signs flipped (most of those give a weaker bound, or none). With gamma 1 % and 0.1 % under
+    the minimum, where the finite weights' bounds can fall short, every plan is the relaxed
+    one, and wherever the limit proves the set out of reach Clarabel is not asked; where the
+    last working set is not the limit's, Clarabel still is."""
     limit_bounds: list[float] = []
     plain_limit_bound = MpcSolver._limit_bound
 
@@ -277,8 +284,8 @@ def test_the_limit_of_infinite_terminal_weight_bounds_the_reach_and_proves_a_set
                 assert len(clarabel_asked) == asked  # the limit proved it: Clarabel is not asked
                 proven += 1
         r0 = MPC._reach_r0 @ (x0 - target.x_ref)
-        flag, _, _, heavy = MPC._solve_weighted(1e7, r0, np.zeros(n_rows), 0.0, None)
-        assert flag == 1
+        flag, _, _, heavy = MPC._solve_weighted(_MAX_WEIGHT, r0, np.zeros(n_rows), 0.0, None)
+        assert flag == _DAQP_OPTIMAL
         for _ in range(20):  # the heaviest weight's working set, with rows added and signs flipped
             lam = heavy.copy()
             lam[rng.choice(n_rows, size=int(rng.integers(0, 6)), replace=False)] = rng.choice((-1.0, 1.0))

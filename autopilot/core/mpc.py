@@ -681,7 +681,8 @@ class MpcSolver:
 
     def _limit_bound(self, lam: np.ndarray, r0: np.ndarray) -> float:
         """The lower bound of :meth:`_reach_bound` where the weighted QP on the working set of
-        ``lam`` goes as its weight grows without end; 0.0 when the working set's rows are dependent.
+        ``lam`` goes as its weight grows without end; 0.0 when that proves nothing (the working
+        set's rows dependent, or its limit no dual point with a positive bound).
 
         On the working set, ``L'e_N`` tends to ``r``, its part in the directions of ``G``'s null
         space (what no weight moves), and the rows' multipliers scaled by ``2 / weight`` (as
