@@ -14,6 +14,7 @@ from oracles import SoftMpcOracle
 from autopilot.core.controller import Controller, Source
 from autopilot.core.model import constraint_set, discretise, linearise
 from autopilot.core.mpc import (
+    _INTERIOR_POINT_ROWS,
     RELAXED_ROW_QUADRATIC,
     RELAXED_ROW_WEIGHT,
     SOLVER_OVERRUN_S,
@@ -65,6 +66,60 @@ def test_outside_box_plans_are_optimal_for_the_soft_problem() -> None:
         assert violation > 1e-6  # the oracle agrees that the rows cannot be met
         assert sol.cost == pytest.approx(cost, rel=1e-3), sol.status
         checked += 1
+
+
+def _far(rng: np.random.Generator) -> np.ndarray:
+    """A state up to 1 km out and 100 m/s, any attitude, rates up to 100 rad/s (as
+    ``benchmarks/controller_wcet.py``'s far class)."""
+    x = np.empty(8)
+    x[:2] = rng.uniform(-1.0, 1.0, 2) * 1000.0 / math.sqrt(2.0)
+    x[2:4] = rng.uniform(-math.pi, math.pi, 2)
+    x[4:6] = rng.uniform(-1.0, 1.0, 2) * 100.0 / math.sqrt(2.0)
+    x[6:8] = rng.uniform(-100.0, 100.0, 2)
+    return x
+
+
+def test_far_states_get_the_soft_optimum_from_the_interior_point() -> None:
+    """Far outside the box, where the interval proof puts many rows out of reach, path 4 is the
+    interior point, and its plan is the soft problem's optimum as an independent conic solve of
+    it (states, inputs and slacks as variables) finds it."""
+    oracle = SoftMpcOracle(MODEL.ad, MODEL.bd, MODEL.cd, Q, R, TERMINAL.p, CFG.horizon,
+                           RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC)
+    rng = np.random.default_rng(1402)
+    checked = drawn = 0
+    while checked < 100:
+        drawn += 1
+        assert drawn <= 1000  # a quarter of the far states reach the interior point (the benchmark's share)
+        x0 = _far(rng)
+        target = SELECTOR.solve(tuple(rng.uniform(-8, 8, 2)), np.zeros(8)).target
+        out = MPC.rows_out_of_reach(x0, target)
+        if out.all(axis=0).any() or out.sum() < _INTERIOR_POINT_ROWS:
+            continue  # unrecoverable (no QP), or DAQP's soft QP (the test above)
+        sol = MPC.solve(x0, target, TERMINAL.gamma(target.x_ref, target.u_ref))
+        assert sol.usable and sol.relaxed == "state_limits", sol.status
+        assert np.all(np.abs(sol.u_plan_n) <= CFG.input_limit_n)
+        cost, violation = oracle.solve(x0, target.x_ref, target.u_ref, np.zeros(8))
+        assert violation > 1e-6
+        assert sol.cost == pytest.approx(cost, rel=1e-6), (sol.status, sol.cost, cost)
+        checked += 1
+
+
+def test_the_interior_point_stops_within_a_step_of_its_deadline() -> None:
+    rng = np.random.default_rng(1403)
+    target = SELECTOR.solve((2.0, -3.0), np.zeros(8)).target
+    while True:
+        x0 = _far(rng)
+        out = MPC.rows_out_of_reach(x0, target)
+        if not out.all(axis=0).any() and out.sum() >= _INTERIOR_POINT_ROWS:
+            break
+    gamma = TERMINAL.gamma(target.x_ref, target.u_ref)
+    for budget_s in (0.0005, 0.003, 0.006):
+        timer = _SteppingTimer(2e-4, 0)  # every read advances 0.2 ms
+        sol = MPC.solve(x0, target, gamma, time_limit_s=budget_s, timer=timer)
+        assert not sol.usable and sol.status is MpcStatus.TIME_LIMIT_REACHED
+        assert timer.now_s <= budget_s + 1e-3  # stopped by the deadline, not after it
+    sol = MPC.solve(x0, target, gamma, time_limit_s=1.0, timer=_SteppingTimer(2e-4, 0))
+    assert sol.usable and sol.relaxed == "state_limits"
 
 
 def _row_extremes(x0: np.ndarray, stage: int, row: int) -> tuple[float, float]:

@@ -48,9 +48,12 @@ previous plan, else the saturated LQR law): finite, within the limits, in micros
 4. ``qp_relaxed``: the same problem where path 2 or 3 cannot give its optimum:
 
    * state rows infeasible (the interval proof, else DAQP's) or a row multiplier above
-     the L1 price: the QP with the state rows soft (DAQP soft rows, linear weight ``RELAXED_ROW_WEIGHT``,
+     the L1 price: the QP with the state rows soft (linear weight ``RELAXED_ROW_WEIGHT``,
      quadratic ``RELAXED_ROW_QUADRATIC``); no ellipsoid (it is out of reach within the
-     rows); ``relaxed = Relaxed.STATE_LIMITS``.
+     rows); ``relaxed = Relaxed.STATE_LIMITS``. DAQP's soft rows solve it, except where the
+     interval proof puts ``_INTERIOR_POINT_ROWS`` rows or more out of reach (far outside the
+     box): there the interior point of :mod:`autopilot.core.soft_qp` does, in 12-20 Newton
+     steps where DAQP would change its working set a thousand times and more.
    * rows feasible but the ellipsoid out of reach within them: the hard QP solution,
      every limit met; ``relaxed = Relaxed.TERMINAL_SET``. Unreachability is proven by a
      Lagrangian lower bound on ``min e_N'P e_N`` over the limits
@@ -69,11 +72,13 @@ Every status is a member of :class:`~autopilot.core.outcome.MpcStatus`, the solv
 (DAQP's exit flag, Clarabel's status) or the row out of reach included.
 
 One budget: ``time_limit_s`` is shared by every iterative stage (hard QP, the weighted QPs of
-the multiplier search, SOCP, soft QP). Each gets only the time left, passed as DAQP's ``time_limit`` (checked every 32
-iterations) or Clarabel's; the time is checked again before each stage starts, and a stage
+the multiplier search, SOCP, soft QP). Each gets only the time left, passed as DAQP's
+``time_limit`` (checked every 32 iterations), Clarabel's, or the interior point's deadline
+(checked before every step); the time is checked again before each stage starts, and a stage
 that finds it spent is not started (status ``time_limit_reached``); ``SOLVER_OVERRUN_S`` of
-each limit is kept back for the solvers' coarse clocks. No stage ends on an
-iteration count short of ``_QP_ITER_LIMIT``, which only guards against cycling. The
+each DAQP or Clarabel limit is kept back for their coarse clocks (``_INTERIOR_POINT_KEEP_S``
+of the interior point's). No stage ends on an iteration count short of ``_QP_ITER_LIMIT``,
+which only guards against cycling (the interior point's ``MAX_STEPS`` likewise). The
 closed-form path 1 always runs.
 
 Design choice, measured on this 2-core machine on the stress flight (rest at (-9, -9) to
@@ -151,6 +156,7 @@ import scipy.sparse as sp
 
 from autopilot.core.model import N_INPUTS, N_STATES, ConstraintSet, DiscreteModel
 from autopilot.core.outcome import MpcStatus, Relaxed, Source
+from autopilot.core.soft_qp import SoftQp, SoftQpStatus
 from autopilot.core.targets import Target
 from autopilot.core.terminal_set import TerminalSet
 from autopilot.params import ControllerConfig
@@ -190,6 +196,13 @@ _SECULAR_REL = 1e-12  # relative width at which the bracket of the terminal mult
 _NULL_REL = 1e-12  # an eigenvalue of G this small against the largest: a direction no terminal weight moves
 _PRIMAL_STEPS = 6  # KKT solves the multiplier search may spend on one of its later working sets
 _ON_SET_REL = 1e-9  # a weighted QP's optimum this close inside the ellipsoid's boundary is path 3's
+# Rows the interval proof puts out of reach from which the soft QP goes to the interior point
+# instead of DAQP: each is violated at the optimum, and DAQP adds them to its working set one at a
+# time (docs/mpc-solver.md: the states with fewer take DAQP at most 6 ms, those with more 50).
+_INTERIOR_POINT_ROWS = 20
+# Kept back from the interior point's deadline for the checks after it (it reads its clock
+# before every step and stops when the next one would end past the deadline).
+_INTERIOR_POINT_KEEP_S = 0.001
 
 (_posv,) = scipy.linalg.get_lapack_funcs(("posv",), (np.zeros(1),))
 _CLARABEL_OK = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
@@ -216,6 +229,9 @@ _QP_RELAXED_FAILURES = {
     -1: MpcStatus.QP_RELAXED_INFEASIBLE, -2: MpcStatus.QP_RELAXED_CYCLING, -3: MpcStatus.QP_RELAXED_UNBOUNDED,
     -4: MpcStatus.QP_RELAXED_ITERATION_LIMIT, -5: MpcStatus.QP_RELAXED_NONCONVEX,
     -6: MpcStatus.QP_RELAXED_OVERDETERMINED_INITIAL, -8: MpcStatus.QP_RELAXED_UNSUPPORTED}
+_SOFT_QP_FAILURES = {SoftQpStatus.TIME_LIMIT: MpcStatus.TIME_LIMIT_REACHED,
+                     SoftQpStatus.NOT_CONVERGED: MpcStatus.QP_RELAXED_NOT_CONVERGED,
+                     SoftQpStatus.NUMERICAL: MpcStatus.QP_RELAXED_NUMERICAL}
 
 
 class _SocpEnd(Enum):
@@ -254,7 +270,7 @@ class MpcSolution:
     x_plan: np.ndarray  # (N+1, 8)
     u_plan_n: np.ndarray  # (N, 2)
     terminal_active: bool
-    iterations: int
+    iterations: int  # of the solvers together: working-set changes, Clarabel iterations, Newton steps
     cost: float  # the problem's objective, violation price included; NaN when unusable
 
 
@@ -429,6 +445,8 @@ class MpcSolver:
                      -np.ones(self._qp_upper.size), sense)
             qp.settings = {"iter_limit": _QP_ITER_LIMIT, "time_limit": 0.0}
         price_soft_rows(self._qp_soft, self._qp_upper.size)
+        self._rows = np.ascontiguousarray(matrices.rows)
+        self._soft_interior = SoftQp(n_v, horizon * n_h, RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC)
 
         self._reach_r0, self._reach_m, self._reach_f = matrices.reach_r0, matrices.reach_m, matrices.reach_f
         self._rows_t = matrices.rows_t
@@ -556,17 +574,28 @@ class MpcSolver:
                 if isinstance(socp, MpcSolution):
                     return socp
 
-        flag, v, used, _ = self._solve_qp(self._qp_soft, self._sense_soft, self._qp_f, start_s,
-                                          time_limit_s)
-        iterations += used
-        if flag not in (_DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL):
-            status = _qp_status(flag, _QP_RELAXED_FAILURES, MpcStatus.QP_RELAXED_UNKNOWN_EXIT)
-            return self._unusable(status, e_all, v_all, target, iterations)
+        if out_of_reach is not None and np.count_nonzero(out_of_reach) >= _INTERIOR_POINT_ROWS:
+            deadline_s = (None if time_limit_s is None
+                          else start_s + time_limit_s - _INTERIOR_POINT_KEEP_S)
+            soft = self._soft_interior.solve(self._hessian, self._qp_f, self._rows, self._qp_lower,
+                                             self._qp_upper, deadline_s, self._timer)
+            iterations += soft.steps
+            if soft.status is not SoftQpStatus.OPTIMAL:
+                return self._unusable(_SOFT_QP_FAILURES[soft.status], e_all, v_all, target, iterations)
+            v, rows_met = soft.v, False  # rows out of reach: the optimum breaks them
+        else:
+            flag, v, used, _ = self._solve_qp(self._qp_soft, self._sense_soft, self._qp_f, start_s,
+                                              time_limit_s)
+            iterations += used
+            if flag not in (_DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL):
+                status = _qp_status(flag, _QP_RELAXED_FAILURES, MpcStatus.QP_RELAXED_UNKNOWN_EXIT)
+                return self._unusable(status, e_all, v_all, target, iterations)
+            rows_met = flag == _DAQP_OPTIMAL
         checked = self._check(v, e0, terminal_bound)
         if checked is None:
             return self._unusable(MpcStatus.QP_RELAXED_NON_FINITE_SOLUTION, e_all, v_all, target,
                                   iterations)
-        if relaxed and flag == _DAQP_OPTIMAL and checked.terminal_ok:
+        if relaxed and rows_met and checked.terminal_ok:
             return self._accept(Source.QP_RELAXED, MpcStatus.SOLVED, None, checked, target, gamma,
                                 iterations)
         status = (MpcStatus.STATE_LIMITS_RELAXED if checked.terminal_ok

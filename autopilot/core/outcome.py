@@ -80,6 +80,9 @@ class MpcStatus(StrEnum):
     QP_RELAXED_UNSUPPORTED = "qp_relaxed_unsupported"
     QP_RELAXED_UNKNOWN_EXIT = "qp_relaxed_unknown_exit"
     QP_RELAXED_NON_FINITE_SOLUTION = "qp_relaxed_non_finite_solution"
+    # The soft QP by the interior point (far outside the box): its step guard, its factorisation.
+    QP_RELAXED_NOT_CONVERGED = "qp_relaxed_not_converged"
+    QP_RELAXED_NUMERICAL = "qp_relaxed_numerical"
     # The SOCP (Clarabel's statuses other than solved and primal infeasible), then our verification.
     SOCP_MAX_ITERATIONS = "socp_MaxIterations"
     SOCP_MAX_TIME = "socp_MaxTime"
