@@ -95,12 +95,17 @@ _SITL_ROWS = (
 def _wcet() -> tuple[Row, ...]:
     def times(d: Data) -> str:
         return f"{d['p50_ms']:.2f} / {d['p99_ms']:.2f} / {d['max_ms']:.1f} ms"
+
+    def spent(d: Data) -> str:
+        return str(d.get("fallback_statuses", {}).get("time_limit_reached", 0))
     return (
         Row("ours: p50 / p99 / max", lambda d: times(d["ours"]), "p99 <= 2 ms, max <= 10 ms"),
         Row("ours: thread CPU p50 / p99 / max", lambda d: times(d["ours"]["cpu"])),
         Row("ours: over the deadline, non-finite, out of limits",
             lambda d: f"{d['ours']['over_deadline']}, {d['ours']['nonfinite']}, {d['ours']['out_of_limit']}",
             "0, 0, 0"),
+        Row("cycles whose budget ran out (fallback time_limit_reached): ours; baseline",
+            lambda d: f"{spent(d['ours'])}; {spent(d['baseline'])}", "0"),
         Row("trees: this one, the baseline",
             lambda d: f"{d.get('commit', '-')}, {d.get('baseline_commit', '-')}"),
         Row("baseline: p50 / p99 / max", lambda d: times(d["baseline"])),

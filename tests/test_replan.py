@@ -153,6 +153,36 @@ def test_the_replanned_plan_is_optimal_for_the_soft_problem_on_the_linearised_mo
     assert 0 < violated < 12  # both kinds of plan were checked
 
 
+def test_far_from_the_box_the_replanner_takes_the_interior_point_to_the_optimum() -> None:
+    """Tens of metres out and fast: the interval proof puts many rows out of reach, so the soft
+    QP goes to the interior point, as the MPC's path 4 does, and its plan is still the optimum."""
+    ctl = Controller(PARAMS, CFG)
+    p_sqrt_t = ctl.design.hover.terminal.p_sqrt_t
+    selector = TrimTargetSelector(PARAMS, LIMITS)
+    replanner = NonlinearReplanner(PARAMS, CFG, LIMITS, FakeClock())
+    interior, solve = [], replanner._soft_interior.solve
+
+    def spied(*args: Any, **kwargs: Any) -> Any:
+        interior.append(1)
+        return solve(*args, **kwargs)
+
+    replanner._soft_interior.solve = spied  # type: ignore[method-assign]
+    rng = np.random.default_rng(12)
+    for _ in range(6):
+        x0 = _state(rng)
+        x0[:2] = rng.choice([-1.0, 1.0], 2) * rng.uniform(30.0, 80.0, 2)
+        x0[4:6] = np.sign(x0[:2]) * rng.uniform(10.0, 20.0, 2)  # and moving further out
+        target = selector.tilt_capped(tuple(rng.uniform(-8, 8, 2)), np.array(FORCE)).target
+        u_plan = rng.uniform(-5.0, 15.0, (CFG.horizon, 2))
+        gamma = ctl.design.hover.terminal.gamma_at(target.xu_ref)
+        calls = len(interior)
+        plan = replanner.solve(x0, u_plan, target, gamma, FORCE, p_sqrt_t, None, 0.0)
+        assert len(interior) == calls + 1
+        assert plan is not None and plan.usable and plan.relaxed is Relaxed.STATE_LIMITS
+        cost, _ = _oracle(x0, u_plan, target, p_sqrt_t)
+        assert plan.cost == pytest.approx(cost, rel=1e-6)
+
+
 def test_the_replanner_starts_only_with_enough_of_the_budget_left_and_a_finite_rollout() -> None:
     clock = FakeClock()
     ctl = Controller(PARAMS, CFG)

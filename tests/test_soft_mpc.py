@@ -14,7 +14,7 @@ from oracles import SoftMpcOracle
 from autopilot.core.controller import Controller, Source
 from autopilot.core.model import constraint_set, discretise, linearise
 from autopilot.core.mpc import (
-    _INTERIOR_POINT_ROWS,
+    INTERIOR_POINT_ROWS,
     RELAXED_ROW_QUADRATIC,
     RELAXED_ROW_WEIGHT,
     SOLVER_OVERRUN_S,
@@ -93,7 +93,7 @@ def test_far_states_get_the_soft_optimum_from_the_interior_point() -> None:
         x0 = _far(rng)
         target = SELECTOR.solve(tuple(rng.uniform(-8, 8, 2)), np.zeros(8)).target
         out = MPC.rows_out_of_reach(x0, target)
-        if out.all(axis=0).any() or out.sum() < _INTERIOR_POINT_ROWS:
+        if out.all(axis=0).any() or out.sum() < INTERIOR_POINT_ROWS:
             continue  # unrecoverable (no QP), or DAQP's soft QP (the test above)
         sol = MPC.solve(x0, target, TERMINAL.gamma(target.x_ref, target.u_ref))
         assert sol.usable and sol.relaxed == "state_limits", sol.status
@@ -110,7 +110,7 @@ def test_the_interior_point_stops_within_a_step_of_its_deadline() -> None:
     while True:
         x0 = _far(rng)
         out = MPC.rows_out_of_reach(x0, target)
-        if not out.all(axis=0).any() and out.sum() >= _INTERIOR_POINT_ROWS:
+        if not out.all(axis=0).any() and out.sum() >= INTERIOR_POINT_ROWS:
             break
     gamma = TERMINAL.gamma(target.x_ref, target.u_ref)
     for budget_s in (0.0005, 0.003, 0.006):

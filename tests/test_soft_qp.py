@@ -119,3 +119,12 @@ def test_bad_set_up_is_refused_with_the_limit() -> None:
     problem = _problem(rng, 3, 4, 0.0)
     with pytest.raises(ValueError, match="timer"):
         SoftQp(3, 4, 1.0, 1.0).solve(*problem, deadline_s=1.0)
+
+
+def test_an_absurd_problem_ends_numerical_without_a_warning() -> None:
+    rng = np.random.default_rng(15)
+    hessian, f, rows, lower, upper = _problem(rng, 5, 10, 0.0)
+    lower[5:], upper[5:] = 1e300, 1.5e300  # finite, but near the float range
+    with np.errstate(all="raise"):
+        result = SoftQp(5, 10, RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC).solve(hessian, f, rows, lower, upper)
+    assert result.status is SoftQpStatus.NUMERICAL

@@ -51,7 +51,7 @@ previous plan, else the saturated LQR law): finite, within the limits, in micros
      the L1 price: the QP with the state rows soft (linear weight ``RELAXED_ROW_WEIGHT``,
      quadratic ``RELAXED_ROW_QUADRATIC``); no ellipsoid (it is out of reach within the
      rows); ``relaxed = Relaxed.STATE_LIMITS``. DAQP's soft rows solve it, except where the
-     interval proof puts ``_INTERIOR_POINT_ROWS`` rows or more out of reach (far outside the
+     interval proof puts ``INTERIOR_POINT_ROWS`` rows or more out of reach (far outside the
      box): there the interior point of :mod:`autopilot.core.soft_qp` does, in 12-20 Newton
      steps where DAQP would change its working set a thousand times and more.
    * rows feasible but the ellipsoid out of reach within them: the hard QP solution,
@@ -76,7 +76,7 @@ the multiplier search, SOCP, soft QP). Each gets only the time left, passed as D
 ``time_limit`` (checked every 32 iterations), Clarabel's, or the interior point's deadline
 (checked before every step); the time is checked again before each stage starts, and a stage
 that finds it spent is not started (status ``time_limit_reached``); ``SOLVER_OVERRUN_S`` of
-each DAQP or Clarabel limit is kept back for their coarse clocks (``_INTERIOR_POINT_KEEP_S``
+each DAQP or Clarabel limit is kept back for their coarse clocks (``INTERIOR_POINT_KEEP_S``
 of the interior point's). No stage ends on an iteration count short of ``_QP_ITER_LIMIT``,
 which only guards against cycling (the interior point's ``MAX_STEPS`` likewise). The
 closed-form path 1 always runs.
@@ -168,9 +168,12 @@ __all__ = [
     "STATE_TOLERANCE",
     "TERMINAL_ABS_FLOOR",
     "TERMINAL_REL_TOLERANCE",
+    "INTERIOR_POINT_KEEP_S",
+    "INTERIOR_POINT_ROWS",
     "MpcMatrices",
     "MpcSolution",
     "MpcSolver",
+    "interval_out_of_reach",
     "mpc_matrices",
     "price_soft_rows",
     "soft_penalty",
@@ -199,10 +202,10 @@ _ON_SET_REL = 1e-9  # a weighted QP's optimum this close inside the ellipsoid's 
 # Rows the interval proof puts out of reach from which the soft QP goes to the interior point
 # instead of DAQP: each is violated at the optimum, and DAQP adds them to its working set one at a
 # time (docs/mpc-solver.md: the states with fewer take DAQP at most 6 ms, those with more 50).
-_INTERIOR_POINT_ROWS = 20
+INTERIOR_POINT_ROWS = 20
 # Kept back from the interior point's deadline for the checks after it (it reads its clock
 # before every step and stops when the next one would end past the deadline).
-_INTERIOR_POINT_KEEP_S = 0.001
+INTERIOR_POINT_KEEP_S = 0.001
 
 (_posv,) = scipy.linalg.get_lapack_funcs(("posv",), (np.zeros(1),))
 _CLARABEL_OK = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
@@ -574,9 +577,9 @@ class MpcSolver:
                 if isinstance(socp, MpcSolution):
                     return socp
 
-        if out_of_reach is not None and np.count_nonzero(out_of_reach) >= _INTERIOR_POINT_ROWS:
+        if out_of_reach is not None and np.count_nonzero(out_of_reach) >= INTERIOR_POINT_ROWS:
             deadline_s = (None if time_limit_s is None
-                          else start_s + time_limit_s - _INTERIOR_POINT_KEEP_S)
+                          else start_s + time_limit_s - INTERIOR_POINT_KEEP_S)
             soft = self._soft_interior.solve(self._hessian, self._qp_f, self._rows, self._qp_lower,
                                              self._qp_upper, deadline_s, self._timer)
             iterations += soft.steps
@@ -615,10 +618,8 @@ class MpcSolver:
         """Which state rows (N, 9) no input sequence within the limits can meet, by the
         interval of ``S v`` over the input box; ``None`` when none is proven so."""
         n_v = self._n_v
-        centre = self._rows_u @ -target.u_ref
-        lo, hi = self._qp_lower[n_v:], self._qp_upper[n_v:]
-        slack = _ROUNDING_REL * (np.abs(lo) + np.abs(hi) + self._rows_radius) + _ROUNDING_REL
-        out = (centre + self._rows_radius < lo - slack) | (centre - self._rows_radius > hi + slack)
+        out = interval_out_of_reach(self._rows_u @ -target.u_ref, self._rows_radius,
+                                    self._qp_lower[n_v:], self._qp_upper[n_v:])
         return out.reshape(self.horizon, self._n_h) if out.any() else None
 
     def rollout(self, x0: np.ndarray, u_plan_n: np.ndarray, target: Target) -> np.ndarray:
@@ -1005,6 +1006,16 @@ class MpcSolver:
             self._socp_settings.time_limit = limit_s
             self._socp.update(settings=self._socp_settings)
         return self._socp.solve()
+
+
+def interval_out_of_reach(centre: np.ndarray, radius: np.ndarray, lower: np.ndarray,
+                          upper: np.ndarray) -> np.ndarray:
+    """Which rows no input in the box can bring within ``[lower, upper]``, each row's values over
+    the box being ``centre +- radius`` (``S`` at the box's middle, ``|S|`` times its half-width);
+    rounding is allowed for relative to the magnitudes."""
+    slack = _ROUNDING_REL * (np.abs(lower) + np.abs(upper) + radius) + _ROUNDING_REL
+    out: np.ndarray = (centre + radius < lower - slack) | (centre - radius > upper + slack)
+    return out
 
 
 def price_soft_rows(qp: daqp.Model, size: int) -> None:

@@ -18,10 +18,11 @@ controller hands its inputs to :class:`NonlinearReplanner`, which
    (:func:`~autopilot.core.model.predict_batch`);
 3. condenses the time-varying model (``dx_0 = 0``), and solves the MPC's soft problem on it
    (the same weights, state rows with their margins, input box and soft-row prices as
-   :mod:`autopilot.core.mpc`'s path 4; the cell's terminal weight, no ellipsoid) with DAQP
-   within what is left of the cycle's budget;
+   :mod:`autopilot.core.mpc`'s path 4; the cell's terminal weight, no ellipsoid) with DAQP,
+   or with the interior point where path 4 would use it, within what is left of the cycle's
+   budget;
 4. returns that plan (source ``qp_nonlinear``; its status says what it gives up on its own
-   prediction), or None when the budget is short or DAQP does not solve, and the controller
+   prediction), or None when the budget is short or the solver does not solve, and the controller
    then flies the MPC's own plan.
 
 While the re-made plans still give something up, the next cycle re-plans along the last
@@ -43,14 +44,20 @@ from autopilot.core.mpc import (  # DAQP's codes and the iteration guard: the MP
     _DAQP_SOFT,
     _DAQP_SOFT_OPTIMAL,
     _QP_ITER_LIMIT,
+    INTERIOR_POINT_KEEP_S,
+    INTERIOR_POINT_ROWS,
+    RELAXED_ROW_QUADRATIC,
+    RELAXED_ROW_WEIGHT,
     STATE_TOLERANCE,
     TERMINAL_ABS_FLOOR,
     TERMINAL_REL_TOLERANCE,
     MpcSolution,
+    interval_out_of_reach,
     price_soft_rows,
     soft_penalty,
 )
 from autopilot.core.outcome import MpcStatus, Relaxed, Source
+from autopilot.core.soft_qp import SoftQp, SoftQpStatus
 from autopilot.core.targets import Target
 from autopilot.params import ControllerConfig, VehicleParams
 
@@ -115,7 +122,7 @@ def linearise_along(params: VehicleParams, x0: np.ndarray, u_plan_n: np.ndarray,
 
 class NonlinearReplanner:
     """The MPC's soft problem on the belief's nonlinear model linearised along a plan (module
-    docstring). One per controller; it keeps one DAQP workspace of the horizon's size."""
+    docstring). One per controller; it keeps one DAQP workspace and one interior point of the horizon's size."""
 
     def __init__(self, params: VehicleParams, config: ControllerConfig, limits: ConstraintSet,
                  timer: Callable[[], float]) -> None:
@@ -136,6 +143,7 @@ class NonlinearReplanner:
         self._sense[n_v:] = _DAQP_SOFT
         self._qp: daqp.Model | None = None
         self._time_limit_s = -1.0
+        self._soft_interior = SoftQp(n_v, horizon * n_h, RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC)
 
     def solve(self, x0: np.ndarray, u_plan_n: np.ndarray, target: Target, gamma: float,
               force_n: tuple[float, float], p_sqrt_t: np.ndarray, time_limit_s: float | None,
@@ -171,9 +179,9 @@ class NonlinearReplanner:
         at_rollout = (xs[1:] @ self._h.T).ravel()
         upper = np.concatenate(((self._u_limit_n - u_plan_n).ravel(), self._limit_stages - at_rollout))
         lower = np.concatenate(((-self._u_limit_n - u_plan_n).ravel(), -self._limit_stages - at_rollout))
-        flag, du, iterations = self._solve_qp(0.5 * (hessian + hessian.T), f, rows, upper, lower,
-                                              time_limit_s, start_s)
-        if flag not in (_DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL) or not np.all(np.isfinite(du)):
+        du, iterations = self._solve_qp(0.5 * (hessian + hessian.T), f, rows, upper, lower,
+                                        time_limit_s, start_s)
+        if du is None or not np.all(np.isfinite(du)):
             return None
         u_new = np.clip(u_plan_n + du.reshape(horizon, m), -self._u_limit_n, self._u_limit_n)
         du = (u_new - u_plan_n).ravel()
@@ -198,10 +206,20 @@ class NonlinearReplanner:
                            self._cost(x_plan, u_new, target, terminal_value, violation))
 
     def _solve_qp(self, hessian: np.ndarray, f: np.ndarray, rows: np.ndarray, upper: np.ndarray,
-                  lower: np.ndarray, time_limit_s: float | None, start_s: float) -> tuple[int, np.ndarray, int]:
+                  lower: np.ndarray, time_limit_s: float | None, start_s: float) -> tuple[np.ndarray | None, int]:
+        """The soft QP's optimum (None if not solved within the budget) and its iterations: the
+        interior point where the interval proof puts INTERIOR_POINT_ROWS rows or more out of
+        reach, as in the MPC's path 4, else DAQP."""
+        n_v = f.size
+        mid, half = 0.5 * (upper[:n_v] + lower[:n_v]), 0.5 * (upper[:n_v] - lower[:n_v])
+        out = interval_out_of_reach(rows @ mid, np.abs(rows) @ half, lower[n_v:], upper[n_v:])
+        if np.count_nonzero(out) >= INTERIOR_POINT_ROWS:
+            deadline_s = None if time_limit_s is None else start_s + time_limit_s - INTERIOR_POINT_KEEP_S
+            soft = self._soft_interior.solve(hessian, f, rows, lower, upper, deadline_s, self._timer)
+            return (soft.v if soft.status is SoftQpStatus.OPTIMAL else None), soft.steps
         limit_s = 0.0 if time_limit_s is None else time_limit_s - (self._timer() - start_s) - REPLAN_KEEP_S
         if time_limit_s is not None and limit_s <= 0.0:
-            return 0, f, 0
+            return None, 0
         sense = self._sense.copy()  # cold: the relaxed plan's working set measured no better
         if self._qp is None:
             self._qp = daqp.Model()
@@ -213,7 +231,7 @@ class NonlinearReplanner:
             self._qp.settings = {"time_limit": limit_s, "iter_limit": _QP_ITER_LIMIT}
             self._time_limit_s = limit_s
         du, _, flag, info = self._qp.solve()
-        return int(flag), du, int(info["iterations"])
+        return (du if int(flag) in (_DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL) else None), int(info["iterations"])
 
     def _cost(self, x_plan: np.ndarray, u_plan_n: np.ndarray, target: Target, terminal_value: float,
               violation: np.ndarray) -> float:

@@ -35,6 +35,7 @@ within a step's variation, a fraction of a millisecond.
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -108,9 +109,15 @@ class SoftQp:
         deadline_s : the ``timer`` reading by which the solve must end; ``None`` for no limit.
         timer : the clock of ``deadline_s`` (seconds).
         """
-        n = self.n
         if deadline_s is not None and timer is None:
             raise ValueError("a soft-QP deadline needs the timer it is read on")
+        # An absurd problem (values near the float range) overflows: it ends as NUMERICAL.
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return self._solve(hessian, f, rows, lower, upper, deadline_s, timer)
+
+    def _solve(self, hessian: np.ndarray, f: np.ndarray, rows: np.ndarray, lower: np.ndarray,
+               upper: np.ndarray, deadline_s: float | None, timer: Callable[[], float] | None) -> SoftQpResult:
+        n = self.n
         s, lam, h, gz, p = self._s, self._lam, self._h, self._gz, self._p
         scale, w = self._scale, self._weight
         hs = hessian * scale
@@ -149,6 +156,8 @@ class SoftQp:
             r_t = w + t - l1 - l2 - l3
             gap = float(s @ lam)
             cost = 0.5 * float(v @ hv) + float(fs @ v) + w * float(t.sum()) + 0.5 * float(t @ t)
+            if not (math.isfinite(gap) and math.isfinite(cost)):
+                return SoftQpResult(SoftQpStatus.NUMERICAL, v, step)
             # Relative tests, with a floor of one unit of the unscaled cost (``scale``).
             if (gap <= TOLERANCE * max(scale, abs(cost))
                     and np.abs(p).max() <= TOLERANCE * (1.0 + np.abs(h).max())
