@@ -103,6 +103,7 @@ def test_the_solve_ends_before_a_step_would_cross_its_deadline() -> None:
 
 def test_the_step_guard_ends_a_solve_that_cannot_converge(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(soft_qp, "TOLERANCE", 0.0)  # never met
+    monkeypatch.setattr(soft_qp, "REDUCED_TOLERANCE", 0.0)
     rng = np.random.default_rng(13)
     problem = _problem(rng, 6, 8, 2.0)
     result = SoftQp(6, 8, RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC).solve(*problem)
@@ -128,3 +129,21 @@ def test_an_absurd_problem_ends_numerical_without_a_warning() -> None:
     with np.errstate(all="raise"):
         result = SoftQp(5, 10, RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC).solve(hessian, f, rows, lower, upper)
     assert result.status is SoftQpStatus.NUMERICAL
+
+
+def test_a_horizons_rows_give_the_dense_answer() -> None:
+    """Rows of a horizon (stage k depending on the inputs of stages 0..k): the Gram product
+    summed over groups of stages is the dense one."""
+    rng = np.random.default_rng(16)
+    stages, per_stage, inputs = 12, 3, 2
+    hessian, f, rows, lower, upper = _problem(rng, stages * inputs, stages * per_stage, 10.0)
+    for k in range(stages):
+        rows[k * per_stage:(k + 1) * per_stage, (k + 1) * inputs:] = 0.0
+    args = (hessian, f, rows, lower, upper)
+    dense = SoftQp(stages * inputs, stages * per_stage, RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC).solve(*args)
+    staged = SoftQp(stages * inputs, stages * per_stage, RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC,
+                    stages=stages).solve(*args)
+    assert dense.status is staged.status is SoftQpStatus.OPTIMAL and dense.steps == staged.steps
+    np.testing.assert_allclose(staged.v, dense.v, rtol=0, atol=1e-9 * (1 + np.abs(dense.v).max()))
+    with pytest.raises(ValueError, match="5 stages must divide"):
+        SoftQp(24, 36, 1.0, 1.0, stages=5)

@@ -449,7 +449,7 @@ class MpcSolver:
             qp.settings = {"iter_limit": _QP_ITER_LIMIT, "time_limit": 0.0}
         price_soft_rows(self._qp_soft, self._qp_upper.size)
         self._rows = np.ascontiguousarray(matrices.rows)
-        self._soft_interior = SoftQp(n_v, horizon * n_h, RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC)
+        self._soft_interior = SoftQp(n_v, horizon * n_h, RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC, stages=horizon)
 
         self._reach_r0, self._reach_m, self._reach_f = matrices.reach_r0, matrices.reach_m, matrices.reach_f
         self._rows_t = matrices.rows_t

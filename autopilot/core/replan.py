@@ -143,7 +143,7 @@ class NonlinearReplanner:
         self._sense[n_v:] = _DAQP_SOFT
         self._qp: daqp.Model | None = None
         self._time_limit_s = -1.0
-        self._soft_interior = SoftQp(n_v, horizon * n_h, RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC)
+        self._soft_interior = SoftQp(n_v, horizon * n_h, RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC, stages=horizon)
 
     def solve(self, x0: np.ndarray, u_plan_n: np.ndarray, target: Target, gamma: float,
               force_n: tuple[float, float], p_sqrt_t: np.ndarray, time_limit_s: float | None,

@@ -43,10 +43,18 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg
 
-__all__ = ["MAX_STEPS", "TOLERANCE", "SoftQp", "SoftQpResult", "SoftQpStatus"]
+__all__ = ["MAX_STEPS", "REDUCED_TOLERANCE", "TOLERANCE", "SoftQp", "SoftQpResult", "SoftQpStatus"]
 
+# LAPACK directly: scipy's cho_factor and cho_solve cost more in their wrappers than the
+# 80 x 80 factorisation itself.
+_potrf, _potrs = scipy.linalg.get_lapack_funcs(("potrf", "potrs"), (np.zeros(1),))
 TOLERANCE = 1e-8  # relative duality gap and residuals at which the solve stops
+# What an iterate must meet when the Newton system of the next step cannot be factored (near the
+# optimum the ratios of multipliers to slacks span 25 orders of magnitude): a solve then ends
+# optimal at this accuracy, else numerical.
+REDUCED_TOLERANCE = 1e-6
 MAX_STEPS = 60  # a guard: the problems measured take at most 20
+_GRAM_GROUPS = 4  # groups of stages the Gram product is summed over (measured: 4 beats 2, 5 and 8)
 _STEP_TO_BOUNDARY = 0.99  # fraction of the largest step that keeps every slack and multiplier positive
 
 
@@ -72,15 +80,26 @@ class SoftQpResult:
 
 class SoftQp:
     """Interior-point solver of the soft problem (module docstring) for ``n`` inputs and ``m``
-    rows, the prices ``weight`` (w, per unit of violation) and ``quadratic`` (q). Set up once;
+    rows, the prices ``weight`` (w, per unit of violation) and ``quadratic`` (q); with
+    ``stages`` > 1 the rows are a horizon's (block k of ``m / stages`` rows depends on the first
+    ``(k + 1) n / stages`` inputs only, as the condensed MPC's are), which a solve exploits. Set up once;
     :meth:`solve` takes each problem's matrices and bounds and keeps nothing between solves."""
 
-    def __init__(self, n: int, m: int, weight: float, quadratic: float) -> None:
+    def __init__(self, n: int, m: int, weight: float, quadratic: float, stages: int = 1) -> None:
         if n < 1 or m < 0:
             raise ValueError(f"soft QP needs n >= 1 inputs and m >= 0 rows, got n={n}, m={m}")
         if not (weight >= 0.0 and quadratic > 0.0):
             raise ValueError(f"soft-row prices need weight >= 0 and quadratic > 0, got {weight}, {quadratic}")
+        if stages < 1 or n % stages or m % stages:
+            raise ValueError(f"{stages} stages must divide both the {n} inputs and the {m} rows")
         self.n, self.m = n, m
+        # A horizon's rows (``stages`` blocks of equal size, block k depending on the inputs of
+        # stages 0..k only): the Gram product of the Newton system is summed over groups of
+        # stages, each over the columns it can touch (about half the arithmetic of the dense one).
+        groups = min(stages, _GRAM_GROUPS)
+        row_edges = np.linspace(0, stages, groups + 1).round().astype(int)
+        self._gram_groups = tuple((slice(int(a) * m // stages, int(b) * m // stages), int(b) * n // stages)
+                                  for a, b in zip(row_edges[:-1], row_edges[1:], strict=True))
         self._scale = 1.0 / quadratic  # the objective's scale: the quadratic price becomes 1
         self._weight = weight * self._scale
         self._diagonal = np.diag_indices(n)
@@ -158,10 +177,9 @@ class SoftQp:
             cost = 0.5 * float(v @ hv) + float(fs @ v) + w * float(t.sum()) + 0.5 * float(t @ t)
             if not (math.isfinite(gap) and math.isfinite(cost)):
                 return SoftQpResult(SoftQpStatus.NUMERICAL, v, step)
-            # Relative tests, with a floor of one unit of the unscaled cost (``scale``).
-            if (gap <= TOLERANCE * max(scale, abs(cost))
-                    and np.abs(p).max() <= TOLERANCE * (1.0 + np.abs(h).max())
-                    and _dual_small(r_v, r_t, (hv, row_force, fs, l4, l5), scale + w + np.abs(t).max(initial=0.0))):
+            residuals = _Residuals(gap, cost, scale, p, h, r_v, r_t, (hv, row_force, fs, l4, l5),
+                                   scale + w + float(np.abs(t).max(initial=0.0)))
+            if residuals.within(TOLERANCE):
                 return SoftQpResult(SoftQpStatus.OPTIMAL, np.clip(v, lo_v, hi_v), step)
             if step == MAX_STEPS:
                 break
@@ -170,11 +188,15 @@ class SoftQp:
             t_diag = 1.0 + d1 + d2 + d3
             a = d2 - d1
             e = ((d1 + d2) * (1.0 + d3) + 4.0 * d1 * d2) / t_diag
-            system = hs + (rows.T * e) @ rows
+            system = hs.copy()
+            for group, columns in self._gram_groups:
+                block = rows[group, :columns]
+                system[:columns, :columns] += (block.T * e[group]) @ block
             system[self._diagonal] += d45
-            try:
-                factor = scipy.linalg.cho_factor(system, lower=True, check_finite=False)
-            except np.linalg.LinAlgError:
+            factor, info = _potrf(system, lower=1, overwrite_a=1, clean=0)
+            if info != 0:  # rounding near the optimum: the iterate may be good enough already
+                if residuals.within(REDUCED_TOLERANCE):
+                    return SoftQpResult(SoftQpStatus.OPTIMAL, np.clip(v, lo_v, hi_v), step)
                 return SoftQpResult(SoftQpStatus.NUMERICAL, v, step)
 
             system_at = _Newton(rows, factor, a, t_diag, r_v, r_t, self._blocks)
@@ -205,7 +227,7 @@ class SoftQp:
         g1, g2, g3 = g[b1], g[b2], g[b3]
         bt = g1 + g2 + g3 - at.r_t
         bv = -at.r_v - at.rows.T @ (g1 - g2 + at.a * bt / at.t_diag) - g[b4] + g[b5]
-        dv = scipy.linalg.cho_solve(at.factor, bv, check_finite=False)
+        dv, _ = _potrs(at.factor, bv, lower=1)
         sdv = at.rows @ dv
         dt = (bt - at.a * sdv) / at.t_diag
         ds = -p - np.concatenate((sdv - dt, -sdv - dt, -dt, dv, -dv))
@@ -223,22 +245,42 @@ class SoftQp:
         np.negative(v, out=gz[3 * m + n:])
 
 
+class _Residuals(NamedTuple):
+    """An iterate's duality gap, cost and residuals (the objective scaled), for the stopping test."""
+
+    gap: float
+    cost: float
+    scale: float  # one unit of the unscaled cost
+    primal: np.ndarray  # G z + s - h
+    h: np.ndarray
+    r_v: np.ndarray
+    r_t: np.ndarray
+    dual_terms: tuple[np.ndarray, ...]  # the terms the dual residuals sum
+    dual_floor: float
+
+    def within(self, tolerance: float) -> bool:
+        """Gap, primal and dual residuals each within ``tolerance`` of its own scale (the
+        cost, the bounds, the largest term of the dual residual), with a floor of one unit of
+        the unscaled cost."""
+        if self.gap > tolerance * max(self.scale, abs(self.cost)):
+            return False
+        if float(np.abs(self.primal).max()) > tolerance * (1.0 + float(np.abs(self.h).max())):
+            return False
+        largest = max(self.dual_floor, *(float(np.abs(term).max(initial=0.0)) for term in self.dual_terms))
+        dual = max(float(np.abs(self.r_v).max()), float(np.abs(self.r_t).max(initial=0.0)))
+        return dual <= tolerance * largest
+
+
 class _Newton(NamedTuple):
     """What a Newton step of one iterate needs besides the stacked slacks and multipliers."""
 
     rows: np.ndarray  # S
-    factor: tuple[np.ndarray, bool]  # Cholesky factor of H + S'E S + D (scipy's cho_factor)
+    factor: np.ndarray  # lower Cholesky factor of H + S'E S + D (LAPACK's potrf, upper part untouched)
     a: np.ndarray  # d2 - d1: the coupling of v and t
     t_diag: np.ndarray  # the t block's diagonal
     r_v: np.ndarray  # dual residuals of v and t
     r_t: np.ndarray
     blocks: tuple[slice, slice, slice, slice, slice]
-
-
-def _dual_small(r_v: np.ndarray, r_t: np.ndarray, terms: tuple[np.ndarray, ...], floor: float) -> bool:
-    """Whether the dual residuals are within TOLERANCE of the largest term that makes them."""
-    largest = max(floor, *(float(np.abs(term).max(initial=0.0)) for term in terms))
-    return max(float(np.abs(r_v).max()), float(np.abs(r_t).max(initial=0.0))) <= TOLERANCE * largest
 
 
 def _step(x: np.ndarray, dx: np.ndarray, fraction: float) -> float:
