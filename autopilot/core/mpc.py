@@ -52,8 +52,9 @@ previous plan, else the saturated LQR law): finite, within the limits, in micros
      quadratic ``RELAXED_ROW_QUADRATIC``); no ellipsoid (it is out of reach within the
      rows); ``relaxed = Relaxed.STATE_LIMITS``. DAQP's soft rows solve it, except where the
      interval proof puts ``INTERIOR_POINT_ROWS`` rows or more out of reach (far outside the
-     box): there the interior point of :mod:`autopilot.core.soft_qp` does, in 12-20 Newton
-     steps where DAQP would change its working set a thousand times and more.
+     box): there the interior point of :mod:`autopilot.core.soft_qp` does, in a few tens of
+     Newton steps where DAQP would change its working set one row at a time, thousands of
+     times.
    * rows feasible but the ellipsoid out of reach within them: the hard QP solution,
      every limit met; ``relaxed = Relaxed.TERMINAL_SET``. Unreachability is proven by a
      Lagrangian lower bound on ``min e_N'P e_N`` over the limits
@@ -201,7 +202,7 @@ _PRIMAL_STEPS = 6  # KKT solves the multiplier search may spend on one of its la
 _ON_SET_REL = 1e-9  # a weighted QP's optimum this close inside the ellipsoid's boundary is path 3's
 # Rows the interval proof puts out of reach from which the soft QP goes to the interior point
 # instead of DAQP: each is violated at the optimum, and DAQP adds them to its working set one at a
-# time (docs/mpc-solver.md: the states with fewer take DAQP at most 6 ms, those with more 50).
+# time (docs/mpc-solver.md measures DAQP on both sides of the threshold).
 INTERIOR_POINT_ROWS = 20
 # Kept back from the interior point's deadline for the checks after it (it reads its clock
 # before every step and stops when the next one would end past the deadline).

@@ -13,18 +13,19 @@ predictor-corrector method eliminates ``t`` and the inequalities' slacks and mul
 
 Why not an active-set method (docs/mpc-solver.md measures both): from a state far outside
 the box most of the rows are violated or at their bounds at the optimum, and DAQP, which
-changes its working set one row at a time, needs 1,000 to 2,500 iterations there; the
-interior point needs 12 to 20 steps from any state, each costing the same. Two choices make
-that count small and flat:
+changes its working set one row at a time, needs thousands of iterations there; the
+interior point needs a few tens of steps from any state, each costing the same. Two choices
+keep that count small and flat:
 
 - the objective is scaled by ``1 / q``, so the multipliers of violated rows, ``w + q t``,
   become ``w / q + t``, of the order of the rows' own values, as the start assumes;
 - the start is Mehrotra's (the least-squares point of the Newton system with unit slacks and
   multipliers, both then shifted to be positive) with the inputs at the middle of their box:
   started at the least-squares inputs, which lie against the box, the first steps were cut
-  short by the input bounds, and the slowest problems took three times as many steps.
+  short by the input bounds.
 
-The answer is the optimum to a relative duality gap and residuals of :data:`TOLERANCE`. A
+The answer is the optimum to a relative duality gap and residuals of :data:`TOLERANCE`
+(:data:`REDUCED_TOLERANCE` when rounding stops the steps before that). A
 row the optimum meets is met to within about ``TOLERANCE`` times its scale, not exactly (an
 interior point stays inside its inequalities); callers check rows with ``STATE_TOLERANCE``.
 The clock is read before each step: the solve stops with ``time_limit`` when the next step
@@ -53,7 +54,7 @@ TOLERANCE = 1e-8  # relative duality gap and residuals at which the solve stops
 # optimum the ratios of multipliers to slacks span 25 orders of magnitude): a solve then ends
 # optimal at this accuracy, else numerical.
 REDUCED_TOLERANCE = 1e-6
-MAX_STEPS = 60  # a guard: the problems measured take at most 20
+MAX_STEPS = 60  # a guard: three times the most the problems of docs/mpc-solver.md took
 _GRAM_GROUPS = 4  # groups of stages the Gram product is summed over (measured: 4 beats 2, 5 and 8)
 _STEP_TO_BOUNDARY = 0.99  # fraction of the largest step that keeps every slack and multiplier positive
 
