@@ -68,8 +68,9 @@ __all__ = ["REPLAN_KEEP_S", "REPLAN_MIN_S", "RK4_STEPS", "NonlinearReplanner", "
 # of its clock (docs/mpc-solver.md measures both keeps).
 REPLAN_KEEP_S = 0.012
 # With less left of the cycle's budget the replanner does not start: the rollout, the
-# linearisation and the condensing, REPLAN_KEEP_S, and a millisecond or more for DAQP.
-REPLAN_MIN_S = REPLAN_KEEP_S + 0.004
+# linearisation and the condensing, REPLAN_KEEP_S, and 5 ms for the solver. With 4, the
+# re-plans started late ran out more often and made the longest cycles (docs/mpc-solver.md).
+REPLAN_MIN_S = REPLAN_KEEP_S + 0.005
 # RK4 steps a period of the rollout and its linearisation: one is within 2e-4 (state units) of
 # the force estimator's two on tilted, swinging states (tests/test_replan.py), at half the cost.
 RK4_STEPS = 1
