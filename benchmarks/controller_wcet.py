@@ -6,7 +6,9 @@ step, so no solve is warm-started from a neighbouring state and the fallback is 
 saturated LQR law. A cycle is ``Controller.step(state)`` with the configuration's
 deadline (20 ms) passed as its budget (both trees), timed by the controller's own timer;
 its thread CPU time and the 1-minute load average before and after the run are reported
-too (on a shared machine the gap between wall and CPU time is time spent preempted). The
+too (on a shared machine the gap between wall and CPU time is time spent preempted). As in
+the flight loop, the objects made at set-up are frozen out of the garbage collector and the
+collector is paused during each cycle (it ran up to 3.4 ms inside cycles otherwise). The
 states, equal numbers of each class, drawn from one seed:
 
 * ``inside``: within every state limit;
@@ -25,6 +27,7 @@ side by side.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -111,12 +114,15 @@ def measure(count: int) -> dict:
     over, nonfinite, out_of_limit = 0, 0, 0
     states = seeded_states(count)
     ctl.step(states[0][1])  # first call: imports and caches warmed, not counted
+    gc.freeze()  # as the flight loop does after its set-up (autopilot/loop/flight.py)
     for kind, x in states:
         ctl.forget_last_state()
         ctl._plan_x = ctl._plan_u = None  # cold: no previous plan to fall back on
+        gc.disable()  # the flight loop's cycle runs with the collector paused
         cpu_start_s = time.thread_time()
         result = ctl.step(x, time_limit_s=config.deadline_s)
         cpu_s.append(time.thread_time() - cpu_start_s)
+        gc.enable()
         per_class[kind].append(result.total_s)
         sources[kind][result.source.value] += 1
         if result.source.value in _FALLBACKS:

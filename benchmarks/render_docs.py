@@ -205,8 +205,9 @@ BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark("controller_wcet",
               "python benchmarks/controller_wcet.py --baseline MAIN_CHECKOUT --json docs/data/controller_wcet.json",
               "cold single cycles from 10,000 seeded states (inside the box, just outside, up to 1 km and 100 m/s, "
-              "angles past their limits, swinging load), each with the 20 ms deadline as its budget; the baseline "
-              "is the same script run on a checkout of main",
+              "angles past their limits, swinging load), each with the 20 ms deadline as its budget and the "
+              "garbage collector paused, as in the flight loop; the baseline is the same script run on a checkout "
+              "of main",
               _wcet()),
     Benchmark("envelope",
               "python benchmarks/envelope.py --baseline MAIN_CHECKOUT --json docs/data/envelope.json",
