@@ -107,11 +107,13 @@ def test_far_states_get_the_soft_optimum_from_the_interior_point() -> None:
 def test_the_interior_point_stops_within_a_step_of_its_deadline() -> None:
     rng = np.random.default_rng(1403)
     target = SELECTOR.solve((2.0, -3.0), np.zeros(8)).target
-    while True:
+    for _ in range(100):  # a quarter of the far states take the interior point
         x0 = _far(rng)
         out = MPC.rows_out_of_reach(x0, target)
         if not out.all(axis=0).any() and out.sum() >= INTERIOR_POINT_ROWS:
             break
+    else:
+        pytest.fail("no far state of 100 takes the interior point")
     gamma = TERMINAL.gamma(target.x_ref, target.u_ref)
     for budget_s in (0.0005, 0.003, 0.006):
         timer = _SteppingTimer(2e-4, 0)  # every read advances 0.2 ms

@@ -54,7 +54,7 @@ TOLERANCE = 1e-8  # relative duality gap and residuals at which the solve stops
 # optimum the ratios of multipliers to slacks span 25 orders of magnitude): a solve then ends
 # optimal at this accuracy, else numerical.
 REDUCED_TOLERANCE = 1e-6
-MAX_STEPS = 60  # a guard: three times the most the problems of docs/mpc-solver.md took
+MAX_STEPS = 60  # a guard: well over twice the most any problem of docs/mpc-solver.md took
 _GRAM_GROUPS = 4  # groups of stages the Gram product is summed over (measured: 4 beats 2, 5 and 8)
 _STEP_TO_BOUNDARY = 0.99  # fraction of the largest step that keeps every slack and multiplier positive
 
