@@ -363,8 +363,24 @@ def _broken(c: Data) -> str:
 
 
 def where_it_stands(data_dir: Path = DATA) -> str:
-    """The README's paragraph on where the declared envelope stands, from ``envelope.json`` and
-    the yardstick's files (``feasibility_forward_thrust.json``, ``feasibility_swing_*.json``)."""
+    """The README's paragraph on where the declared envelope and the worst-case cycle stand, from
+    ``envelope.json``, the yardstick's files (``feasibility_forward_thrust.json``,
+    ``feasibility_swing_*.json``) and ``controller_wcet.json``."""
+    text = _envelope_stands(data_dir)
+    path = data_dir / "controller_wcet.json"
+    if not path.exists():
+        return text
+    wcet = json.loads(path.read_text())
+    ours = wcet["ours"]
+    spent = ours.get("fallback_statuses", {}).get("time_limit_reached", 0)
+    return text + (f" Cold single cycles from {ours['states']} states of every kind (run of "
+                   f"{wcet['conditions']['date'][:10]}, tree {wcet.get('commit', '-')}): p99 {ours['p99_ms']:.1f} ms "
+                   f"and the longest {ours['max_ms']:.1f} ms, against targets of 2 and 10 ms; {spent} ran out of "
+                   f"the budget and {ours['over_deadline']} ran past the deadline.")
+
+
+def _envelope_stands(data_dir: Path) -> str:
+    """The envelope's part of :func:`where_it_stands`."""
     def load(name: str) -> Data | None:
         path = data_dir / f"{name}.json"
         return json.loads(path.read_text()) if path.exists() else None

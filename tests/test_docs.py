@@ -94,6 +94,15 @@ def test_where_it_stands_counts_the_runs_and_names_the_bad_flights(tmp_path: Pat
     (tmp_path / "feasibility_forward_thrust.json").write_text(json.dumps({"flights": [rows[1]]}))
     assert docs.where_it_stands(tmp_path).endswith(
         "the slowest takes 21.0 ms. The controller flies every flight the yardstick follows within its limits.")
+    (tmp_path / "controller_wcet.json").write_text(json.dumps({
+        "commit": "def5678", "conditions": {"date": "2026-12-25 12:30 UTC"},
+        "ours": {"states": 10000, "p99_ms": 9.168, "max_ms": 9.601, "over_deadline": 0,
+                 "fallback_statuses": {"unrecoverable: y": 876, "time_limit_reached": 3}},
+        "baseline": {"states": 10000, "p99_ms": 13.1, "max_ms": 13.9, "over_deadline": 1}}))
+    assert docs.where_it_stands(tmp_path).endswith(
+        "within its limits. Cold single cycles from 10000 states of every kind (run of 2026-12-25, tree "
+        "def5678): p99 9.2 ms and the longest 9.6 ms, against targets of 2 and 10 ms; 3 ran out of the budget "
+        "and 0 ran past the deadline.")  # ours, not the baseline's
     with pytest.raises(ValueError, match="README.md lacks the markers"):
         docs.readme_with_block("no markers here\n", text)
     start, end = docs.README_BLOCK
