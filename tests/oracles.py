@@ -27,8 +27,8 @@ def state_rows(x: cp.Expression, psi_lim: float, rel_lim: float, box: float, rat
 
 @functools.cache
 def _horizon_problem(ad_bytes: bytes, bd_bytes: bytes, weights_bytes: bytes, n: int, m: int, horizon: int,
-                     limits: tuple[float, ...], objective: str,
-                     terminal_constraint: bool) -> tuple[cp.Problem, dict[str, cp.Parameter], cp.Variable, cp.Variable]:
+                     limits: tuple[float, ...], objective: str, terminal_constraint: bool,
+                     move_weight: float) -> tuple[cp.Problem, dict[str, cp.Parameter], cp.Variable, cp.Variable]:
     """One parametrised problem per model, weights and limits, compiled once by cvxpy (it is DPP: the
     weights are constants, so no parameter multiplies another) and re-solved with new data."""
     ad = np.frombuffer(ad_bytes).reshape(n, n)
@@ -38,7 +38,7 @@ def _horizon_problem(ad_bytes: bytes, bd_bytes: bytes, weights_bytes: bytes, n: 
     p_half = weights[n * n + m * m:].reshape(n, n)
     psi_lim, rel_lim, box, rate_lim, u_lim = limits
     par = {"x0": cp.Parameter(n), "affine": cp.Parameter(n), "x_ref": cp.Parameter(n), "u_ref": cp.Parameter(m),
-           "gamma": cp.Parameter(nonneg=True)}
+           "gamma": cp.Parameter(nonneg=True), "last": cp.Parameter(m)}
     x = cp.Variable((horizon + 1, n))
     u = cp.Variable((horizon, m))
     cons = [x[0] == par["x0"], x[1:] == x[:-1] @ ad.T + u @ bd.T + np.ones((horizon, 1)) @ cp.reshape(
@@ -49,7 +49,8 @@ def _horizon_problem(ad_bytes: bytes, bd_bytes: bytes, weights_bytes: bytes, n: 
     e_n = x[horizon] - par["x_ref"]
     terminal = cp.sum_squares(p_half @ e_n)
     if objective == "mpc":
-        cost = 0.5 * (cp.sum_squares(e_x @ q_half) + cp.sum_squares(e_u @ r_half) + terminal)
+        cost = 0.5 * (cp.sum_squares(e_x @ q_half) + cp.sum_squares(e_u @ r_half) + terminal
+                      + move_weight * cp.sum_squares(u[0] - par["last"]))
         if terminal_constraint:
             cons.append(terminal <= par["gamma"])
     else:  # the terminal reach: the least terminal value any admissible input sequence gets
@@ -58,15 +59,17 @@ def _horizon_problem(ad_bytes: bytes, bd_bytes: bytes, weights_bytes: bytes, n: 
 
 
 def _solve_horizon(ad, bd, cd, d_hat, x0, x_ref, u_ref, q, r, p, gamma, horizon, limits, objective,
-                   terminal_constraint, tol):
+                   terminal_constraint, tol, move_weight=0.0, last_input=None):
     n, m = ad.shape[0], bd.shape[1]
     weights = np.concatenate([_sqrt_psd(q).ravel(), _sqrt_psd(r).ravel(), _sqrt_psd(p).ravel()])
     prob, par, x, u = _horizon_problem(np.ascontiguousarray(ad, float).tobytes(),
                                        np.ascontiguousarray(bd, float).tobytes(), weights.tobytes(), n, m,
-                                       horizon, tuple(float(v) for v in limits), objective, terminal_constraint)
+                                       horizon, tuple(float(v) for v in limits), objective, terminal_constraint,
+                                       float(move_weight))
     par["x0"].value, par["affine"].value = np.asarray(x0, float), np.asarray(cd + d_hat, float)
     par["x_ref"].value, par["u_ref"].value = np.asarray(x_ref, float), np.asarray(u_ref, float)
     par["gamma"].value = float(gamma)
+    par["last"].value = np.asarray(u_ref if last_input is None else last_input, float)
     prob.solve(solver=cp.CLARABEL, tol_gap_abs=tol, tol_gap_rel=tol, tol_feas=tol)
     if prob.status not in ("optimal", "optimal_inaccurate"):
         return None
@@ -81,13 +84,15 @@ def _sqrt_psd(a: np.ndarray) -> np.ndarray:
 
 def mpc_oracle(ad, bd, cd, d_hat, x0, x_ref, u_ref, q, r, p, gamma, horizon, *,
                psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, rate_lim=2.0, u_lim=20.0,
-               terminal_constraint=True):
-    """First input (N), cost and terminal value of the MPC, solved by Clarabel via cvxpy.
+               terminal_constraint=True, move_weight=0.0, last_input=None):
+    """First input (N), cost and terminal value of the MPC, solved by Clarabel via cvxpy; with
+    ``move_weight`` w the cost has ``0.5 w |u_0 - last_input|^2`` too (``last_input`` None: ``u_ref``).
 
     Returns ``None`` when the problem is infeasible.
     """
     solved = _solve_horizon(ad, bd, cd, d_hat, x0, x_ref, u_ref, q, r, p, gamma, horizon,
-                            (psi_lim, rel_lim, box, rate_lim, u_lim), "mpc", terminal_constraint, 1e-10)
+                            (psi_lim, rel_lim, box, rate_lim, u_lim), "mpc", terminal_constraint, 1e-10,
+                            move_weight, last_input)
     if solved is None:
         return None
     prob, x_val, u_val = solved
@@ -127,7 +132,7 @@ class SoftMpcOracle:
     are assembled once, each solve sets the start, the target and the disturbance)."""
 
     def __init__(self, ad, bd, cd, q, r, p, horizon, row_weight, row_quadratic, *,
-                 psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, rate_lim=2.0, u_lim=20.0):
+                 psi_lim=np.pi / 6, rel_lim=np.pi / 6, box=10.0, rate_lim=2.0, u_lim=20.0, move_weight=0.0):
         n, m = ad.shape[0], bd.shape[1]
         rows = np.zeros((9, n))
         rows[0, 2], rows[1, 2], rows[1, 3] = 1.0, 1.0, -1.0  # psi, psi - theta
@@ -139,7 +144,10 @@ class SoftMpcOracle:
         self._horizon, self._n_x, self._n_u = horizon, n_x, n_u
         self._q, self._r, self._p, self._w = q, r, p, row_weight
         stage_q = sp.kron(sp.eye(horizon), sp.csc_matrix(q))
-        hess = sp.block_diag([stage_q, sp.csc_matrix(p), sp.kron(sp.eye(horizon), sp.csc_matrix(r)),
+        self._move = move_weight  # 0.5 w |u_0 - last|^2
+        input_hess = sp.kron(sp.eye(horizon), sp.csc_matrix(r)).tolil()
+        input_hess[:m, :m] += move_weight * np.eye(m)
+        hess = sp.block_diag([stage_q, sp.csc_matrix(p), input_hess.tocsc(),
                               row_quadratic * sp.eye(n_t)], format="csc")
         self._hess = sp.triu(hess, format="csc")
         # Zero cone: x_0 = x0 and x_{k+1} - Ad x_k - Bd u_k = cd + d_hat.
@@ -169,15 +177,18 @@ class SoftMpcOracle:
         for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
             setattr(self._settings, name, 1e-10)
 
-    def solve(self, x0, x_ref, u_ref, d_hat) -> tuple[float, float]:
-        """Optimal cost and the largest violation of the optimum (row units)."""
+    def solve(self, x0, x_ref, u_ref, d_hat, last_input=None) -> tuple[float, float]:
+        """Optimal cost and the largest violation of the optimum (row units); ``last_input``
+        the command the move weight prices the first input's change from (None: ``u_ref``)."""
         horizon = self._horizon
+        last = np.asarray(u_ref if last_input is None else last_input, float)
         b_dyn = np.concatenate([x0, np.tile(self._cd + d_hat, horizon)])
         q_x = np.concatenate([np.tile(-self._q @ x_ref, horizon), -self._p @ x_ref])
-        lin = np.concatenate([q_x, np.tile(-self._r @ u_ref, horizon),
-                              np.full(horizon * 9, self._w)])
+        q_u = np.tile(-self._r @ u_ref, horizon)
+        q_u[:last.size] -= self._move * last
+        lin = np.concatenate([q_x, q_u, np.full(horizon * 9, self._w)])
         const = 0.5 * (horizon * x_ref @ self._q @ x_ref + x_ref @ self._p @ x_ref
-                       + horizon * u_ref @ self._r @ u_ref)
+                       + horizon * u_ref @ self._r @ u_ref + self._move * last @ last)
         solver = clarabel.DefaultSolver(self._hess, lin, self._a,
                                         np.concatenate([b_dyn, self._b_ineq]), self._cones,
                                         self._settings)

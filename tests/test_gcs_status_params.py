@@ -55,7 +55,7 @@ def test_param_set_and_list(capsys: pytest.CaptureFixture[str]) -> None:
     out = capsys.readouterr().out
     assert "MPC_HORIZON = 30" in out
     listed = json.loads(out[out.index("{"):])
-    assert listed["MPC_HORIZON"] == 30 and listed["MPC_Q_THETA"] == 20 and len(listed) == 20
+    assert listed["MPC_HORIZON"] == 30 and listed["MPC_Q_THETA"] == 20 and len(listed) == 21
 
 
 def test_param_set_refusal_prints_the_reason_and_exits_3(capsys: pytest.CaptureFixture[str]) -> None:

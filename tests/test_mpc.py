@@ -24,8 +24,8 @@ from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
 
 
-def _setup(horizon: int = 40):
-    cfg = ControllerConfig(horizon=horizon)
+def _setup(horizon: int = 40, move_weight: float = ControllerConfig.move_weight):
+    cfg = ControllerConfig(horizon=horizon, move_weight=move_weight)
     model = discretise(linearise(VehicleParams()), cfg.dt_s)
     limits = constraint_set(cfg)
     terminal = terminal_set(model, limits, cfg)
@@ -37,15 +37,40 @@ LIMITS = constraint_set(CFG)
 Q, R = np.diag(CFG.q_diag), np.diag(CFG.r_diag)
 
 
+def _last_input(rng: np.random.Generator, target: Target) -> np.ndarray:
+    """A command in force for the move weight to price: up to 5 N off the target's trim input."""
+    return np.clip(target.u_ref + rng.uniform(-5.0, 5.0, 2), -CFG.input_limit_n, CFG.input_limit_n)
+
+
 @pytest.mark.parametrize("closed_form", [True, False])
-def test_inactive_constraints_give_the_lqr_law(closed_form: bool) -> None:
+def test_inactive_constraints_give_the_lqr_law_without_a_move_weight(closed_form: bool) -> None:
+    _, _, terminal, mpc, selector = _setup(move_weight=0.0)
+    target = selector.solve((1.0, 2.0), np.zeros(8)).target
+    gamma = terminal.gamma(target.x_ref, target.u_ref)
+    x0 = target.x_ref + np.array([0.3, -0.2, 0.02, -0.01, 0.1, 0.0, 0.0, 0.05])
+    sol = mpc.solve(x0, target, gamma, closed_form=closed_form, last_input_n=target.u_ref + 3.0)
+    assert sol.usable and sol.source == ("lqr_unconstrained" if closed_form else "qp")
+    lqr = target.u_ref - terminal.k @ (x0 - target.x_ref)
+    np.testing.assert_allclose(sol.u_plan_n[0], lqr, atol=1e-9)
+
+
+@pytest.mark.parametrize("closed_form", [True, False])
+def test_inactive_constraints_give_the_unconstrained_optimum_with_the_move_weight(closed_form: bool) -> None:
+    """With the move weight the closed form is no longer the LQR law: it is the unconstrained
+    optimum of the cost with the first move priced, as the QP and the oracle find it."""
+    assert CFG.move_weight > 0.0
     target = SELECTOR.solve((1.0, 2.0), np.zeros(8)).target
     gamma = TERMINAL.gamma(target.x_ref, target.u_ref)
     x0 = target.x_ref + np.array([0.3, -0.2, 0.02, -0.01, 0.1, 0.0, 0.0, 0.05])
-    sol = MPC.solve(x0, target, gamma, closed_form=closed_form)
+    last = target.u_ref + np.array([1.5, -2.0])
+    sol = MPC.solve(x0, target, gamma, closed_form=closed_form, last_input_n=last)
     assert sol.usable and sol.source == ("lqr_unconstrained" if closed_form else "qp")
+    oracle = mpc_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
+                        Q, R, TERMINAL.p, gamma, CFG.horizon, move_weight=CFG.move_weight, last_input=last)
+    np.testing.assert_allclose(sol.u_plan_n[0], oracle[0], atol=1e-6)
+    assert sol.cost == pytest.approx(oracle[1], rel=1e-8)
     lqr = target.u_ref - TERMINAL.k @ (x0 - target.x_ref)
-    np.testing.assert_allclose(sol.u_plan_n[0], lqr, atol=1e-9)
+    assert np.abs(sol.u_plan_n[0] - lqr).max() > 1e-2  # the first move is priced: not the LQR law
 
 
 def _state_rows_active(x_plan: np.ndarray) -> bool:
@@ -78,9 +103,10 @@ def test_agrees_with_cvxpy_on_random_states() -> None:
     for x0 in _random_states(rng, 120):
         target = SELECTOR.solve(tuple(rng.uniform(-8, 8, 2)), np.zeros(8)).target
         gamma = TERMINAL.gamma(target.x_ref, target.u_ref)
-        sol = MPC.solve(x0, target, gamma)
+        last = _last_input(rng, target)
+        sol = MPC.solve(x0, target, gamma, last_input_n=last)
         oracle = mpc_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
-                            Q, R, TERMINAL.p, gamma, CFG.horizon)
+                            Q, R, TERMINAL.p, gamma, CFG.horizon, move_weight=CFG.move_weight, last_input=last)
         if oracle is None:
             assert not sol.usable or sol.source == "qp_relaxed", sol.source
             continue
@@ -104,9 +130,10 @@ def test_active_terminal_set_at_short_horizon() -> None:
     for x_start in ([-3.0, -3.0], [0.0, 0.0], [-1.0, -1.0], [0.0, 2.0], [2.0, 2.0]):
         x0 = np.zeros(8)
         x0[:2] = x_start
-        sol = mpc.solve(x0, target, gamma)
+        sol = mpc.solve(x0, target, gamma)  # no command in force: the trim input
         oracle = mpc_oracle(model.ad, model.bd, model.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
-                            np.diag(cfg.q_diag), np.diag(cfg.r_diag), terminal.p, gamma, cfg.horizon)
+                            np.diag(cfg.q_diag), np.diag(cfg.r_diag), terminal.p, gamma, cfg.horizon,
+                            move_weight=cfg.move_weight)
         if oracle is None:  # 25 periods at the tilt-rate limit do not reach the ellipsoid from (-3, -3)
             assert sol.usable and sol.source == "qp_relaxed" and sol.relaxed == "terminal_set", sol.status
             continue
@@ -131,11 +158,13 @@ def test_terminal_multiplier_search_gives_the_conic_optimum() -> None:
     for x0 in _random_states(rng, 400):
         target = selector.solve(tuple(rng.uniform(-8, 8, 2)), np.zeros(8)).target
         gamma = rng.uniform(0.02, 1.0) * terminal.gamma(target.x_ref, target.u_ref)
-        sol = mpc.solve(x0, target, gamma)
+        last = _last_input(rng, target)
+        sol = mpc.solve(x0, target, gamma, last_input_n=last)
         if sol.source != "socp":
             continue
         oracle = mpc_oracle(model.ad, model.bd, model.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
-                            np.diag(cfg.q_diag), np.diag(cfg.r_diag), terminal.p, gamma, cfg.horizon)
+                            np.diag(cfg.q_diag), np.diag(cfg.r_diag), terminal.p, gamma, cfg.horizon,
+                            move_weight=cfg.move_weight, last_input=last)
         assert oracle is not None
         assert sol.cost == pytest.approx(oracle[1], rel=1e-6)
         np.testing.assert_allclose(sol.u_plan_n[0], oracle[0], atol=1e-4)
@@ -202,12 +231,13 @@ def test_relaxed_qp_equals_the_hard_one_when_that_is_feasible() -> None:
     for x0 in _random_states(rng, 40):
         target = SELECTOR.solve(tuple(rng.uniform(-8, 8, 2)), np.zeros(8)).target
         gamma = TERMINAL.gamma(target.x_ref, target.u_ref)
-        hard = MPC.solve(x0, target, gamma, closed_form=False)
+        last = _last_input(rng, target)
+        hard = MPC.solve(x0, target, gamma, closed_form=False, last_input_n=last)
         if hard.source != "qp":
             continue
         oracle = mpc_oracle(MODEL.ad, MODEL.bd, MODEL.cd, np.zeros(8), x0, target.x_ref, target.u_ref,
-                            Q, R, TERMINAL.p, gamma, CFG.horizon)
-        sol = MPC.solve(x0, target, gamma, relaxed=True)
+                            Q, R, TERMINAL.p, gamma, CFG.horizon, move_weight=CFG.move_weight, last_input=last)
+        sol = MPC.solve(x0, target, gamma, relaxed=True, last_input_n=last)
         assert sol.source == "qp_relaxed" and sol.status == "solved" and sol.relaxed is None
         np.testing.assert_allclose(sol.u_plan_n, hard.u_plan_n, atol=1e-9)
         np.testing.assert_allclose(sol.u_plan_n[0], oracle[0], atol=1e-5)

@@ -88,7 +88,7 @@ def _oracle_problem(l_bytes: bytes) -> tuple[cp.Problem, dict[str, Any], cp.Vari
     par: dict[str, Any] = {"a": [cp.Parameter((8, 8)) for _ in range(horizon)],
                            "b": [cp.Parameter((8, 2)) for _ in range(horizon)],
                            "c": cp.Parameter((horizon, 8)), "x0": cp.Parameter(8),
-                           "x_ref": cp.Parameter(8), "u_ref": cp.Parameter(2)}
+                           "x_ref": cp.Parameter(8), "u_ref": cp.Parameter(2), "last": cp.Parameter(2)}
     x = cp.Variable((horizon + 1, 8))
     u = cp.Variable((horizon, 2))
     t = cp.Variable((horizon, n_h), nonneg=True)
@@ -103,18 +103,21 @@ def _oracle_problem(l_bytes: bytes) -> tuple[cp.Problem, dict[str, Any], cp.Vari
         cost += 0.5 * (cp.sum(cp.multiply(q, cp.square(x[k] - par["x_ref"])))
                        + cp.sum(cp.multiply(r, cp.square(u[k] - par["u_ref"]))))
     cost += 0.5 * cp.sum_squares(l_t @ x[horizon] - l_t @ par["x_ref"])
+    cost += 0.5 * CFG.move_weight * cp.sum_squares(u[0] - par["last"])  # the first move
     cost += RELAXED_ROW_WEIGHT * cp.sum(t) + 0.5 * RELAXED_ROW_QUADRATIC * cp.sum_squares(t)
     return cp.Problem(cp.Minimize(cost), cons), par, u
 
 
-def _oracle(x0, u_plan, target, p_sqrt_t) -> tuple[float, np.ndarray]:
-    """The soft problem on the model linearised along ``u_plan``: optimal cost and inputs."""
+def _oracle(x0, u_plan, target, p_sqrt_t, last_input=None) -> tuple[float, np.ndarray]:
+    """The soft problem on the model linearised along ``u_plan``, the first move from
+    ``last_input`` (None: the trim input): optimal cost and inputs."""
     xs, a, b = linearise_along(PARAMS, x0, u_plan, CFG.dt_s, FORCE)
     problem, par, u = _oracle_problem(np.ascontiguousarray(p_sqrt_t).tobytes())
     for k in range(CFG.horizon):
         par["a"][k].value, par["b"][k].value = a[k], b[k]
     par["c"].value = xs[1:] - np.einsum("kij,kj->ki", a, xs[:-1]) - np.einsum("kij,kj->ki", b, u_plan)
     par["x0"].value, par["x_ref"].value, par["u_ref"].value = x0, target.x_ref, target.u_ref
+    par["last"].value = target.u_ref if last_input is None else last_input
     problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
     assert problem.status == "optimal"
     return float(problem.value), u.value
@@ -133,10 +136,11 @@ def test_the_replanned_plan_is_optimal_for_the_soft_problem_on_the_linearised_mo
         target = selector.tilt_capped(tuple(rng.uniform(-8, 8, 2)), np.array(FORCE)).target
         u_plan = rng.uniform(-5.0, 15.0, (CFG.horizon, 2))
         gamma = ctl.design.hover.terminal.gamma_at(target.xu_ref)
-        plan = replanner.solve(x0, u_plan, target, gamma, FORCE, p_sqrt_t, None, 0.0)
+        last = rng.uniform(-5.0, 15.0, 2)
+        plan = replanner.solve(x0, u_plan, target, gamma, FORCE, p_sqrt_t, None, 0.0, last)
         assert plan is not None and plan.source is Source.QP_NONLINEAR and plan.usable
         assert np.all(np.abs(plan.u_plan_n) <= LIMITS.u_limit_n)
-        cost, u_opt = _oracle(x0, u_plan, target, p_sqrt_t)
+        cost, u_opt = _oracle(x0, u_plan, target, p_sqrt_t, last)
         assert plan.cost == pytest.approx(cost, rel=1e-6)
         np.testing.assert_allclose(plan.u_plan_n, u_opt, atol=1e-4)
         # The status says what the plan gives up on its own prediction.

@@ -51,18 +51,19 @@ def _outside_box(rng: np.random.Generator) -> np.ndarray:
 
 def test_outside_box_plans_are_optimal_for_the_soft_problem() -> None:
     oracle = SoftMpcOracle(MODEL.ad, MODEL.bd, MODEL.cd, Q, R, TERMINAL.p, CFG.horizon,
-                           RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC)
+                           RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC, move_weight=CFG.move_weight)
     rng = np.random.default_rng(1400)
     checked = 0
     while checked < 100:
         x0 = _outside_box(rng)
         target = SELECTOR.solve(tuple(rng.uniform(-8, 8, 2)), np.zeros(8)).target
-        sol = MPC.solve(x0, target, TERMINAL.gamma(target.x_ref, target.u_ref))
+        last = rng.uniform(-CFG.input_limit_n, CFG.input_limit_n, 2)  # the command in force
+        sol = MPC.solve(x0, target, TERMINAL.gamma(target.x_ref, target.u_ref), last_input_n=last)
         assert sol.usable, sol.status  # no iteration-limit (or any other) fallback
         assert np.all(np.abs(sol.u_plan_n) <= CFG.input_limit_n)
         if sol.relaxed != "state_limits":
             continue  # the rows can be met: the hard paths, checked against cvxpy in test_mpc
-        cost, violation = oracle.solve(x0, target.x_ref, target.u_ref, np.zeros(8))
+        cost, violation = oracle.solve(x0, target.x_ref, target.u_ref, np.zeros(8), last)
         assert violation > 1e-6  # the oracle agrees that the rows cannot be met
         assert sol.cost == pytest.approx(cost, rel=1e-3), sol.status
         checked += 1
@@ -84,7 +85,7 @@ def test_far_states_get_the_soft_optimum_from_the_interior_point() -> None:
     interior point, and its plan is the soft problem's optimum as an independent conic solve of
     it (states, inputs and slacks as variables) finds it."""
     oracle = SoftMpcOracle(MODEL.ad, MODEL.bd, MODEL.cd, Q, R, TERMINAL.p, CFG.horizon,
-                           RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC)
+                           RELAXED_ROW_WEIGHT, RELAXED_ROW_QUADRATIC, move_weight=CFG.move_weight)
     rng = np.random.default_rng(1402)
     checked = drawn = 0
     while checked < 100:
@@ -95,10 +96,11 @@ def test_far_states_get_the_soft_optimum_from_the_interior_point() -> None:
         out = MPC.rows_out_of_reach(x0, target)
         if out.all(axis=0).any() or out.sum() < INTERIOR_POINT_ROWS:
             continue  # unrecoverable (no QP), or DAQP's soft QP (the test above)
-        sol = MPC.solve(x0, target, TERMINAL.gamma(target.x_ref, target.u_ref))
+        last = rng.uniform(-CFG.input_limit_n, CFG.input_limit_n, 2)
+        sol = MPC.solve(x0, target, TERMINAL.gamma(target.x_ref, target.u_ref), last_input_n=last)
         assert sol.usable and sol.relaxed == "state_limits", sol.status
         assert np.all(np.abs(sol.u_plan_n) <= CFG.input_limit_n)
-        cost, violation = oracle.solve(x0, target.x_ref, target.u_ref, np.zeros(8))
+        cost, violation = oracle.solve(x0, target.x_ref, target.u_ref, np.zeros(8), last)
         assert violation > 1e-6
         assert sol.cost == pytest.approx(cost, rel=1e-6), (sol.status, sol.cost, cost)
         checked += 1

@@ -285,6 +285,7 @@ class Controller:
         self._plan_u: np.ndarray | None = None
         self._plan_index = 0  # periods since that plan was made
         self._replanning = False  # the next cycle re-plans along the last plan (see _solve)
+        self._last_input_n: np.ndarray | None = None  # the last command returned: in force until the next acts
 
     # --- properties -------------------------------------------------------------------
     @property
@@ -446,6 +447,7 @@ class Controller:
             source, fallback = Source.LQR_FALLBACK, Fallback.NON_FINITE_COMMAND
             u_plan = np.tile(u_n, (self._config.horizon, 1))
         self._estimator.remember(x0, u_n)
+        self._last_input_n = u_n
         # Re-plan next cycle along this plan shifted: it gave something up (a re-made plan that
         # still does, or the MPC's relaxed plan when the budget left the replanner no time).
         self._replanning = self._replanner is not None and (
@@ -471,11 +473,13 @@ class Controller:
         replanner does not answer.
         """
         replanner, estimator = self._replanner, self._estimator
+        last = self._last_input_n
         if replanner is None or not isinstance(estimator, ForceEstimator):
-            return self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=t0, timer=self._timer)
+            return self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=t0, timer=self._timer,
+                                   last_input_n=last)
         shifted = self._peek_shifted_plan() if self._replanning else None
         mpc = self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=t0, timer=self._timer,
-                              closed_form_only=shifted is not None)
+                              closed_form_only=shifted is not None, last_input_n=last)
         if mpc.status is MpcStatus.DEFERRED and shifted is not None:
             along = shifted[2]
         elif mpc.usable and mpc.source is Source.QP_RELAXED:
@@ -483,11 +487,12 @@ class Controller:
         else:
             return mpc
         replanned = replanner.solve(x0, along, self._target, self._gamma, estimator.force_n,
-                                    self._terminal.p_sqrt_t, time_limit_s, t0)
+                                    self._terminal.p_sqrt_t, time_limit_s, t0, last)
         if replanned is not None:
             return replanned
         if mpc.status is MpcStatus.DEFERRED:  # the MPC's own paths after all
-            return self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=t0, timer=self._timer)
+            return self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=t0, timer=self._timer,
+                                   last_input_n=last)
         return mpc
 
     def rehearse(self, state: np.ndarray, time_limit_s: float) -> None:
@@ -506,7 +511,8 @@ class Controller:
         start_s = self._timer()
         self._selector.solve(self._governed_reference(x_list), self._estimator.estimate)
         self._safe_command(x0)
-        self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=start_s, timer=self._timer)
+        self._mpc.solve(x0, self._target, self._gamma, time_limit_s, start_s=start_s, timer=self._timer,
+                        last_input_n=self._last_input_n)
 
     def _governed_reference(self, x_list: list[float]) -> tuple[float, float]:
         """The reference target selection solves for from the state ``x_list``: the accepted one, governed."""
@@ -573,6 +579,7 @@ class Controller:
                                   f"{decision.reason}")
         if self._plan_u is not None and config.horizon == self._config.horizon:
             new._plan_x, new._plan_u, new._plan_index = self._plan_x, self._plan_u, self._plan_index
+        new._last_input_n = self._last_input_n
         return new
 
     # --- internals --------------------------------------------------------------------
@@ -668,6 +675,7 @@ class Controller:
             x_plan = np.tile(self._target.x_ref, (self._config.horizon + 1, 1))  # steady state
             source = Source.COAST_TRIM
         self._replanning = False
+        self._last_input_n = u_n
         total_s = self._timer() - t0
         return StepResult(
             u_n=u_n, source=source, status=status, fallback=status, x_plan=x_plan, u_plan=u_plan,

@@ -286,7 +286,8 @@ class MpcMatrices:
     and solver workspaces)."""
 
     horizon: int
-    lqr: np.ndarray  # [e_all; v_all; c_all] = lqr e0 (path 1)
+    lqr: np.ndarray  # [e_all; v_all; c_all] = lqr e0 + lqr_move p (path 1, the unconstrained optimum)
+    lqr_move: np.ndarray  # its part from p, the last command's deviation (zero without a move weight)
     verify: np.ndarray  # [e_all; c_all] = verify [e0; v] (the exact re-roll)
     q_weights: np.ndarray  # (8N,) stage weights of the reported cost
     r_weights: np.ndarray  # (2N,)
@@ -298,6 +299,7 @@ class MpcMatrices:
     hinv_reach: np.ndarray  # H^-1 M', (2N, 8), with L'e_N = reach_r0 e0 + M v
     constraints_reach: np.ndarray  # C H^-1 M'
     qp_e0: np.ndarray  # [F; free rows] e0: linear cost and row offsets
+    move_weight: float  # of 0.5 |v_0 - p|^2 in the cost; the linear cost gains -move_weight p on v_0
     reach_r0: np.ndarray  # L'e_N = reach_r0 e0 + reach_m v
     reach_m: np.ndarray
     reach_f: np.ndarray  # linear cost of the reach QP per e0
@@ -350,7 +352,10 @@ def mpc_matrices(model: DiscreteModel, limits: ConstraintSet, terminal: Terminal
     phi, gamma_mat = a_powers[1:].reshape(horizon * n, n), t_e[n:]
     weights = np.tile(q_diag, (horizon, 1))
     q_bar = sp.block_diag([sp.diags(weights[:-1].ravel()), terminal.p]).toarray()
+    # The move weight prices the first input's change from the last command, 0.5 w |v_0 - p|^2.
+    move_weight = float(config.move_weight)
     hessian = gamma_mat.T @ q_bar @ gamma_mat + np.diag(r_weights)
+    hessian[:m, :m] += move_weight * np.eye(m)
     rows = t_c[:, :n_h, :].reshape(horizon * n_h, n_v)
     qp_e0 = np.vstack([gamma_mat.T @ q_bar @ phi, c_free[:, :n_h, :].reshape(-1, n)])
     hessian = 0.5 * (hessian + hessian.T)
@@ -366,11 +371,24 @@ def mpc_matrices(model: DiscreteModel, limits: ConstraintSet, terminal: Terminal
     constraints_hinv = constraints @ hinv
     hinv_reach = hinv @ reach_m.T
 
+    # Path 1 with a move weight: the unconstrained optimum v = -H^-1 (F e0 - w E_0' p) is no longer
+    # the LQR law; its plan and rows, re-rolled by ``verify``, for e0 and for p.
+    lqr_move = np.zeros((lqr.shape[0], m))
+    if move_weight > 0.0:
+        v_e0 = -hinv @ qp_e0[:n_v]
+        v_p = move_weight * hinv[:, :m]
+        rolled_e0 = verify @ np.vstack([np.eye(n), v_e0])
+        rolled_p = verify[:, n:] @ v_p
+        lqr = np.vstack([rolled_e0[:n_e], v_e0, rolled_e0[n_e:]])
+        lqr_move = np.vstack([rolled_p[:n_e], v_p, rolled_p[n_e:]])
+
     # Path 3: z = [e_0 .. e_N, v_0 .. v_{N-1}]; rows: dynamics with e_0 = e0, then the
     # box rows H e_k (k = 1..N) and v_k, each within [lo, hi].
     eye_n = sp.eye(horizon, format="csc")
+    r_socp = r_weights.copy()
+    r_socp[:m] += move_weight
     p_qp = sp.block_diag([sp.kron(eye_n, sp.diags(q_diag)), sp.csc_matrix(terminal.p),
-                          sp.kron(eye_n, sp.diags(r_diag))], format="csc")
+                          sp.diags(r_socp)], format="csc")
     a_dyn = sp.hstack([sp.eye(n_e) - sp.kron(sp.eye(horizon + 1, k=-1), model.ad),
                        -sp.kron(sp.vstack([sp.csc_matrix((1, horizon)), eye_n]), model.bd)])
     a_box = sp.vstack([
@@ -384,10 +402,11 @@ def mpc_matrices(model: DiscreteModel, limits: ConstraintSet, terminal: Terminal
                         sp.vstack([sp.csc_matrix((1, n)), -sp.csc_matrix(terminal.p_sqrt_t)]),
                         sp.csc_matrix((n + 1, n_v))])
     return MpcMatrices(
-        horizon=horizon, lqr=lqr, verify=verify, q_weights=np.tile(q_diag, horizon), r_weights=r_weights,
+        horizon=horizon, lqr=lqr, lqr_move=lqr_move, verify=verify, q_weights=np.tile(q_diag, horizon),
+        r_weights=r_weights,
         hessian=hessian, rows=rows, constraints=constraints, constraints_hinv=constraints_hinv,
         constraints_gram=constraints_hinv @ constraints.T, hinv_reach=hinv_reach,
-        constraints_reach=constraints_hinv @ reach_m.T, qp_e0=qp_e0,
+        constraints_reach=constraints_hinv @ reach_m.T, qp_e0=qp_e0, move_weight=move_weight,
         reach_r0=reach_r0, reach_m=reach_m,
         reach_f=qp_e0[:n_v] + _REACH_WEIGHT * reach_m.T @ reach_r0, reach_hessian=reach_hessian,
         rows_t=np.ascontiguousarray(rows.T), rows_u=rows @ np.kron(np.ones((horizon, 1)), np.eye(m)),
@@ -424,7 +443,9 @@ class MpcSolver:
         # centre +- half_width, the centre shifting with the target.
         self._half_width = np.concatenate([limits.h_limit, np.full(m, limits.u_limit_n)])
         self._centre = np.zeros(n_h + m)
-        self._lqr, self._verify = matrices.lqr, matrices.verify
+        self._lqr, self._lqr_move, self._verify = matrices.lqr, matrices.lqr_move, matrices.verify
+        self._move_weight = matrices.move_weight
+        self._move_p = np.zeros(m)  # the last command's deviation from the target's trim input
         self._e0_v = np.zeros(n + n_v)
         self._q_weights, self._r_weights = matrices.q_weights, matrices.r_weights
 
@@ -490,13 +511,15 @@ class MpcSolver:
         self._socp_settings = clarabel.DefaultSettings()
         self._socp_settings.verbose = False
         self._socp_settings.presolve_enable = False  # keeps the rows fixed, so b can be updated
-        self._socp = clarabel.DefaultSolver(self._socp_p, np.zeros(n_e + n_v), self._socp_a,
+        self._socp_q = np.zeros(n_e + n_v)  # the SOCP's linear cost: the move weight's on v_0
+        self._socp = clarabel.DefaultSolver(self._socp_p, self._socp_q.copy(), self._socp_a,
                                             self._b, self._socp_cones, self._socp_settings)
 
     def solve(self, x0: np.ndarray, target: Target, gamma: float,
               time_limit_s: float | None = None, closed_form: bool = True,
               relaxed: bool = False, start_s: float | None = None,
-              timer: Callable[[], float] | None = None, closed_form_only: bool = False) -> MpcSolution:
+              timer: Callable[[], float] | None = None, closed_form_only: bool = False,
+              last_input_n: np.ndarray | None = None) -> MpcSolution:
         """The optimal plan from the finite state ``x0`` towards ``target``.
 
         Parameters
@@ -515,6 +538,8 @@ class MpcSolver:
             controllers sharing one solver each pass their own.
         closed_form_only : path 1 only; where it does not hold, answer ``deferred`` (unusable)
             without a QP (the controller then re-plans on the nonlinear model).
+        last_input_n : (2,) the command in force until this one acts, N, which the move weight
+            prices the first input's change from; ``None``: the target's trim input.
         """
         if timer is not None:
             self._timer = timer
@@ -526,14 +551,25 @@ class MpcSolver:
         centre = self._set_centre(target)
         terminal_bound = gamma * (1.0 + TERMINAL_REL_TOLERANCE) + TERMINAL_ABS_FLOOR
 
+        move_p = self._move_p
+        if last_input_n is None or self._move_weight == 0.0:
+            move_p[:] = 0.0
+        else:
+            np.subtract(last_input_n, target.u_ref, out=move_p)
         lqr = self._lqr @ e0
+        if self._move_weight > 0.0:
+            lqr += self._lqr_move @ move_p
         n_e, n_v = self._n_e, self._n_v
         rows = lqr[n_e + n_v:].reshape(horizon, n_h + N_INPUTS)
         e_all, v_all = lqr[:n_e], lqr[n_e:n_e + n_v]
-        if (closed_form and not relaxed and (np.abs(rows - centre) <= self._half_width).all()
-                and self._terminal_value(e_all[-n:]) <= terminal_bound):
-            cost = 0.5 * float(e0 @ self._terminal.p @ e0)
-            return self._accept_lqr(e_all, v_all, target, cost)
+        if closed_form and not relaxed and (np.abs(rows - centre) <= self._half_width).all():
+            terminal = self._terminal_value(e_all[-n:])
+            if terminal <= terminal_bound:
+                if self._move_weight == 0.0:  # the LQR law: its cost is the terminal weight's
+                    cost = 0.5 * float(e0 @ self._terminal.p @ e0)
+                else:
+                    cost = self._plan_cost(e_all[:-n], v_all, terminal)
+                return self._accept_lqr(e_all, v_all, target, cost)
         if closed_form_only:
             return self._unusable(MpcStatus.DEFERRED, e_all, v_all, target, 0)
 
@@ -611,6 +647,7 @@ class MpcSolver:
         """Which state rows (N, 9; stage k+1 in row k) no input sequence within the limits
         can meet from ``x0``, proven by the interval of each row over the input box."""
         self._set_centre(target)
+        self._move_p[:] = 0.0
         self._set_qp_vectors(np.asarray(x0, dtype=float) - target.x_ref)
         out = self._rows_out_of_reach(target)
         return np.zeros((self.horizon, self._n_h), dtype=bool) if out is None else out
@@ -641,10 +678,13 @@ class MpcSolver:
         return centre
 
     def _set_qp_vectors(self, e0: np.ndarray) -> None:
-        """Linear cost and row bounds of the condensed QPs for ``e0`` and the current centre."""
+        """Linear cost and row bounds of the condensed QPs for ``e0``, the current centre and
+        the last command's deviation."""
         n_v, n_h, centre, half = self._n_v, self._n_h, self._centre, self._half_width
         y = self._qp_e0 @ e0
         self._qp_f[:] = y[:n_v]
+        if self._move_weight > 0.0:
+            self._qp_f[:N_INPUTS] -= self._move_weight * self._move_p
         free = y[n_v:].reshape(self.horizon, n_h)
         np.subtract(centre[:n_h] + half[:n_h], free, out=self._hi_h)
         np.subtract(centre[:n_h] - half[:n_h], free, out=self._lo_h)
@@ -676,6 +716,7 @@ class MpcSolver:
         start_s = self._timer()
         e0 = np.asarray(x0, dtype=float) - target.x_ref
         self._set_centre(target)
+        self._move_p[:] = 0.0
         self._set_qp_vectors(e0)
         return self._reach_bound(e0, np.zeros(self._qp_upper.size), start_s, time_limit_s)[0]
 
@@ -702,6 +743,8 @@ class MpcSolver:
                      time_limit_s: float | None) -> tuple[int, np.ndarray, int, np.ndarray]:
         """The reach QP (weight ``_REACH_WEIGHT``, built once), warm-started from ``warm_lam``'s working set."""
         np.matmul(self._reach_f, e0, out=self._reach_f_e0)
+        if self._move_weight > 0.0:
+            self._reach_f_e0[:N_INPUTS] -= self._move_weight * self._move_p
         return self._solve_qp(self._qp_reach, _warm_sense(self._reach_sense, warm_lam), self._reach_f_e0,
                               start_s, time_limit_s)
 
@@ -959,12 +1002,18 @@ class MpcSolver:
         e_n = e_all[-n:]
         terminal = self._terminal_value(e_n)
         v_clipped = e0_v[n:].copy()
-        e_stages = e_all[:-n]
         violation = np.maximum(np.abs(rows - self._centre[:n_h]) - self._half_width[:n_h], 0.0)
-        cost = (0.5 * (float(self._q_weights @ (e_stages * e_stages))
-                       + float(self._r_weights @ (v_clipped * v_clipped)) + terminal)
-                + soft_penalty(violation))
+        cost = self._plan_cost(e_all[:-n], v_clipped, terminal) + soft_penalty(violation)
         return _Checked(e_all, v_clipped, cost, terminal, state_ok, terminal <= terminal_bound)
+
+    def _plan_cost(self, e_stages: np.ndarray, v: np.ndarray, terminal: float) -> float:
+        """The MPC's cost of a plan (no soft-row penalty): stage deviations ``e_stages`` (stages
+        0..N-1), input deviations ``v``, ``terminal`` = ``e_N'P e_N``, and the first move."""
+        cost = 0.5 * (float(self._q_weights @ (e_stages * e_stages)) + float(self._r_weights @ (v * v)) + terminal)
+        if self._move_weight > 0.0:
+            move = v[:N_INPUTS] - self._move_p
+            cost += 0.5 * self._move_weight * float(move @ move)
+        return cost
 
     def _accept(self, source: Source, status: MpcStatus, relaxed: Relaxed | None, checked: _Checked,
                 target: Target, gamma: float, iterations: int) -> MpcSolution:
@@ -1002,7 +1051,12 @@ class MpcSolver:
                                                          np.tile(half[n_h:] - centre[n_h:], horizon)])
         b[n_e + 2 * n_box] = np.sqrt(gamma)
         limit_s = float("inf") if time_limit_s is None else time_limit_s
-        self._socp.update(b=b)
+        if self._move_weight > 0.0:
+            q = self._socp_q
+            q[n_e:n_e + N_INPUTS] = -self._move_weight * self._move_p
+            self._socp.update(q=q, b=b)
+        else:
+            self._socp.update(b=b)
         if self._socp_settings.time_limit != limit_s:
             self._socp_settings.time_limit = limit_s
             self._socp.update(settings=self._socp_settings)

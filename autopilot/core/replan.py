@@ -138,6 +138,7 @@ class NonlinearReplanner:
         self._q = np.asarray(config.q_diag, dtype=float)
         self._q_stages = np.tile(self._q, horizon - 1)
         self._r_weights = np.tile(np.asarray(config.r_diag, dtype=float), horizon)
+        self._move_weight = float(config.move_weight)
         n_v = horizon * N_INPUTS
         self._diagonal = np.diag_indices(n_v)
         self._sense = np.zeros(n_v + horizon * n_h, dtype=np.int32)
@@ -148,12 +149,14 @@ class NonlinearReplanner:
 
     def solve(self, x0: np.ndarray, u_plan_n: np.ndarray, target: Target, gamma: float,
               force_n: tuple[float, float], p_sqrt_t: np.ndarray, time_limit_s: float | None,
-              start_s: float) -> MpcSolution | None:
+              start_s: float, last_input_n: np.ndarray | None = None) -> MpcSolution | None:
         """The plan from ``x0`` on the nonlinear model linearised along ``u_plan_n`` (N, 2), N,
         towards ``target`` under ``force_n`` (N), with the terminal weight ``P = L L'``
         (``p_sqrt_t = L'``); its status says what it gives up on its own prediction (the rows,
         the ellipsoid of size ``gamma``). None when the budget (``time_limit_s`` from
-        ``start_s`` on the timer; None: no limit) leaves too little or DAQP does not solve."""
+        ``start_s`` on the timer; None: no limit) leaves too little or DAQP does not solve. The
+        first input's change from ``last_input_n`` (None: the target's trim input) is priced by
+        the move weight, as in the MPC."""
         if time_limit_s is not None and time_limit_s - (self._timer() - start_s) < REPLAN_MIN_S:
             return None
         horizon, n, m, n_h = self._horizon, N_STATES, N_INPUTS, self._n_h
@@ -176,6 +179,10 @@ class NonlinearReplanner:
         hessian = weighted_t @ stages + terminal.T @ terminal
         hessian[self._diagonal] += self._r_weights
         f = (weighted_t @ e[:-1].ravel() + terminal.T @ (p_sqrt_t @ e[-1]) + self._r_weights * v.ravel())
+        last = target.u_ref if last_input_n is None else last_input_n
+        if self._move_weight > 0.0:  # 0.5 w |u_0 - last|^2, u_0 = u_plan_0 + du_0
+            hessian[:m, :m] += self._move_weight * np.eye(m)
+            f[:m] += self._move_weight * (u_plan_n[0] - last)
         rows = np.matmul(self._h, s).reshape(horizon * n_h, n_v)  # H dx_{k+1}
         at_rollout = (xs[1:] @ self._h.T).ravel()
         upper = np.concatenate(((self._u_limit_n - u_plan_n).ravel(), self._limit_stages - at_rollout))
@@ -204,7 +211,7 @@ class NonlinearReplanner:
                       else MpcStatus.STATE_LIMITS_AND_TERMINAL_SET_RELAXED)
             relaxed = Relaxed.STATE_LIMITS
         return MpcSolution(True, Source.QP_NONLINEAR, status, relaxed, x_plan, u_new, False, iterations,
-                           self._cost(x_plan, u_new, target, terminal_value, violation))
+                           self._cost(x_plan, u_new, target, terminal_value, violation, last))
 
     def _solve_qp(self, hessian: np.ndarray, f: np.ndarray, rows: np.ndarray, upper: np.ndarray,
                   lower: np.ndarray, time_limit_s: float | None, start_s: float) -> tuple[np.ndarray | None, int]:
@@ -235,10 +242,12 @@ class NonlinearReplanner:
         return (du if int(flag) in (_DAQP_OPTIMAL, _DAQP_SOFT_OPTIMAL) else None), int(info["iterations"])
 
     def _cost(self, x_plan: np.ndarray, u_plan_n: np.ndarray, target: Target, terminal_value: float,
-              violation: np.ndarray) -> float:
+              violation: np.ndarray, last_input_n: np.ndarray) -> float:
         """The soft problem's objective of the plan on its own prediction (``terminal_value``
-        ``e_N'P e_N``, ``violation`` of each state row at stages 1..N)."""
+        ``e_N'P e_N``, ``violation`` of each state row at stages 1..N, the first move from
+        ``last_input_n``)."""
         e = x_plan - target.x_ref
         v = (u_plan_n - target.u_ref).ravel()
+        move = u_plan_n[0] - last_input_n
         return (0.5 * (float(np.sum(self._q * e[:-1] * e[:-1])) + float(self._r_weights @ (v * v))
-                       + terminal_value) + soft_penalty(violation))
+                       + terminal_value + self._move_weight * float(move @ move)) + soft_penalty(violation))

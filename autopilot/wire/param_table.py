@@ -42,6 +42,8 @@ PARAMS: tuple[ParamSpec, ...] = (
       for i, n in enumerate(_STATE_NAMES)),
     ParamSpec("MPC_R_U1", "r_diag", 0, "1/N^2", 1e-4, 1e3, description="input weight on u1"),
     ParamSpec("MPC_R_U2", "r_diag", 1, "1/N^2", 1e-4, 1e3, description="input weight on u2"),
+    ParamSpec("MPC_R_MOVE", "move_weight", None, "1/N^2", 0.0, 1e3,
+              description="weight of the first input's change from the command in force (0: off)"),
     ParamSpec("MPC_HORIZON", "horizon", None, "steps", 5, 100, integer=True, description="prediction horizon N"),
     ParamSpec("MPC_DIST_ALPHA", "filter_coefficient", None, "1", 0.0, 0.99,
               description="filter coefficient alpha_d of the paper's state disturbance estimate"),
