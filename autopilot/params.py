@@ -99,10 +99,10 @@ class ControllerConfig:
     dt_s: float = 0.1
     q_diag: tuple[float, ...] = (1.0, 1.0, 20.0, 20.0, 1.0, 1.0, 5.0, 5.0)
     r_diag: tuple[float, ...] = (1.0, 1.0)  # the paper's 0.1 chattered at the tilt limit with a loop delay
-    # Weight (1/N^2) of the first input's change from the command in force, 0.5 w |u_0 - u_prev|^2:
-    # a command acts up to tens of milliseconds off the instant the delay prediction assumes, and
-    # the state then errs by that time the change in thrust (docs/robustness.md). 0: the paper's cost.
-    move_weight: float = 1.0
+    # Weight (1/N^2) of the first input's change from the command in force, 0.5 w |u_0 - u_prev|^2;
+    # 0, the paper's cost: on the envelope it moved the bad flights rather than removing them, and
+    # cost arrivals (docs/robustness.md, "A move weight").
+    move_weight: float = 0.0
     state_limit: float = 10.0  # |x_i| <= state_limit for every state without its own limit
     psi_limit_rad: float = math.pi / 6.0  # |psi| <= psi_limit_rad
     relative_angle_limit_rad: float = math.pi / 6.0  # |psi - theta| <= this
@@ -198,8 +198,7 @@ DISTURBANCE_MODELS = ("force", "state")
 # Named tunings: "robust" is the default (ControllerConfig()), "paper" the paper's own.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"disturbance_model": "state", "filter_coefficient": 0.4, "governor_distance_m": 0.0,
-              "angle_margin_rad": 0.0, "position_margin_m": 0.0, "r_diag": (0.1, 0.1), "move_weight": 0.0,
-              "tilt_rate_limit_rad_s": 10.0,
+              "angle_margin_rad": 0.0, "position_margin_m": 0.0, "r_diag": (0.1, 0.1), "tilt_rate_limit_rad_s": 10.0,
               "tilt_schedule_step_rad": 0.0, "nonlinear_replan": False},
     "robust": {},
 }

@@ -51,6 +51,24 @@ def test_step_to_5_5_within_5_cm_and_angles_kept(preset: str, settle_s: float) -
     assert worst_psi <= math.pi / 6 and worst_rel <= math.pi / 6
 
 
+def test_the_move_weight_prices_the_change_from_the_command_returned_last() -> None:
+    """Each cycle's MPC is given the command the controller returned the cycle before (the one
+    in force until the new one acts); with a move weight the plan depends on it."""
+    ctl = Controller(TRUTH, ControllerConfig(move_weight=2.0))
+    assert ctl.set_reference((2.0, 1.0)).accepted
+    x = np.zeros(8)
+    for _ in range(3):
+        last = ctl.step(x).u_n
+        x = x + np.array([0.05, 0.02, 0.01, 0.0, 0.1, 0.05, 0.02, 0.0])
+    result = ctl.step(x)
+    mpc, target, gamma = ctl._mpc, ctl._target, ctl._gamma
+    priced = mpc.solve(x, target, gamma, last_input_n=last)
+    assert priced.source == result.source
+    np.testing.assert_allclose(result.u_plan, priced.u_plan_n, atol=1e-12)
+    from_trim = mpc.solve(x, target, gamma)  # no command in force: the move from the trim input
+    assert np.abs(from_trim.u_plan_n[0] - result.u_n).max() > 1e-3
+
+
 def test_a_design_is_shared_while_flown_or_asked_for_last_and_then_freed() -> None:
     old_tuning, new_tuning = (CFG.with_changes(q_diag=(q, 1, 20, 20, 1, 1, 5, 5)) for q in (1.234, 1.235))
     flying = Controller(TRUTH, old_tuning)

@@ -23,8 +23,10 @@ from autopilot.core.targets import Target, TargetSelector
 from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
 
+MOVE_WEIGHT = 1.0  # the oracle tests price the first move (the default's weight is 0: off)
 
-def _setup(horizon: int = 40, move_weight: float = ControllerConfig.move_weight):
+
+def _setup(horizon: int = 40, move_weight: float = MOVE_WEIGHT):
     cfg = ControllerConfig(horizon=horizon, move_weight=move_weight)
     model = discretise(linearise(VehicleParams()), cfg.dt_s)
     limits = constraint_set(cfg)

@@ -19,7 +19,8 @@ from autopilot.params import ControllerConfig, ParameterError, VehicleParams
 from vehicle_sim.dynamics import simulate
 
 PARAMS = VehicleParams()
-CFG = ControllerConfig(horizon=10)  # short: the oracle below is a cvxpy problem per state
+# Short: the oracle below is a cvxpy problem per state; the first move priced (the default: 0).
+CFG = ControllerConfig(horizon=10, move_weight=1.0)
 LIMITS = constraint_set(CFG)
 FORCE = (-3.5, 2.2)
 

@@ -25,7 +25,7 @@ from autopilot.core.targets import TargetSelector
 from autopilot.core.terminal_set import terminal_set
 from autopilot.params import ControllerConfig, VehicleParams
 
-CFG = ControllerConfig()
+CFG = ControllerConfig(move_weight=1.0)  # the first move priced too (the default's weight is 0)
 MODEL = discretise(linearise(VehicleParams()), CFG.dt_s)
 LIMITS = constraint_set(CFG)
 TERMINAL = terminal_set(MODEL, LIMITS, CFG)

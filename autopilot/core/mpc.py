@@ -5,21 +5,25 @@ With ``e = x - x_ref``, ``v = u - u_ref`` about the current target (which satisf
 offset-free steady-state equations, so ``e+ = Ad e + Bd v`` exactly) and the violation
 ``t_{k,i} = max(0, |H (x_ref + e_k)|_i - h_limit_i)`` of state row ``i`` at stage ``k``::
 
-    min  sum_k 0.5 (e_k'Q e_k + v_k'R v_k) + 0.5 e_N'P e_N
+    min  sum_k 0.5 (e_k'Q e_k + v_k'R v_k) + 0.5 e_N'P e_N + 0.5 w |v_0 - p|^2
          + sum_{k,i} (RELAXED_ROW_WEIGHT t_{k,i} + 0.5 RELAXED_ROW_QUADRATIC t_{k,i}^2)
     s.t. e_0 = x0 - x_ref,  e_{k+1} = Ad e_k + Bd v_k  (k = 0..N-1, rows at k = 1..N),
          |u_ref + v_k| <= u_limit_n                     (inputs hard),
          e_N'P e_N <= gamma   when some input sequence meets every state row and reaches it
 
-It is feasible from every finite ``x0`` (the input box is not empty). The L1 price is
-exact: when the state rows can be met, its solution meets them, as long as no row
-multiplier of the hard problem exceeds ``RELAXED_ROW_WEIGHT`` (checked on every hard
-solution; a larger one sends the cycle to the soft QP). Paths, cheapest first:
+where ``p = u_prev - u_ref`` is the command in force until this one acts (``last_input_n``)
+and ``w`` the configuration's ``move_weight`` (0 by default, the paper's cost; with it the
+linear cost gains ``-w p`` on ``v_0``). It is feasible from every finite ``x0`` (the input
+box is not empty). The L1 price is exact: when the state rows can be met, its solution
+meets them, as long as no row multiplier of the hard problem exceeds ``RELAXED_ROW_WEIGHT``
+(checked on every hard solution; a larger one sends the cycle to the soft QP). Paths,
+cheapest first:
 
 1. ``lqr_unconstrained``: the unconstrained optimum with terminal cost ``P`` is the LQR law
-   at every stage, ``e_k = (Ad - Bd K)^k e_0``. One product with a precomputed matrix gives
-   the plan and every constrained quantity; if all limits and the ellipsoid hold, it is the
-   optimum (exactly, by convexity).
+   at every stage, ``e_k = (Ad - Bd K)^k e_0`` (with a move weight, the unconstrained optimum
+   of that cost instead, affine in ``e0`` and ``p``). One product with a precomputed matrix
+   (two with a move weight) gives the plan and every constrained quantity; if all limits and
+   the ellipsoid hold, it is the optimum (exactly, by convexity).
 Before any QP, an interval bound proves rows out of reach: over the input box, row ``i``
 at stage ``k`` of ``S V`` lies within ``S_k,i V_mid +- |S_k,i| u_limit_n``; when that
 interval misses the row's bounds, no input sequence meets the row (so the hard QP is
