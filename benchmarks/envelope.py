@@ -1,6 +1,8 @@
 """The declared envelope, flown by this tree and a baseline checkout in the same run.
 
-Usage: ``python benchmarks/envelope.py [--flights N] [--seeds 0 1] [--baseline TREE] [--json PATH] [--out DIR]``.
+Usage: ``python benchmarks/envelope.py [--flights N] [--seeds 0 1 3 7 11] [--baseline TREE] [--json PATH] [--out DIR]``.
+The default seeds: 0 and 1, which the tuning was measured on, and 3, 7 and 11, first flown on
+2026-12-25 after it, as a check on flights no change was chosen by.
 For each seed, ``campaign run campaigns/envelope.toml`` (this tree's scenario file, so both
 trees fly the same flights) runs as a subprocess with ``TREE`` first on ``sys.path``: first
 the baseline's, then this tree's, so that both see the machine at about the same load. A
@@ -28,6 +30,7 @@ from machine import RunConditions, tree_commit  # benchmarks/machine.py
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "campaigns" / "envelope.toml"
+SEEDS = (0, 1, 3, 7, 11)  # the module docstring says why these
 BAD = ("limit_violated", "left_box", "lost")
 _SUMMARY_KEYS = ("flights", "arrived", "refused", "timed_out", "limit_violations", "left_box", "lost",
                  "deadline_overruns", "flights_with_overruns", "settle_s", "compute_max_ms", "flights_per_s",
@@ -99,7 +102,8 @@ def measure(flights: int, seeds: list[int], baseline: Path | None, out: Path | N
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--flights", type=int, default=2000, help="flights per seed (default 2000)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="campaign seeds (default 0 1)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS),
+                        help=f"campaign seeds (default {' '.join(map(str, SEEDS))})")
     parser.add_argument("--baseline", type=Path, help="checkout to fly side by side (main)")
     parser.add_argument("--json", type=Path, help="write the figures here")
     parser.add_argument("--out", type=Path, help="keep each campaign's results here, in baseline-SEED and ours-SEED "

@@ -161,7 +161,10 @@ def _envelope() -> tuple[Row, ...]:
         )
     return (Row("trees: this one, the baseline", lambda d: f"{d['commit']}, {d.get('baseline_commit', '-')}"),
             Row("flights per seed", lambda d: str(d["flights"])),
-            *seed_rows("0"), *seed_rows("1"))
+            *(row for seed in _ENVELOPE_SEEDS for row in seed_rows(seed)))
+
+
+_ENVELOPE_SEEDS = ("0", "1", "3", "7", "11")  # benchmarks/envelope.py's SEEDS
 
 
 _FEASIBILITY_FLIGHTS = ("0:174", "0:919", "0:1008", "1:252", "1:1139", "1:1637", "1:1739",
@@ -212,7 +215,8 @@ BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark("envelope",
               "python benchmarks/envelope.py --baseline MAIN_CHECKOUT --json docs/data/envelope.json",
               "the declared envelope (`campaigns/envelope.toml`, the README's Campaigns section) flown in-process "
-              "by `campaign run` for seeds 0 and 1, by the baseline checkout and then by this tree, the same "
+              "by `campaign run` for seeds 0, 1, 3, 7 and 11 (the tuning was measured on 0 and 1; 3, 7 and 11 were "
+              "first flown after it, on 2026-12-25), by the baseline checkout and then by this tree, the same "
               "flights in both; a flight is bad when it is over an angle limit by more than 1 degree, out of the "
               "box or lost, judged on the truth at every 1 ms step; compute is the controller thread's CPU time",
               _envelope()),
@@ -392,7 +396,8 @@ def _envelope_stands(data_dir: Path) -> str:
     total = sum(r["flights"] for r in runs)
     admissible = total - sum(r["refused"] for r in runs)
     arrived = sum(r["arrived"] for r in runs)
-    seeds = " and ".join(envelope["seeds"])
+    names = list(envelope["seeds"])
+    seeds = names[0] if len(names) == 1 else f"{', '.join(names[:-1])} and {names[-1]}"
     text = (f"**Where it stands.** On the declared envelope (seeds {seeds}, {total} flights; run of "
             f"{envelope['conditions']['date'][:10]}, tree {envelope['commit']}) {sum(r['lost'] for r in runs)} "
             f"flights are lost and {sum(r['left_box'] for r in runs)} leave the box, and "
