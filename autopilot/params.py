@@ -101,7 +101,7 @@ class ControllerConfig:
     r_diag: tuple[float, ...] = (1.0, 1.0)  # the paper's 0.1 chattered at the tilt limit with a loop delay
     # Weight (1/N^2) of the first input's change from the command in force, 0.5 w |u_0 - u_prev|^2;
     # 0, the paper's cost: on the envelope it moved the bad flights rather than removing them, and
-    # cost arrivals (docs/robustness.md, "A move weight").
+    # cost arrivals (docs/robustness.md, "Flights no tuning looked at, and a move weight").
     move_weight: float = 0.0
     state_limit: float = 10.0  # |x_i| <= state_limit for every state without its own limit
     psi_limit_rad: float = math.pi / 6.0  # |psi| <= psi_limit_rad
