@@ -170,6 +170,7 @@ _ENVELOPE_SEEDS = ("0", "1", "3", "7", "11")  # benchmarks/envelope.py's SEEDS
 _FEASIBILITY_FLIGHTS = ("0:174", "0:919", "0:1008", "1:252", "1:1139", "1:1637", "1:1739",
                         "0:714", "0:185", "0:681", "0:1380", "0:1485")
 
+_UNSEEN_BAD_FLIGHTS = ("3:134", "3:745", "7:745", "7:1421")  # bad on the seeds no tuning looked at
 _SWING_FLIGHTS = ("0:174", "0:919", "0:1276", "1:1139", "1:1637")  # the envelope's bad flights at 2 rad/s
 _SWING_DEGREES = (35, 30)  # the swing bounds of the feasibility_swing_DEG files
 
@@ -275,9 +276,10 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               "on the trajectory and on its replay: a flyable answer is one that the controller's limits allow",
               _feasibility),
     Benchmark("feasibility_forward_thrust", "python -m campaign feasible campaigns/envelope.toml "
-              + " ".join(_FEASIBILITY_FLIGHTS + ("0:1276",))
+              + " ".join(_FEASIBILITY_FLIGHTS + ("0:1276",) + _UNSEEN_BAD_FLIGHTS)
               + " --controller-tilt-rate --thrust-floor 0 --json docs/data/feasibility_forward_thrust.json",
-              "the flights of `feasibility_tilt_rate` with no reverse thrust as well (each thrust >= 0 N). With "
+              "the flights of `feasibility_tilt_rate`, and the bad flights of the seeds first flown on 2026-12-25 "
+              "(3:134, 3:745, 7:745, 7:1421), with no reverse thrust as well (each thrust >= 0 N). With "
               "reverse thrust a trajectory may flip its thrust's sign and dive to hold the tilt (flight 0:174's "
               "from the controller's own state at 0.38 s: -16.8 N on one thruster, a 5 m dive at up to 10 m/s), "
               "which a controller linearised about a trim does not find",
