@@ -283,3 +283,52 @@ def test_the_start_up_floor_tells_which_of_two_commands_of_one_unit_a_report_is_
     for unit_usec in range(340_000, 440_000, 20_000):  # the second, in force since 338 ms
         comp.observe_unit(unit_usec, 0.218)
     assert comp.link_latency_s == pytest.approx(0.1034, abs=1e-9)  # filed, five would read 108.4 or 208.4
+
+
+def test_two_latencies_reported_about_the_commands_of_one_unit_tell_them_apart() -> None:
+    """The start of a flight on a 120 ms link in which the units from 40 to 180 ms were lost, so
+    no unit raised the floor and the first two releases answered the unit of 20 ms (own shares
+    26.5 and 126.5 ms; the commands act at 166 and 266 ms). A report of 146 ms reads 19.5 or
+    119.5 ms of link: not filed, but the link is at least 19.5 ms. Then one of 246 ms: a
+    command's latency is the same in every report of it and the earlier release acts first, so
+    146 ms is the first command's and 246 the second's, both 119.5 ms of link."""
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
+    comp.observe_unit(20_000, None)  # before any command: says nothing
+    comp.record_command(20_000, HOVER, state_age_s=0.0265, response_s=0.0)
+    comp.record_command(20_000, HOVER, state_age_s=0.1265, response_s=0.0)
+    for unit_usec in (200_000, 220_000, 260_000):
+        comp.observe_unit(unit_usec, 0.146)
+    assert comp.link_latency_s == pytest.approx(0.0195, abs=1e-9)
+    comp.record_command(220_000, HOVER, state_age_s=0.0265, response_s=0.0)
+    comp.observe_unit(340_000, 0.246)
+    assert comp.link_latency_s == pytest.approx(0.1195, abs=1e-9)
+    assert comp.delay_s(0.0065) == pytest.approx(0.126, abs=1e-9)
+
+
+def test_two_reports_that_two_links_fit_are_not_filed() -> None:
+    """As above, but the second report is 5 ms later than the first: it reads 24.5 or 124.5 ms,
+    each within a few milliseconds of one of the first's 19.5 and 119.5, so two links fit both
+    reports and nothing is filed; the link is at least the smaller reading of either, 24.5 ms."""
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
+    comp.record_command(20_000, HOVER, state_age_s=0.0265, response_s=0.0)
+    comp.record_command(20_000, HOVER, state_age_s=0.1265, response_s=0.0)
+    comp.observe_unit(200_000, 0.146)
+    comp.observe_unit(220_000, 0.151)
+    assert comp.link_latency_s == pytest.approx(0.0245, abs=1e-9)
+
+
+def test_a_report_is_read_against_the_command_in_force_not_the_latest_that_answered_an_older_unit() -> None:
+    """The start of a flight on a 133 ms link: the first release answers the unit of 0 ms (own
+    share 12.8 ms) and acts at 145 ms; the second, with no newer unit, answers that of 20 ms
+    (92.8 ms). The unit of 120 ms reports none in force, so the link exceeds 107.2 ms. The unit
+    of 180 ms reports 145 ms: the second command would read it as 52.2 ms, below the floor, so it
+    is about the first, 132.2 ms (the latest command that fits read 52.2)."""
+    comp = DelayCompensator(P, HOVER, max_delay_s=0.4, force_filter=_filter())
+    comp.record_command(0, HOVER, state_age_s=0.0128, response_s=0.0)
+    comp.observe_unit(20_000, None)
+    comp.record_command(20_000, HOVER, state_age_s=0.0928, response_s=0.0)
+    comp.observe_unit(120_000, None)
+    assert comp.link_latency_s == pytest.approx(0.1072, abs=1e-9)
+    for unit_usec in (160_000, 180_000, 200_000):
+        comp.observe_unit(unit_usec, 0.145)
+    assert list(comp._link) == pytest.approx([0.1322] * 3, abs=1e-9)

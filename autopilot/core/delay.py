@@ -30,10 +30,25 @@ not acted by such a unit's ``t_u``, so the link latency exceeds ``t_u - t_m - s`
 bound is the estimate meanwhile (on a 100 ms link it is 90 ms at the second release, where
 zero predicted the tilt-up into a wind a period too short), and no report is read as a link
 below it.
+
+A report may fit more than one command: every command that acted by the unit's time with that
+latency and whose next one had not, on the link the report would then read, and whose reading
+is not below the floor (a report that only readings below it fit proves the floor wrong, as
+when the first command never acted, and the floor is dropped). Commands with about the same own
+share read the same link, whichever it is about. Otherwise (a release that answered an older
+unit than the one before, or two releases answering one unit when no newer one reached the
+autopilot between them, a period apart in own share) the report is not filed: each reading is a
+possible link, so before any report is filed the smallest raises the floor, and the next report
+that fits more than one command files the one link both allow, if there is exactly one. Taking
+the latest command that fits (the rule until this one) read the start-up pairs of a 133 ms link
+as 52 ms, and with units lost at start-up (each is two messages, so at 20 % loss a third of
+them are incomplete) the floor stayed at zero for the first three or four cycles on a 120 ms
+link: in both the tilt-up ran on states a period old and overshot the tilt limit.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import statistics
 from collections import deque
@@ -46,6 +61,8 @@ from autopilot.params import VehicleParams
 
 __all__ = ["DelayCompensator"]
 
+# Readings this close are one link (the latency crosses the wire as float32)
+_SAME_LINK_S = 0.001
 _RK4_STEP_S = 0.05  # longest RK4 step of a segment (the force estimator takes two per 100 ms period)
 
 
@@ -59,6 +76,8 @@ class DelayCompensator:
         self._link: deque[float] = deque(maxlen=window)  # one sample per report: L - own share
         self._ours_acted = False  # a unit has reported a command of ours in force
         self._link_floor_s = 0.0  # the link latency is above this: units with none of ours in force yet
+        # the readings of the last report that fitted commands reading different links
+        self._ambiguous: list[float] | None = None
         self._response: deque[float] = deque(maxlen=window)
         # (unit time_usec, own share s, thrust_n) of the latest commands sent
         self._commands: deque[tuple[int, float, np.ndarray]] = deque(maxlen=8)
@@ -81,10 +100,8 @@ class DelayCompensator:
         ages are 0 or one unit interval, and each command is reported by several units), which
         read a link without delay as one unit interval and predicted every state that much too far.
         Until one of ours is in force, each unit raises the floor under the link latency: the
-        first command sent has not acted by its time. When two commands answered the unit a
-        report points to (no newer unit reached the autopilot, so it planned again from the
-        same one), the report may be about either, a period apart in own share: it is filed
-        when only one of the two readings is at or above that floor, and not filed otherwise.
+        first command sent has not acted by its time. A report that fits commands reading
+        different links is filed only once a second one tells which (the module docstring).
         """
         commands = self._commands
         if actuation_latency_s is None:
@@ -96,19 +113,56 @@ class DelayCompensator:
                     self._link_latency_cache_s = None
             return
         self._ours_acted = True
-        acted_by_usec = time_usec - int(round(actuation_latency_s * 1e6))
-        for k in range(len(commands) - 1, -1, -1):
-            unit_usec, own_s, _ = commands[k]
-            if unit_usec <= acted_by_usec:
-                readings = [actuation_latency_s - own_s]
-                if k > 0 and commands[k - 1][0] == unit_usec:  # two commands answered this unit
-                    readings.append(actuation_latency_s - commands[k - 1][1])
-                    readings = [r for r in readings if r >= self._link_floor_s]
-                    if len(readings) != 1:
-                        return  # the report may be about either
-                self._link.append(readings[0])
-                self._link_latency_cache_s = None
+        readings = self._readings(time_usec, actuation_latency_s)
+        if not readings:
+            return
+        if max(readings) - min(readings) <= _SAME_LINK_S:  # one link, whichever command it is about
+            self._file_link(readings[-1])
+            return
+        earlier, self._ambiguous = self._ambiguous, readings
+        if earlier is not None:
+            gaps = [b - a for r in (earlier, readings) for a, b in itertools.pairwise(sorted(r))
+                    if b - a > _SAME_LINK_S]
+            tolerance_s = 0.5 * min(gaps, default=0.0)
+            common = [(r, e) for r in readings for e in earlier if abs(r - e) < tolerance_s]
+            if len(common) == 1:  # the one link both reports allow: a sample of each
+                self._ambiguous = None
+                self._file_link(common[0][1])
+                self._file_link(common[0][0])
                 return
+        if not self._link and min(readings) > self._link_floor_s:  # the link is one of the readings
+            self._link_floor_s = min(readings)
+            self._link_latency_cache_s = None
+
+    def _readings(self, time_usec: int, latency_s: float) -> list[float]:
+        """The links a report of ``latency_s`` by the unit at ``time_usec`` may read, one for each
+        command it may be about (oldest first): one that acted by then with that latency
+        (answered unit at or before ``time_usec`` less ``latency_s``), whose next command would
+        not have acted by then on that link, and whose reading is not below the floor. A report
+        that only readings below the floor fit proves the floor wrong (its first command never
+        acted, or the simulator held it back): the floor is dropped and the readings kept."""
+        commands = self._commands
+        acted_by_usec = time_usec - int(round(latency_s * 1e6))
+        readings = []
+        for k, (unit_usec, own_s, _) in enumerate(commands):
+            if unit_usec > acted_by_usec:
+                break
+            link_s = latency_s - own_s
+            if k + 1 < len(commands):
+                next_usec, next_own_s, _ = commands[k + 1]
+                if next_usec + (link_s + next_own_s) * 1e6 <= time_usec - _SAME_LINK_S * 1e6:
+                    continue  # the next command would be the one in force
+            readings.append(link_s)
+        above = [r for r in readings if r >= self._link_floor_s - _SAME_LINK_S]
+        if readings and not above:  # the floor was wrong (a first command that never acted): dropped
+            self._link_floor_s = 0.0
+            self._link_latency_cache_s = None
+            return readings
+        return above
+
+    def _file_link(self, link_s: float) -> None:
+        self._link.append(link_s)
+        self._link_latency_cache_s = None
 
     def record_command(self, unit_time_usec: int, thrust_n: np.ndarray, state_age_s: float,
                        response_s: float) -> None:
