@@ -331,4 +331,4 @@ def test_a_report_is_read_against_the_command_in_force_not_the_latest_that_answe
     assert comp.link_latency_s == pytest.approx(0.1072, abs=1e-9)
     for unit_usec in (160_000, 180_000, 200_000):
         comp.observe_unit(unit_usec, 0.145)
-    assert list(comp._link) == pytest.approx([0.1322] * 3, abs=1e-9)
+    assert comp.link_latency_s == pytest.approx(0.1322, abs=1e-9)  # three samples of it

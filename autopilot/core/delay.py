@@ -170,6 +170,7 @@ class DelayCompensator:
         if self._commands and unit_time_usec < self._commands[-1][0]:
             self._commands.clear()  # the simulator restarted: its clock went back
             self._filtered = None
+            self._ambiguous = None  # its readings were of the commands just forgotten
         self._commands.append((unit_time_usec, state_age_s + response_s, np.asarray(thrust_n, dtype=float)))
         self._response.append(response_s)
         self._response_median_cache_s = None
