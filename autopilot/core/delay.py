@@ -40,10 +40,10 @@ unit than the one before, or two releases answering one unit when no newer one r
 autopilot between them, a period apart in own share) the report is not filed: each reading is a
 possible link, so before any report is filed the smallest raises the floor, and the next report
 that fits more than one command files the one link both allow, if there is exactly one. Taking
-the latest command that fits (the rule until this one) read the start-up pairs of a 133 ms link
-as 52 ms, and with units lost at start-up (each is two messages, so at 20 % loss a third of
-them are incomplete) the floor stayed at zero for the first three or four cycles on a 120 ms
-link: in both the tilt-up ran on states a period old and overshot the tilt limit.
+the latest command that fits (the rule until this one) misread the start-up reports, and with
+units lost at start-up (each is two messages) no report was filed for several cycles: the
+tilt-up ran on states a period old and overshot the tilt limit (docs/robustness.md, "The link
+estimate at start-up, and the heavier weights again", traces both).
 """
 
 from __future__ import annotations
